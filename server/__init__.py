@@ -1,0 +1,1 @@
+"""myohand's server: FastAPI app, websockets, viser scene and the ``myohand`` CLI."""
