@@ -11,6 +11,8 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from server.commands import UsageError
+
 # name -> module under server.commands; each module has add_parser(subparsers) and run(args).
 COMMANDS = {
     "serve": "serve",
@@ -20,10 +22,6 @@ COMMANDS = {
     "sweep": "sweep",
     "emulate": "emulate",
 }
-
-
-class UsageError(Exception):
-    """Bad input from the command line; printed without a traceback, exit code 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 from typing import Protocol, runtime_checkable
 
 
-class HandStatus(str, Enum):
+class HandStatus(StrEnum):
     """Link and driver state of a hand."""
 
     OK = "ok"
