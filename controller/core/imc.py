@@ -1,0 +1,368 @@
+"""The discrete IMC controllers that run every tick (DESIGN.md §5).
+
+Symbols follow the paper: ``A_f = A + B F_eps`` (eq. 2), ``Q = (A_Q, B_Q, C_Q, D_Q)`` the
+approximate inverse of ``Sigma_bar_f`` (eq. 6), ``x = C^-1 y`` the state measured through the
+square, invertible output matrix (for the hand ``x = theta``).
+
+Fig. 2 (sensorless force control), with ``v_a`` the ``v`` the actuator really received::
+
+    observer model    x_bar' = A_f x_bar + B v_a                      y_bar = C x_bar
+    estimate          mu'    = A_Q mu  + B_Q (y - C x_bar)
+                      xi_hat = C_Q mu + D_Q (y - C x_bar)
+    reference model   x_til' = A_f x_til + B (alpha - xi_hat)         y_til = C x_til
+    force loop        eta'   = A_Q eta + B_Q (y - C x_til)
+                      v_cmd = C_Q eta + D_Q (y - C x_til) - xi_hat
+    plant input       u = sat(F_eps x + v_cmd),  v_a = u - F_eps x
+
+Fig. 1 (tracking a position reference ``r``): the same observer and estimate, and
+``v_cmd = Q{r} - xi_hat`` with ``Q{r}`` the state ``eta``.
+
+Either is ONE LTI system from ``w = [y, ref, v_a]`` to ``[xi_hat, v_cmd]`` with state
+``z = [x_bar, mu, x_til, eta]`` (Fig. 1: ``[x_bar, mu, eta]``), discretised with a ZOH for
+``ref`` and ``v_a`` (held by the actuator, exact) and by default a first-order hold for the
+measured ``y`` (scipy's causal FOH form: the discrete state is ``z - Gamma_2 y``). Feeding the
+applied ``v_a`` (not ``v_cmd``) to the observer model keeps the estimate honest when the torque
+saturates. :func:`imc_step` is the numba-jitted tick shared by the live loop and the simulator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numba
+import numpy as np
+import scipy.signal
+from numpy.typing import NDArray
+
+from controller.design.types import ImcDesign, Matrix
+
+Structure = Literal["fig2", "fig1"]
+Hold = Literal["foh", "zoh"]
+
+ControllerArrays = tuple[Matrix, Matrix, Matrix, Matrix, Matrix, Matrix, Matrix]
+"""``(Ad, Bd, Cd, Dd, F_eps, C_inv, work)`` as :func:`imc_step` takes them."""
+
+
+@dataclass(frozen=True, eq=False)
+class DiscreteForceController:
+    """A discretised IMC controller (Fig. 2 force control or Fig. 1 tracking).
+
+    Shapes (``n`` plant states, ``m`` inputs, ``q`` states of ``Q``): ``Ad`` (nz, nz),
+    ``Bd`` (nz, 3m) for ``w = [y, ref, v_applied]``, ``Cd`` (2m, nz), ``Dd`` (2m, 3m) for the
+    outputs ``[xi_hat, v_cmd]``, ``F_eps`` (m, n), ``C_inv`` (n, m); ``nz = 2n + 2q``
+    (Fig. 2) or ``n + 2q`` (Fig. 1). ``continuous`` holds ``(Ac, Bc, Cc, Dc)``.
+    """
+
+    Ad: Matrix
+    Bd: Matrix
+    Cd: Matrix
+    Dd: Matrix
+    F_eps: Matrix
+    C_inv: Matrix
+    dt_s: float
+    structure: Structure
+    y_hold: Hold
+    continuous: tuple[Matrix, Matrix, Matrix, Matrix]
+
+    @property
+    def n_inputs(self) -> int:
+        """``m``: torque channels (1 for the hand)."""
+        return int(self.F_eps.shape[0])
+
+    @property
+    def n_states(self) -> int:
+        """``nz``: controller states."""
+        return int(self.Ad.shape[0])
+
+    def initial_state(self) -> NDArray[np.float64]:
+        """A zero controller state ``z`` (the hand at rest at ``theta = 0``)."""
+        return np.zeros(self.n_states)
+
+    def arrays(self) -> ControllerArrays:
+        """The tuple :func:`imc_step` takes, with a fresh scratch buffer (one per loop)."""
+        m = self.n_inputs
+        n = int(self.F_eps.shape[1])
+        work = np.zeros(6 * m + n + self.n_states)
+        return (
+            np.ascontiguousarray(self.Ad),
+            np.ascontiguousarray(self.Bd),
+            np.ascontiguousarray(self.Cd),
+            np.ascontiguousarray(self.Dd),
+            np.ascontiguousarray(self.F_eps),
+            np.ascontiguousarray(self.C_inv),
+            work,
+        )
+
+
+def continuous_force_controller(design: ImcDesign) -> tuple[Matrix, Matrix, Matrix, Matrix]:
+    """``(Ac, Bc, Cc, Dc)`` of Fig. 2: ``w = [y, alpha, v_a]`` -> ``[xi_hat, v_cmd]``."""
+    A_f, B, C = design.A_f, design.B, design.C
+    AQ, BQ, CQ, DQ = design.Q.A, design.Q.B, design.Q.C, design.Q.D
+    n, m, q = A_f.shape[0], B.shape[1], AQ.shape[0]
+    Z = np.zeros
+    # xi_hat = C_Q mu + D_Q y - D_Q C x_bar, in terms of z and w:
+    xi_z = np.hstack([-DQ @ C, CQ, Z((m, n)), Z((m, q))])
+    xi_w = np.hstack([DQ, Z((m, m)), Z((m, m))])
+    Ac = np.block(
+        [
+            [A_f, Z((n, q)), Z((n, n)), Z((n, q))],
+            [-BQ @ C, AQ, Z((q, n)), Z((q, q))],
+            [Z((n, n + q)), A_f, Z((n, q))],
+            [Z((q, n + q)), -BQ @ C, AQ],
+        ]
+    )
+    Ac[n + q : 2 * n + q, :] -= B @ xi_z
+    Bc = np.block(
+        [
+            [Z((n, m)), Z((n, m)), B],
+            [BQ, Z((q, m)), Z((q, m))],
+            [Z((n, m)), B, Z((n, m))],
+            [BQ, Z((q, m)), Z((q, m))],
+        ]
+    )
+    Bc[n + q : 2 * n + q, :] -= B @ xi_w
+    # v_cmd = C_Q eta + D_Q y - D_Q C x_til - xi_hat (the D_Q y terms cancel: no feed-through)
+    v_z = np.hstack([Z((m, n)), Z((m, q)), -DQ @ C, CQ]) - xi_z
+    v_w = np.hstack([DQ, Z((m, m)), Z((m, m))]) - xi_w
+    Cc = np.vstack([xi_z, v_z])
+    Dc = np.vstack([xi_w, v_w])
+    return Ac, Bc, Cc, Dc
+
+
+def continuous_tracking_controller(design: ImcDesign) -> tuple[Matrix, Matrix, Matrix, Matrix]:
+    """``(Ac, Bc, Cc, Dc)`` of Fig. 1: ``w = [y, r, v_a]`` -> ``[xi_hat, v_cmd]``."""
+    A_f, B, C = design.A_f, design.B, design.C
+    AQ, BQ, CQ, DQ = design.Q.A, design.Q.B, design.Q.C, design.Q.D
+    n, m, q = A_f.shape[0], B.shape[1], AQ.shape[0]
+    Z = np.zeros
+    Ac = np.block(
+        [
+            [A_f, Z((n, q)), Z((n, q))],
+            [-BQ @ C, AQ, Z((q, q))],
+            [Z((q, n)), Z((q, q)), AQ],
+        ]
+    )
+    Bc = np.block(
+        [
+            [Z((n, m)), Z((n, m)), B],
+            [BQ, Z((q, m)), Z((q, m))],
+            [Z((q, m)), BQ, Z((q, m))],
+        ]
+    )
+    xi_z = np.hstack([-DQ @ C, CQ, Z((m, q))])
+    xi_w = np.hstack([DQ, Z((m, m)), Z((m, m))])
+    v_z = np.hstack([Z((m, n)), Z((m, q)), CQ]) - xi_z
+    v_w = np.hstack([Z((m, m)), DQ, Z((m, m))]) - xi_w
+    return Ac, Bc, np.vstack([xi_z, v_z]), np.vstack([xi_w, v_w])
+
+
+def _check_dt(dt_s: float) -> float:
+    if isinstance(dt_s, bool) or not isinstance(dt_s, int | float) or not math.isfinite(dt_s):
+        raise ValueError(f"dt_s must be a finite number > 0, got {dt_s!r}")
+    if dt_s <= 0.0:
+        raise ValueError(f"dt_s must be > 0, got {dt_s!r}")
+    return float(dt_s)
+
+
+def _discretise(
+    design: ImcDesign, dt_s: float, structure: Structure, y_hold: Hold
+) -> DiscreteForceController:
+    dt = _check_dt(dt_s)
+    if y_hold not in ("foh", "zoh"):
+        raise ValueError(f"y_hold must be 'foh' or 'zoh', got {y_hold!r}")
+    C = np.asarray(design.C, dtype=float)
+    if C.shape[0] != C.shape[1]:
+        raise ValueError(f"C must be square and invertible (x = C^-1 y), got shape {C.shape}")
+    try:
+        C_inv = np.linalg.inv(C)
+    except np.linalg.LinAlgError as exc:
+        raise ValueError("C must be invertible (x = C^-1 y)") from exc
+    builder = continuous_force_controller if structure == "fig2" else continuous_tracking_controller
+    Ac, Bc, Cc, Dc = builder(design)
+    m = C.shape[0]
+    # ref and v_applied really are held over the tick: ZOH is exact for them. y moves during
+    # the tick; the first-order hold (scipy's causal 'foh' form, state shifted by Gamma_2 y)
+    # is exact for a ramp and cuts the sampling error of the lightly damped contact loop ~10x.
+    Ad, B_held, _, D_held, _ = scipy.signal.cont2discrete(
+        (Ac, Bc[:, m:], Cc, Dc[:, m:]), dt, method="zoh"
+    )
+    _, B_y, _, D_y, _ = scipy.signal.cont2discrete(
+        (Ac, Bc[:, :m], Cc, Dc[:, :m]), dt, method=y_hold
+    )
+    Bd = np.hstack([B_y, B_held])
+    Dd = np.hstack([D_y, D_held])
+    if np.any(Dd[:, 2 * m :] != 0.0):
+        raise ValueError("internal: the outputs must not depend on v_applied (algebraic loop)")
+    return DiscreteForceController(
+        Ad=np.asarray(Ad, dtype=float),
+        Bd=np.asarray(Bd, dtype=float),
+        Cd=np.asarray(Cc, dtype=float),
+        Dd=np.asarray(Dd, dtype=float),
+        F_eps=np.asarray(design.F_eps, dtype=float),
+        C_inv=C_inv,
+        dt_s=dt,
+        structure=structure,
+        y_hold=y_hold,
+        continuous=(Ac, Bc, Cc, Dc),
+    )
+
+
+def discretise_force_controller(
+    design: ImcDesign, dt_s: float, *, y_hold: Hold = "foh"
+) -> DiscreteForceController:
+    """The Fig. 2 force controller of ``design`` discretised at the tick ``dt_s`` (s).
+
+    ``alpha`` and ``v_applied`` are held over the tick (ZOH, exact); the measured ``y`` is
+    taken as a first-order hold (``y_hold="foh"``, default) or a zero-order hold (``"zoh"``).
+    """
+    return _discretise(design, dt_s, "fig2", y_hold)
+
+
+def discretise_tracking_controller(
+    design: ImcDesign, dt_s: float, *, y_hold: Hold = "foh"
+) -> DiscreteForceController:
+    """The Fig. 1 tracking controller (reference ``r`` = position) discretised at ``dt_s``."""
+    return _discretise(design, dt_s, "fig1", y_hold)
+
+
+@numba.njit(cache=True)
+def _imc_core(
+    Ad: Matrix,
+    Bd: Matrix,
+    Cd: Matrix,
+    Dd: Matrix,
+    F: Matrix,
+    Cinv: Matrix,
+    work: Matrix,
+    z: Matrix,
+    u_limit_nmm: float,
+) -> None:
+    # work = [y (m), ref (m), v_a (m), u (m), xi_hat (m), v_cmd (m), x (n), z_next (nz)];
+    # y and ref are filled by the caller.
+    m = F.shape[0]
+    n = F.shape[1]
+    nz = z.shape[0]
+    ix = 6 * m
+    iz = 6 * m + n
+    for i in range(n):
+        acc = 0.0
+        for j in range(m):
+            acc += Cinv[i, j] * work[j]
+        work[ix + i] = acc
+    # Outputs: v_cmd has no feed-through from v_a, so set v_a = 0 first, then fill it.
+    for j in range(m):
+        work[2 * m + j] = 0.0
+    for k in range(2 * m):
+        acc = 0.0
+        for j in range(nz):
+            acc += Cd[k, j] * z[j]
+        for j in range(3 * m):
+            acc += Dd[k, j] * work[j]
+        work[4 * m + k] = acc  # xi_hat then v_cmd
+    for i in range(m):
+        fx = 0.0
+        for j in range(n):
+            fx += F[i, j] * work[ix + j]
+        u = fx + work[5 * m + i]
+        if u > u_limit_nmm:
+            u = u_limit_nmm
+        elif u < -u_limit_nmm:
+            u = -u_limit_nmm
+        work[3 * m + i] = u
+        work[2 * m + i] = u - fx  # v actually applied
+    for i in range(nz):
+        acc = 0.0
+        for j in range(nz):
+            acc += Ad[i, j] * z[j]
+        for j in range(3 * m):
+            acc += Bd[i, j] * work[j]
+        work[iz + i] = acc
+    for i in range(nz):
+        z[i] = work[iz + i]
+
+
+@numba.njit(cache=True)
+def imc_step(
+    arrays: ControllerArrays, z: Matrix, y: float, ref: float, u_limit_nmm: float
+) -> tuple[float, float]:
+    """One tick of a single-input controller: ``(u_nmm, xi_hat_nmm)``; updates ``z`` in place.
+
+    ``y`` is the measured output (rad), ``ref`` the force set point ``alpha`` (N·mm, Fig. 2)
+    or the position reference ``r`` (rad, Fig. 1), ``u_limit_nmm`` the torque saturation.
+    Hot path: runs on the control thread, allocates nothing.
+    """
+    Ad, Bd, Cd, Dd, F, Cinv, work = arrays
+    work[0] = y
+    work[1] = ref
+    _imc_core(Ad, Bd, Cd, Dd, F, Cinv, work, z, u_limit_nmm)
+    return work[3], work[4]
+
+
+@numba.njit(cache=True)
+def imc_step_vector(
+    arrays: ControllerArrays,
+    z: Matrix,
+    y: Matrix,
+    ref: Matrix,
+    u_limit_nmm: float,
+    u_out: Matrix,
+    xi_hat_out: Matrix,
+) -> None:
+    """One tick for ``m`` inputs: fills ``u_out`` and ``xi_hat_out`` (m,), updates ``z``.
+
+    Every torque channel saturates at ``±u_limit_nmm``. Hot path, allocates nothing.
+    """
+    Ad, Bd, Cd, Dd, F, Cinv, work = arrays
+    m = F.shape[0]
+    for j in range(m):
+        work[j] = y[j]
+        work[m + j] = ref[j]
+    _imc_core(Ad, Bd, Cd, Dd, F, Cinv, work, z, u_limit_nmm)
+    for j in range(m):
+        u_out[j] = work[3 * m + j]
+        xi_hat_out[j] = work[4 * m + j]
+
+
+force_step = imc_step
+"""The Fig. 2 force-control tick: ``force_step(arrays, z, y_rad, alpha_nmm, u_limit_nmm)``."""
+
+tracking_step = imc_step
+"""The Fig. 1 tracking tick: ``tracking_step(arrays, z, y_rad, r_rad, u_limit_nmm)``."""
+
+
+class ImcController:
+    """A discretised controller with its state, for the live loop (one per loop thread).
+
+    Parameters
+    ----------
+    controller : DiscreteForceController
+        From :func:`discretise_force_controller` (or the tracking variant).
+    u_limit_nmm : float
+        Torque saturation applied inside the step, N·mm (> 0).
+    """
+
+    def __init__(self, controller: DiscreteForceController, *, u_limit_nmm: float = 600.0) -> None:
+        if controller.n_inputs != 1:
+            raise ValueError("ImcController drives one torque channel; use imc_step_vector")
+        if not (math.isfinite(u_limit_nmm) and u_limit_nmm > 0.0):
+            raise ValueError(f"u_limit_nmm must be a finite number > 0, got {u_limit_nmm!r}")
+        self.controller = controller
+        self.u_limit_nmm = float(u_limit_nmm)
+        self._arrays = controller.arrays()
+        self._z = controller.initial_state()
+
+    def step(self, y_rad: float, ref: float) -> tuple[float, float]:
+        """``(u_nmm, xi_hat_nmm)`` for the measured angle and the set point (hot path)."""
+        u, xi_hat = imc_step(self._arrays, self._z, float(y_rad), float(ref), self.u_limit_nmm)
+        return float(u), float(xi_hat)
+
+    def reset(self) -> None:
+        """Zero state: the hand assumed at rest at ``theta = 0`` with no estimate."""
+        self._z[:] = 0.0
+
+    @property
+    def state(self) -> NDArray[np.float64]:
+        """A copy of ``z = [x_bar, mu, x_til, eta]``."""
+        return self._z.copy()

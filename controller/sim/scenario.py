@@ -1,0 +1,216 @@
+"""The trial / scenario document of DESIGN.md §7 as pydantic models.
+
+Every field but ``duration_s`` has a default (the paper's values); unknown fields are refused.
+A bad document raises ``pydantic.ValidationError`` whose messages name the field
+(``object.stiffness_nmm_per_rad``, ``emg.steps.1``, ...). :func:`load_scenario` takes a path,
+JSON text or a dict; :func:`describe_errors` turns a ``ValidationError`` into one line.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from controller.core.feedback import FeedbackParams
+from controller.core.setpoint import SetpointParams
+from controller.plant.contact import ContactParams
+from controller.plant.true_plant import MAX_DELAY_TICKS, TruePlantParams
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class HandSpec(_Model):
+    """``hand``: which hand, and the simulated true plant (model mismatch, imperfections)."""
+
+    kind: Literal["sim", "serial"] = "sim"
+    k_scale: FiniteFloat = Field(default=1.0, gt=0)
+    c_scale: FiniteFloat = Field(default=1.0, gt=0)
+    theta_min_rad: FiniteFloat = 0.0
+    theta_max_rad: FiniteFloat = 1.6
+    torque_limit_nmm: FiniteFloat = Field(default=600.0, gt=0)
+    encoder_counts_per_rad: FiniteFloat = Field(default=0.0, ge=0)
+    coulomb_nmm: FiniteFloat = Field(default=0.0, ge=0)
+    noise_rad: FiniteFloat = Field(default=0.0, ge=0)
+    delay_ticks: int = Field(default=0, ge=0, le=MAX_DELAY_TICKS)
+
+    @model_validator(mode="after")
+    def _stops_ordered(self) -> HandSpec:
+        if not self.theta_min_rad < self.theta_max_rad:
+            raise ValueError("theta_max_rad must be > theta_min_rad")
+        return self
+
+
+class ObjectSpec(_Model):
+    """``object``: the grasped object (DESIGN.md §3)."""
+
+    kind: Literal["none", "sponge", "rigid"] = "sponge"
+    contact_rad: FiniteFloat = 0.35
+    stiffness_nmm_per_rad: FiniteFloat | None = Field(default=None, gt=0)
+    damping_nmms_per_rad: FiniteFloat = Field(default=0.2, ge=0)
+
+    def to_contact(self) -> ContactParams:
+        return ContactParams(
+            kind=self.kind,
+            contact_rad=self.contact_rad,
+            stiffness_nmm_per_rad=self.stiffness_nmm_per_rad,
+            damping_nmms_per_rad=self.damping_nmms_per_rad,
+        )
+
+
+class EmgSpec(_Model):
+    """``emg``: ``steps`` ``[[t_s, E], ...]``, each level held until the next step."""
+
+    kind: Literal["steps"] = "steps"
+    steps: list[tuple[FiniteFloat, FiniteFloat]] = Field(
+        default_factory=lambda: [(0.0, 0.0)], min_length=1
+    )
+
+    @field_validator("steps")
+    @classmethod
+    def _steps_valid(cls, steps: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        for i, (t_s, level) in enumerate(steps):
+            if t_s < 0:
+                raise ValueError(f"step {i}: t_s must be >= 0, got {t_s}")
+            if not 0.0 <= level <= 2.0:
+                raise ValueError(f"step {i}: E must be in [0, 2], got {level}")
+            if i and t_s <= steps[i - 1][0]:
+                raise ValueError(f"step {i}: times must increase, {t_s} after {steps[i - 1][0]}")
+        return steps
+
+
+class ControllerSpec(_Model):
+    """``controller``: the design parameters of eq. 5 and eq. 6."""
+
+    epsilon: FiniteFloat = Field(default=0.00408, gt=0)
+    rho: FiniteFloat = Field(default=0.015, gt=0)
+
+
+class SetpointSpec(_Model):
+    """``setpoint``: eq. 37 and its integrating mode (see :mod:`controller.core.setpoint`)."""
+
+    gain_nmm: FiniteFloat = -50.0
+    offset_nmm: FiniteFloat = -100.0
+    mode: Literal["proportional", "integrating"] = "proportional"
+    rise_per_s: FiniteFloat = Field(default=0.5, gt=0)
+    fall_per_s: FiniteFloat = Field(default=0.5, gt=0)
+    threshold_on: FiniteFloat = 0.1
+    threshold_off: FiniteFloat = 0.05
+    e_max: FiniteFloat = Field(default=2.0, gt=0)
+    release_nmm: FiniteFloat = 50.0
+    max_slew_nmm_per_s: FiniteFloat = Field(default=1.0e6, gt=0)
+
+    @model_validator(mode="after")
+    def _thresholds_ordered(self) -> SetpointSpec:
+        if self.threshold_off > self.threshold_on:
+            raise ValueError("threshold_off must be <= threshold_on")
+        return self
+
+    def to_params(self) -> SetpointParams:
+        return SetpointParams(**self.model_dump())
+
+
+class FeedbackSpec(_Model):
+    """``feedback``: the bio-feedback map (see :mod:`controller.core.feedback`)."""
+
+    full_scale_nmm: FiniteFloat = Field(default=200.0, gt=0)
+    n_steps: int = Field(default=4, ge=1, le=100)
+    hysteresis: FiniteFloat = Field(default=0.03, ge=0)
+
+    @model_validator(mode="after")
+    def _hysteresis_fits(self) -> FeedbackSpec:
+        if self.hysteresis >= 0.5 / self.n_steps:
+            raise ValueError(
+                f"hysteresis must be < {0.5 / self.n_steps:g} for {self.n_steps} steps"
+            )
+        return self
+
+    def to_params(self) -> FeedbackParams:
+        return FeedbackParams(**self.model_dump())
+
+
+class Scenario(_Model):
+    """A trial: how long, how fast, which hand, object, EMG script and parameters."""
+
+    duration_s: FiniteFloat = Field(gt=0, le=3600)
+    rate_hz: FiniteFloat = Field(default=1000.0, ge=100, le=10000)
+    hand: HandSpec = HandSpec()
+    object: ObjectSpec = ObjectSpec()
+    emg: EmgSpec = EmgSpec()
+    controller: ControllerSpec = ControllerSpec()
+    setpoint: SetpointSpec = SetpointSpec()
+    feedback: FeedbackSpec = FeedbackSpec()
+    seed: int = 0
+    name: str = ""
+    pace: Literal["fast", "realtime"] = "fast"
+
+    @property
+    def dt_s(self) -> float:
+        """The tick, s."""
+        return 1.0 / self.rate_hz
+
+    @property
+    def n_samples(self) -> int:
+        """``round(duration_s * rate_hz)``: sample ``i`` is at ``t_s = i / rate_hz``."""
+        return max(1, round(self.duration_s * self.rate_hz))
+
+    def plant_params(self) -> TruePlantParams:
+        """The simulated hand's physics (``hand`` plus ``object``)."""
+        fields = self.hand.model_dump(exclude={"kind"})
+        return TruePlantParams(**fields, contact=self.object.to_contact())
+
+
+def load_scenario(source: str | Path | dict[str, Any]) -> Scenario:
+    """A validated :class:`Scenario` from a dict, a JSON file path or JSON text.
+
+    Raises
+    ------
+    ValueError
+        Unreadable file or invalid JSON (the message says which).
+    pydantic.ValidationError
+        A wrong field or value (the messages name the field).
+    """
+    if isinstance(source, dict):
+        return Scenario.model_validate(source)
+    if isinstance(source, Path) or not str(source).lstrip().startswith("{"):
+        path = Path(source)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ValueError(f"cannot read scenario file {str(path)!r}: {exc.strerror}") from exc
+    else:
+        text = str(source)
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"scenario is not valid JSON: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ValueError("scenario must be a JSON object")
+    return Scenario.model_validate(data)
+
+
+def describe_errors(exc: ValidationError) -> str:
+    """One line per problem, ``field.path: message``, joined by ``; ``."""
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(x) for x in err["loc"]) or "(document)"
+        parts.append(f"{loc}: {err['msg']}")
+    return "; ".join(parts)
+
+
+def emg_level_at(scenario: Scenario, t_s: float) -> float:
+    """The scripted EMG level at ``t_s`` (0 before the first step)."""
+    level = 0.0
+    for t0, e in scenario.emg.steps:
+        if t0 <= t_s or math.isclose(t0, t_s):
+            level = e
+        else:
+            break
+    return level

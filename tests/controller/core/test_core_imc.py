@@ -1,0 +1,203 @@
+"""The discrete IMC controllers against independent continuous closed loops (python-control)."""
+
+from __future__ import annotations
+
+import control
+import numpy as np
+import pytest
+import scipy.linalg
+
+from controller.core.imc import (
+    ImcController,
+    discretise_force_controller,
+    discretise_tracking_controller,
+    force_step,
+    imc_step_vector,
+    tracking_step,
+)
+from controller.design.imc import design_imc, hand_design
+from controller.design.structures import fig1_closed_loop, fig2_closed_loop, with_contact
+from controller.plant import (
+    ContactParams,
+    TruePlantParams,
+    new_plant_state,
+    new_rng,
+    pack_plant_params,
+    plant_advance,
+    plant_reset,
+)
+from controller.plant.true_plant import S_MEAS, S_XI
+
+DT = 0.001
+K_SPRING = 300.0  # a linear spring from theta = 0: xi = -300 theta
+
+
+def _closed_loop(step, params: TruePlantParams, ref: float, n: int, *, tracking: bool = False):
+    design = hand_design()
+    ctrl = (discretise_tracking_controller if tracking else discretise_force_controller)(design, DT)
+    arrays, z = ctrl.arrays(), ctrl.initial_state()
+    p, s, rng = pack_plant_params(params), new_plant_state(params), new_rng(0)
+    plant_reset(p, s, rng, 0.0)
+    out = np.empty((n, 4))
+    for k in range(n):
+        y = s[S_MEAS]
+        u, xi_hat = step(arrays, z, y, ref, params.torque_limit_nmm)
+        out[k] = (y, s[S_XI], xi_hat, u)
+        plant_advance(p, s, rng, u, DT)
+    return out
+
+
+LINEAR_SPRING = TruePlantParams(
+    theta_min_rad=-1.0,
+    contact=ContactParams(
+        kind="sponge", contact_rad=0.0, stiffness_nmm_per_rad=K_SPRING, damping_nmms_per_rad=0.0
+    ),
+)
+
+
+def _force_step_response(dt_s: float, n: int, alpha: float) -> np.ndarray:
+    ctrl = discretise_force_controller(hand_design(), dt_s)
+    arrays, z = ctrl.arrays(), ctrl.initial_state()
+    p, s, rng = pack_plant_params(LINEAR_SPRING), new_plant_state(LINEAR_SPRING), new_rng(0)
+    plant_reset(p, s, rng, 0.0)
+    out = np.empty((n, 4))
+    for k in range(n):
+        u, xi_hat = force_step(arrays, z, s[S_MEAS], alpha, 600.0)
+        out[k] = (s[S_MEAS], s[S_XI], xi_hat, u)
+        plant_advance(p, s, rng, u, dt_s)
+    return out
+
+
+def test_discrete_force_control_matches_the_continuous_closed_loop() -> None:
+    alpha = -100.0
+    n = 3000
+    sim = _force_step_response(DT, n, alpha)
+    assert np.all(sim[:, 0] >= 0.0)  # stayed in contact: the spring was linear throughout
+    assert np.max(np.abs(sim[:, 3])) < 600.0  # and the torque never saturated
+    # independent continuous loop: design.structures' Fig. 2 with xi = -300 y closed
+    cl = with_contact(fig2_closed_loop(hand_design()), K_SPRING)
+    t = DT * np.arange(n)
+    resp = control.forced_response(cl, T=t, U=np.full((1, n), alpha))
+    y_c, xi_hat_c = resp.outputs[0], resp.outputs[1]
+    xi_c = -K_SPRING * y_c
+    step_size = abs(alpha)
+    # Settled (last second): the same to 0.1 % of the step.
+    late = t >= 2.0
+    assert np.max(np.abs(sim[late, 1] - xi_c[late])) < 1e-3 * step_size
+    assert np.max(np.abs(sim[late, 2] - xi_hat_c[late])) < 1e-3 * step_size
+    assert sim[-1, 1] == pytest.approx(alpha, rel=1e-3)
+    # Transient: the sampled loop (torque held per tick, contact poles -4.5 +- 24.6j, damping
+    # ratio 0.18) peaks 3.9 % of the step away from the continuous one at 1 kHz; the error is
+    # the sampling, O(dt): ten times faster sampling gives ten times less.
+    err_1k = np.max(np.abs(sim[:, 1] - xi_c))
+    assert err_1k < 0.05 * step_size
+    assert np.max(np.abs(sim[:, 2] - xi_hat_c)) < 0.05 * step_size
+    fine = _force_step_response(DT / 10, 10 * n, alpha)[::10]
+    err_10k = np.max(np.abs(fine[:, 1] - xi_c))
+    assert err_10k < 0.01 * step_size
+    assert err_10k < 0.15 * err_1k
+    assert np.max(np.abs(fine[:, 2] - xi_hat_c)) < 0.01 * step_size
+
+
+def test_first_order_hold_on_y_is_closer_than_zero_order_hold() -> None:
+    cl = with_contact(fig2_closed_loop(hand_design()), K_SPRING)
+    n = 1500
+    t = DT * np.arange(n)
+    xi_c = -K_SPRING * control.forced_response(cl, T=t, U=np.full((1, n), -100.0)).outputs[0]
+    errors = {}
+    for hold in ("foh", "zoh"):
+        ctrl = discretise_force_controller(hand_design(), DT, y_hold=hold)
+        arrays, z = ctrl.arrays(), ctrl.initial_state()
+        p, s, rng = pack_plant_params(LINEAR_SPRING), new_plant_state(LINEAR_SPRING), new_rng(0)
+        plant_reset(p, s, rng, 0.0)
+        xi = np.empty(n)
+        for k in range(n):
+            u, _ = force_step(arrays, z, s[S_MEAS], -100.0, 600.0)
+            xi[k] = s[S_XI]
+            plant_advance(p, s, rng, u, DT)
+        errors[hold] = np.max(np.abs(xi - xi_c))
+    assert errors["foh"] < 0.7 * errors["zoh"]
+
+
+def test_estimate_stays_honest_when_the_torque_saturates() -> None:
+    params = TruePlantParams(torque_limit_nmm=60.0)  # far below the 155 N·mm alpha=-150 needs
+    sim = _closed_loop(force_step, params, -150.0, 6000)
+    assert np.max(np.abs(sim[:, 3])) == pytest.approx(60.0)
+    theta_eq = (60.0 + 300.0 * 0.35) / (6.0 + 300.0)
+    assert sim[-1, 0] == pytest.approx(theta_eq, rel=1e-4)
+    xi_true = sim[-1000:, 1].mean()
+    assert xi_true == pytest.approx(-(60.0 - 6.0 * theta_eq), rel=1e-3)
+    # the target is out of reach, but the estimate still tells the truth
+    assert sim[-1000:, 2].mean() == pytest.approx(xi_true, rel=0.01)
+
+
+def test_tracking_step_matches_the_continuous_fig1_loop_and_estimates_the_contact() -> None:
+    r = 0.3
+    n = 3000
+    sim = _closed_loop(tracking_step, LINEAR_SPRING, r, n, tracking=True)
+    cl = with_contact(fig1_closed_loop(hand_design()), K_SPRING)
+    t = DT * np.arange(n)
+    resp = control.forced_response(cl, T=t, U=np.full((1, n), r))
+    # 2 %: the reference feed-through D_Q r (1833 N·mm/rad) makes the first ticks very fast,
+    # where sampling y once per tick costs most; the force loop above meets 1 %.
+    assert np.max(np.abs(sim[:, 0] - resp.outputs[0])) < 0.02 * r
+    assert np.max(np.abs(sim[:, 2] - resp.outputs[1])) < 0.02 * K_SPRING * r
+    assert sim[-1, 0] == pytest.approx(r, rel=1e-3)  # H_yr(0) = 1
+    assert sim[-1, 2] == pytest.approx(-K_SPRING * r, rel=1e-3)  # H_xihat_xi(0) = 1
+
+
+def test_vector_step_tracks_and_estimates_a_two_input_plant() -> None:
+    A = np.array([[-1.0, 0.5], [0.0, -2.0]])
+    B = np.eye(2)
+    C = np.array([[1.0, 0.0], [0.5, 1.0]])
+    design = design_imc(A, B, C, epsilon=0.05, rho=0.02)
+    ctrl = discretise_tracking_controller(design, DT)
+    arrays, z = ctrl.arrays(), ctrl.initial_state()
+    # the true plant, exactly discretised here with scipy (u + xi held over the tick)
+    big = np.zeros((4, 4))
+    big[:2, :2], big[:2, 2:] = A * DT, B * DT
+    ez = scipy.linalg.expm(big)
+    Ad, Bd = ez[:2, :2], ez[:2, 2:]
+    xi = np.array([1.0, -2.0])
+    r = np.array([0.4, -0.3])
+    x = np.zeros(2)
+    u, xi_hat = np.zeros(2), np.zeros(2)
+    for _ in range(4000):
+        imc_step_vector(arrays, z, C @ x, r, 1e6, u, xi_hat)
+        x = Ad @ x + Bd @ (u + xi)
+    np.testing.assert_allclose(C @ x, r, atol=1e-4)
+    np.testing.assert_allclose(xi_hat, xi, atol=1e-3)
+
+
+def test_live_wrapper_equals_the_kernel_and_resets() -> None:
+    ctrl = discretise_force_controller(hand_design(), DT)
+    live = ImcController(ctrl, u_limit_nmm=600.0)
+    arrays, z = ctrl.arrays(), ctrl.initial_state()
+    for k in range(50):
+        y = 0.01 * k
+        assert live.step(y, -120.0) == force_step(arrays, z, y, -120.0, 600.0)
+    np.testing.assert_array_equal(live.state, z)
+    live.reset()
+    assert np.all(live.state == 0.0)
+
+
+def test_discrete_matrices_are_the_zoh_of_the_continuous_controller() -> None:
+    ctrl = discretise_force_controller(hand_design(), DT, y_hold="zoh")
+    sysd = control.sample_system(control.ss(*ctrl.continuous), DT, method="zoh")
+    np.testing.assert_allclose(ctrl.Ad, sysd.A, atol=1e-12)
+    np.testing.assert_allclose(ctrl.Bd, sysd.B, atol=1e-12)
+    # free of algebraic loops: no output depends on v_applied
+    assert np.all(ctrl.Dd[:, 2] == 0.0)
+    assert np.all(ctrl.continuous[3][1] == 0.0)  # continuous v_cmd: no feed-through at all
+    np.testing.assert_allclose(ctrl.continuous[3][0, 0], 27.5 / 0.015)  # xi_hat = D_Q y + ...
+
+
+@pytest.mark.parametrize("dt", [0.0, -0.001, float("nan"), float("inf")])
+def test_bad_tick_names_dt(dt: float) -> None:
+    with pytest.raises(ValueError, match="dt_s"):
+        discretise_force_controller(hand_design(), dt)
+
+
+def test_live_wrapper_refuses_a_bad_limit() -> None:
+    with pytest.raises(ValueError, match="u_limit_nmm"):
+        ImcController(discretise_force_controller(hand_design(), DT), u_limit_nmm=0.0)

@@ -1,0 +1,105 @@
+"""SimulatedHand: the Hand protocol over the true-plant kernel."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from controller.core.imc import ImcController, discretise_force_controller
+from controller.design.imc import hand_design
+from controller.devices.base import Hand, HandStatus
+from controller.devices.simulated import SimulatedHand
+from controller.plant import ContactParams, TruePlantParams
+from controller.sim import simulate
+
+
+def test_implements_the_protocol_and_starts_at_rest() -> None:
+    hand = SimulatedHand()
+    assert isinstance(hand, Hand) and hand.kind == "sim"
+    with hand:
+        r = hand.read()
+        assert r.theta_rad == 0.0 and r.xi_true_nmm == 0.0 and r.status == HandStatus.OK
+        assert hand.stats()["ticks"] == 0
+
+
+def test_one_tick_per_advance_whatever_the_measured_period() -> None:
+    a = SimulatedHand(TruePlantParams(contact=ContactParams(kind="none")))
+    b = SimulatedHand(TruePlantParams(contact=ContactParams(kind="none")))
+    for k in range(200):
+        a.write(3.0, 0)
+        b.write(3.0, 0)
+        a.advance(0.001)
+        b.advance(0.001 * (1 + 0.9 * np.sin(k)))  # jittery clock
+    assert a.read().theta_rad == b.read().theta_rad
+    expected = 3.0 / 6.0 * (1 - np.exp(-6.0 * 0.2 / 27.5))
+    assert a.read().theta_rad == pytest.approx(expected, abs=1e-12)
+
+
+def test_torque_is_clipped_and_disable_is_the_safe_state() -> None:
+    hand = SimulatedHand(TruePlantParams(torque_limit_nmm=100.0))
+    hand.open()
+    hand.write(1e4, 2)
+    assert hand.torque_nmm == 100.0
+    hand.write(float("nan"), 0)
+    assert hand.torque_nmm == 0.0
+    hand.write(50.0, 0)
+    hand.disable()
+    assert hand.torque_nmm == 0.0 and hand.read().status == HandStatus.DISABLED
+    hand.write(50.0, 0)
+    hand.advance(0.001)
+    assert hand.theta_true_rad == 0.0  # disabled: writes do not move the motor
+    hand.enable()
+    hand.write(50.0, 0)
+    hand.advance(0.001)
+    assert hand.theta_true_rad > 0.0
+    hand.close()
+
+
+def test_live_loop_reproduces_the_fast_simulator() -> None:
+    # the same kernels: a Python per-tick loop over SimulatedHand equals simulate()
+    doc = {"duration_s": 1.0, "emg": {"steps": [[0, 1.0]]}, "hand": {"noise_rad": 1e-4}, "seed": 5}
+    fast = simulate(doc)
+    hand = SimulatedHand(TruePlantParams(noise_rad=1e-4), seed=5)
+    ctrl = ImcController(discretise_force_controller(hand_design(), 0.001))
+    xi_hat = np.empty(1000)
+    for k in range(1000):
+        u, xi_hat[k] = ctrl.step(hand.read().theta_rad, -150.0)
+        hand.write(u, 0)
+        hand.advance(0.001)
+    np.testing.assert_array_equal(xi_hat, fast.columns["xi_hat_nmm"])
+
+
+def test_object_and_params_swap_at_the_next_tick_from_another_thread() -> None:
+    hand = SimulatedHand(TruePlantParams(contact=ContactParams(kind="none")))
+    for _ in range(300):
+        hand.write(100.0, 0)
+        hand.advance(0.001)
+    assert hand.read().xi_true_nmm == 0.0  # free, still closing (about 1 rad)
+    worker = threading.Thread(
+        target=hand.set_object, args=(ContactParams(kind="rigid", contact_rad=0.1),)
+    )
+    worker.start()
+    worker.join(timeout=5)
+    assert hand.params.contact.kind == "none"  # not yet: applied at the next advance
+    hand.advance(0.001)
+    assert hand.params.contact.kind == "rigid"
+    for _ in range(50):
+        hand.advance(0.001)
+    assert hand.read().xi_true_nmm == pytest.approx(-(100.0 - 6.0 * hand.theta_true_rad), rel=1e-6)
+    hand.set_params(
+        TruePlantParams(delay_ticks=5, contact=ContactParams(kind="rigid", contact_rad=0.1))
+    )
+    hand.advance(0.001)
+    assert len(hand.delay_line) == 6
+    assert hand.read().theta_rad == pytest.approx(hand.theta_true_rad, abs=1e-6)
+
+
+def test_bad_arguments_are_refused() -> None:
+    with pytest.raises(ValueError, match="dt_s"):
+        SimulatedHand(dt_s=0.0)
+    with pytest.raises(ValueError, match="contact"):
+        SimulatedHand().set_object("sponge")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="params"):
+        SimulatedHand().set_params(None)  # type: ignore[arg-type]
