@@ -52,6 +52,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        # `myohand simulate ... | head`: the reader left; not an error of ours.
+        sys.stderr.close()
+        return 0
     return code
 
 
