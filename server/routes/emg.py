@@ -1,0 +1,108 @@
+"""EMG source selection and calibration: ``/api/emg/sources``, ``/api/emg/source``,
+``/api/emg/calibration``.
+
+Needs ``request.app.state.emg_manager``: a
+:class:`controller.devices.emg.manager.EmgManager` (the object the control loop polls as its
+EMG source). Include with ``app.include_router(server.routes.emg.router)`` (the paths carry
+their ``/api/emg`` prefix).
+
+- ``GET /api/emg/sources``: the kinds with their URL syntax, and the active source;
+- ``PUT /api/emg/source`` ``{"url": "lsl:MyEMG"}``: switch (422 bad URL or cannot open,
+  409 while a calibration records);
+- ``POST /api/emg/calibration/start`` ``{"phase": "rest"|"max", "duration_s": 2..5}``: 202,
+  records the envelope (the page says "relax" / "squeeze"); 409 if the source is not raw EMG
+  or a recording runs;
+- ``GET /api/emg/calibration``: state, progress, per-phase results, applied values;
+- ``POST /api/emg/calibration/apply``: give rest/max to the processor (409 if incomplete or
+  ``max <= rest``); ``POST /api/emg/calibration/cancel``.
+
+Handlers are plain ``def`` (FastAPI runs them in its thread pool): opening a device may block
+for its resolve timeout, and must not block the event loop.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, HTTPException, Request, status
+from pydantic import BaseModel, ConfigDict, Field
+
+from controller.devices.emg.manager import (
+    MAX_DURATION_S,
+    MIN_DURATION_S,
+    EmgConflictError,
+    EmgManager,
+)
+
+router = APIRouter(prefix="/api/emg", tags=["emg"])
+
+
+class SourceRequest(BaseModel):
+    """Body of ``PUT /api/emg/source``."""
+
+    model_config = ConfigDict(extra="forbid")
+    url: Annotated[str, Field(min_length=1, max_length=512, examples=["lsl:MyEMG"])]
+
+
+class CalibrationStart(BaseModel):
+    """Body of ``POST /api/emg/calibration/start``."""
+
+    model_config = ConfigDict(extra="forbid")
+    phase: Literal["rest", "max"]
+    duration_s: Annotated[
+        float, Field(ge=MIN_DURATION_S, le=MAX_DURATION_S, allow_inf_nan=False)
+    ] = 3.0
+
+
+def get_manager(request: Request) -> EmgManager:
+    """The EMG service from ``app.state.emg_manager`` (503 if the app has none)."""
+    manager = getattr(request.app.state, "emg_manager", None)
+    if not isinstance(manager, EmgManager):
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "the EMG service is not running")
+    return manager
+
+
+def _call(fn: Any, *args: Any) -> dict[str, Any]:
+    try:
+        result: dict[str, Any] = fn(*args)
+    except EmgConflictError as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from exc
+    return result
+
+
+@router.get("/sources")
+def list_sources(request: Request) -> dict[str, Any]:
+    """Available source kinds (with URL syntax) and the active source."""
+    return get_manager(request).sources()
+
+
+@router.put("/source")
+def set_source(body: SourceRequest, request: Request) -> dict[str, Any]:
+    """Switch the EMG source; the loop keeps running on the old one if this fails."""
+    return _call(get_manager(request).set_source, body.url)
+
+
+@router.get("/calibration")
+def calibration_status(request: Request) -> dict[str, Any]:
+    """The calibration flow's state, progress and results."""
+    return get_manager(request).calibration_status()
+
+
+@router.post("/calibration/start", status_code=status.HTTP_202_ACCEPTED)
+def start_calibration(body: CalibrationStart, request: Request) -> dict[str, Any]:
+    """Start recording the envelope for a phase ("rest": relax; "max": squeeze)."""
+    return _call(get_manager(request).start_calibration, body.phase, body.duration_s)
+
+
+@router.post("/calibration/apply")
+def apply_calibration(request: Request) -> dict[str, Any]:
+    """Use the recorded rest and maximum levels for ``E``."""
+    return _call(get_manager(request).apply_calibration)
+
+
+@router.post("/calibration/cancel")
+def cancel_calibration(request: Request) -> dict[str, Any]:
+    """Stop a running recording."""
+    return _call(get_manager(request).cancel_calibration)
