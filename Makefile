@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 
 deps: $(STAMP)
 
-$(WEB_STAMP): web/package.json $(wildcard web/package-lock.json) $(wildcard web/src/*) web/build.mjs
+$(WEB_STAMP): web/package.json $(wildcard web/package-lock.json) $(shell find web/src -type f 2>/dev/null) web/build.mjs
 	cd web && (npm ci --no-audit --no-fund || npm install --no-audit --no-fund)
 	cd web && npm run build
 	touch $(WEB_STAMP)

@@ -1,0 +1,523 @@
+// The operator console: wires the telemetry socket, the charts, the gauge, the operator's
+// controls and the panels to the server's API (DESIGN.md §7).
+
+import { getJson, postJson, putJson, setToken } from "./api.js";
+import { CHART_COLUMNS, TelemetryCharts } from "./charts.js";
+import { ControllerPanel } from "./design.js";
+import { FeedbackGauge, FeedbackTone, StepQuantiser } from "./gauge.js";
+import { ColumnRing } from "./ring.js";
+import { SimHandPanel } from "./simhand.js";
+import { TelemetryClient } from "./telemetry.js";
+import { EmgPanel } from "./emg.js";
+import { TrialsPanel } from "./trials.js";
+
+const WINDOW_S = 10;
+// Charts keep every 5th sample (200 Hz at a 1 kHz loop): smooth traces, 2000 points per chart.
+const CHART_DECIMATE = 5;
+const HEALTH_PERIOD_MS = 2000;
+
+const $ = (id) => document.getElementById(id);
+
+/** One telemetry sample as the page shows it (grip = −xi_hat, target = −alpha). */
+function sampleAt(frame, i) {
+  const xiTrue = frame.xi_true_nmm ? frame.xi_true_nmm[i] : null;
+  return {
+    t_s: frame.t_s[i],
+    emg: frame.emg[i],
+    alpha_nmm: frame.alpha_nmm[i],
+    xi_hat_nmm: frame.xi_hat_nmm[i],
+    xi_true_nmm: xiTrue ?? NaN,
+    theta_rad: frame.theta_rad[i],
+    torque_nmm: frame.torque_nmm[i],
+    feedback_level: frame.feedback_level[i],
+    feedback_step: null,
+  };
+}
+
+function ringRow(s) {
+  return (c) => {
+    switch (c) {
+      case "t_s":
+        return s.t_s;
+      case "target_grip_nmm":
+        return -s.alpha_nmm;
+      case "est_grip_nmm":
+        return -s.xi_hat_nmm;
+      case "true_grip_nmm":
+        return -s.xi_true_nmm;
+      default:
+        return s[c];
+    }
+  };
+}
+
+function fixed(v, digits) {
+  return Number.isFinite(v) ? v.toFixed(digits) : "–";
+}
+
+class Console {
+  constructor() {
+    this.ring = new ColumnRing(CHART_COLUMNS, Math.ceil((WINDOW_S * 1000) / CHART_DECIMATE) + 1);
+    this.charts = new TelemetryCharts({ windowS: WINDOW_S });
+    this.liveSource = () => Object.fromEntries(CHART_COLUMNS.map((c) => [c, this.ring.view(c)]));
+    this.charts.setSource(this.liveSource, "live");
+    this.gauge = new FeedbackGauge();
+    this.tone = new FeedbackTone();
+    this.controller = new ControllerPanel();
+    this.sim = new SimHandPanel();
+    this.trials = new TrialsPanel(this);
+    this.emgPanel = new EmgPanel((settable) => this.setSliderEnabled(settable));
+
+    this.paused = false;
+    this.replaying = false;
+    this.latest = null; // newest live sample
+    this.shown = null; // sample the readouts show (live, or the replay cursor's)
+    this.nextSeq = null;
+    this.received = 0;
+    this.dropped = 0;
+    this.rateWindow = { t: performance.now(), n: 0 };
+    this.hasTrue = null;
+    this.uiPending = false;
+    this.estopLatched = false;
+    this.viserPort = undefined; // undefined: not known yet; null: the server has no 3D view
+    this.simShown = false;
+    this.released = false;
+
+    this.socket = new TelemetryClient({
+      onFrame: (type, frame) => this.onFrame(type, frame),
+      onState: (state, retryS) => this.onSocketState(state, retryS),
+    });
+    this.bindControls();
+  }
+
+  async start() {
+    this.socket.start();
+    await this.pollHealth();
+    setInterval(() => this.pollHealth(), HEALTH_PERIOD_MS);
+    setInterval(() => this.updateRate(), 1000);
+    await this.loadInitialState();
+    this.controller.load();
+    // Optional parts of the API (trials, EMG sources) are offered when the server has them.
+    let paths = {};
+    try {
+      paths = (await getJson("/openapi.json")).paths ?? {};
+    } catch {
+      paths = {};
+    }
+    this.trials.start(paths);
+    this.emgPanel.start(paths);
+  }
+
+  // ---- telemetry -------------------------------------------------------------------------
+
+  onFrame(type, frame) {
+    switch (type) {
+      case "samples":
+        this.onSamples(frame);
+        break;
+      case "status":
+        this.onStatus(frame);
+        break;
+      case "event":
+        this.addEvent(frame);
+        break;
+      case "error":
+        this.showCommandError(`Server: ${frame.detail ?? frame.message ?? JSON.stringify(frame)}`);
+        break;
+      default:
+        break;
+    }
+  }
+
+  onSamples(frame) {
+    const n = frame.n ?? (frame.t_s ? frame.t_s.length : 0);
+    if (!n) return;
+    const seq0 = Number(frame.seq0);
+    // A sequence number going backwards means the server restarted: start a fresh window.
+    if (this.nextSeq !== null && seq0 < this.nextSeq) this.ring.clear();
+    this.nextSeq = seq0 + n;
+    this.received += n;
+    this.rateWindow.n += n;
+    this.dropped += Number(frame.dropped) || 0;
+
+    const hasTrue = Array.isArray(frame.xi_true_nmm) && frame.xi_true_nmm.some((v) => v !== null);
+    if (hasTrue !== this.hasTrue) {
+      this.hasTrue = hasTrue;
+      this.charts.setTrueGripAvailable(hasTrue);
+      $("true-grip-row").hidden = !hasTrue;
+    }
+    if (!this.paused) {
+      for (let i = 0; i < n; i++) {
+        if ((seq0 + i) % CHART_DECIMATE === 0) this.ring.push(ringRow(sampleAt(frame, i)));
+      }
+    }
+    let step = null;
+    for (const level of frame.feedback_level) step = this.gauge.track(level);
+    this.latest = sampleAt(frame, n - 1);
+    this.latest.feedback_step = step;
+    if (!this.paused && !this.replaying) this.charts.invalidate();
+    if (!this.replaying) this.showSample(this.latest);
+  }
+
+  updateRate() {
+    const now = performance.now();
+    const hz = (this.rateWindow.n * 1000) / (now - this.rateWindow.t);
+    this.rateWindow = { t: now, n: 0 };
+    $("sample-rate").textContent = this.socket.isOpen ? hz.toFixed(0) : "–";
+  }
+
+  /** Readouts, gauge and tone for a sample, written at most once per animation frame. */
+  showSample(sample) {
+    this.shown = sample;
+    if (this.uiPending) return;
+    this.uiPending = true;
+    requestAnimationFrame(() => {
+      this.uiPending = false;
+      const s = this.shown;
+      $("sample-count").textContent = String(this.received);
+      $("sample-dropped").textContent = String(this.dropped);
+      if (!s) return;
+      $("target-grip").textContent = fixed(-s.alpha_nmm, 1);
+      $("est-grip").textContent = fixed(-s.xi_hat_nmm, 1);
+      $("true-grip").textContent = fixed(-s.xi_true_nmm, 1);
+      $("angle").textContent = fixed(s.theta_rad, 4);
+      $("torque").textContent = fixed(s.torque_nmm, 1);
+      if (this.sliderEnabled === false && Number.isFinite(s.emg)) this.setSliderDisplay(Math.min(s.emg, 2));
+      this.gauge.update(s.feedback_level, s.feedback_step);
+      this.tone.setLevel(s.feedback_level);
+    });
+  }
+
+  onSocketState(state, retryS) {
+    const el = $("conn-state");
+    if (state === "open") {
+      el.textContent = "connected";
+      el.className = "badge badge-ok";
+    } else if (state === "connecting") {
+      el.textContent = "connecting";
+      el.className = "badge badge-warn";
+    } else {
+      el.textContent = `disconnected, retry in ${retryS.toFixed(1)} s`;
+      el.className = "badge badge-bad";
+    }
+    document.body.dataset.connection = state;
+  }
+
+  // ---- health, safety, events -------------------------------------------------------------
+
+  async pollHealth() {
+    try {
+      const [health, state] = await Promise.all([
+        getJson("/api/health", { timeoutMs: 1500 }),
+        getJson("/api/state", { timeoutMs: 1500 }),
+      ]);
+      this.onStatus(health);
+      this.configureFrom(state);
+    } catch {
+      // The socket's state already tells the operator the server is unreachable.
+    }
+  }
+
+  /** A status frame or the health document: loop stats, safety, hand, feedback, viser. */
+  onStatus(s) {
+    const loop = s.loop;
+    if (loop) {
+      $("loop-rate").textContent = fixed(loop.rate_hz ?? loop.target_rate_hz, 0);
+      $("loop-p99").textContent = fixed(loop.lateness_p99_ms, 3);
+      $("loop-overruns").textContent = Number.isFinite(loop.overruns) ? String(loop.overruns) : "–";
+    }
+    if (s.safety) this.showSafety(s.safety);
+    this.configureFrom(s);
+  }
+
+  /** Pick up what the page needs from a health, state or status document. */
+  configureFrom(doc) {
+    if (doc.feedback && typeof doc.feedback === "object") this.gauge.configure(doc.feedback);
+    const ctl = doc.controller;
+    if (ctl && typeof ctl === "object") {
+      if (ctl.feedback && typeof ctl.feedback === "object") this.gauge.configure(ctl.feedback);
+      const sp = ctl.setpoint;
+      if (sp && Number.isFinite(sp.gain_nmm) && Number.isFinite(sp.offset_nmm)) {
+        $("setpoint-law").textContent =
+          `: alpha = ${sp.gain_nmm}·E ${sp.offset_nmm < 0 ? "−" : "+"} ${Math.abs(sp.offset_nmm)} N·mm`;
+      }
+      if (typeof ctl.released === "boolean") this.showReleased(ctl.released);
+    }
+    if (typeof doc.released === "boolean") this.showReleased(doc.released);
+    if (typeof doc.emg_settable === "boolean") this.setSliderEnabled(doc.emg_settable);
+    if (doc.emg && typeof doc.emg.settable === "boolean") this.setSliderEnabled(doc.emg.settable);
+    const hand = doc.hand;
+    if (hand && typeof hand.kind === "string") {
+      $("hand-kind").textContent = hand.kind;
+      if (!this.simShown) {
+        // Fill the simulated-hand forms once; later the operator's edits are theirs.
+        this.simShown = true;
+        this.sim.show({ plant: hand.plant, object: hand.plant?.contact, simulated: hand.kind === "sim" });
+      }
+    }
+    // /api/health lists the viser scene service as "scene" with its port; a server started
+    // with --viser-port 0 has no such entry, and the page then has no 3D view.
+    if ("loop" in doc && "status" in doc) {
+      const scene = doc.scene;
+      const port = scene && typeof scene === "object" ? Number(scene.port) : NaN;
+      this.setViserPort(Number.isInteger(port) && port > 0 ? port : null);
+    }
+  }
+
+  /** The supervisor's state (controller.runtime.supervisor.SafetySupervisor.state). */
+  showSafety(safety) {
+    const latched = Boolean(safety.tripped);
+    const el = $("safety-state");
+    let text = "ok";
+    let kind = "badge-ok";
+    if (latched) {
+      const what = safety.cause === "estop" ? "E-STOP latched" : `TRIPPED (${safety.cause ?? "unknown"})`;
+      text = `${what} — Reset to clear`;
+      kind = "badge-bad";
+    } else if (safety.emg_stale) {
+      text = "EMG stale";
+      kind = "badge-warn";
+    } else if (Array.isArray(safety.active_limits) && safety.active_limits.length) {
+      text = `limit: ${safety.active_limits.join(", ")}`;
+      kind = "badge-warn";
+    }
+    el.textContent = text;
+    el.title = safety.message ?? "";
+    el.className = `badge ${kind}`;
+    this.estopLatched = latched;
+    document.body.classList.toggle("estopped", latched);
+    document.body.dataset.safety = latched ? "tripped" : "ok";
+  }
+
+  /** A supervisor event: {kind: trip|limit|clear|warning|info, cause, t_s, message}. */
+  addEvent(ev) {
+    const li = document.createElement("li");
+    li.className = `ev-${ev.kind ?? "info"}`;
+    const time = document.createElement("span");
+    time.className = "ev-time";
+    time.textContent = Number.isFinite(ev.t_s) ? `t = ${ev.t_s.toFixed(3)} s` : new Date().toLocaleTimeString();
+    const kind = document.createElement("strong");
+    kind.textContent = `${ev.kind ?? "event"}: `;
+    li.append(time, kind, document.createTextNode(String(ev.message ?? ev.cause ?? "")));
+    const list = $("events");
+    list.prepend(li);
+    while (list.children.length > 100) list.lastElementChild.remove();
+    $("events-empty").hidden = true;
+  }
+
+  showCommandError(text) {
+    const el = $("command-error");
+    el.textContent = text;
+    el.hidden = !text;
+  }
+
+  // ---- initial state, viser -----------------------------------------------------------------
+
+  async loadInitialState() {
+    try {
+      const state = await getJson("/api/state");
+      const s = state.sample;
+      if (s && Number.isFinite(s.emg)) this.setSliderDisplay(s.emg);
+      if (s && !this.latest) this.showSample({ ...s, xi_true_nmm: s.xi_true_nmm ?? NaN, feedback_step: null });
+      if (state.safety) this.showSafety(state.safety);
+      for (const ev of state.events ?? []) this.addEvent(ev);
+      this.configureFrom(state);
+    } catch (err) {
+      this.showCommandError(`Could not read the state: ${err.message}`);
+    }
+  }
+
+  setViserPort(port) {
+    if (port === this.viserPort) return;
+    this.viserPort = port;
+    const panel = document.querySelector(".panel-viser");
+    panel.hidden = port === null;
+    if (port === null) {
+      $("viser-frame").removeAttribute("src");
+      return;
+    }
+    const url = `${location.protocol}//${location.hostname}:${port}/`;
+    $("viser-frame").src = url;
+    $("viser-link").href = url;
+  }
+
+  /** The slider drives E only with the slider source; otherwise it shows E read-only. */
+  setSliderEnabled(enabled) {
+    if (this.sliderEnabled === enabled) return;
+    this.sliderEnabled = enabled;
+    $("emg-slider").disabled = !enabled;
+    $("emg-source-note").hidden = enabled;
+  }
+
+  showReleased(released) {
+    this.released = released;
+    const btn = $("release");
+    btn.textContent = released ? "Grasp (follow EMG)" : "Release (open hand)";
+    btn.setAttribute("aria-pressed", String(released));
+  }
+
+  // ---- operator controls -----------------------------------------------------------------
+
+  setSliderDisplay(level) {
+    const slider = $("emg-slider");
+    slider.value = String(level);
+    $("emg-value").textContent = Number(slider.value).toFixed(2);
+    slider.setAttribute("aria-valuetext", `E = ${Number(slider.value).toFixed(2)}`);
+  }
+
+  /** A REST command; its error (the server's reason) is shown under the buttons. */
+  async command(name, path, body) {
+    this.showCommandError("");
+    try {
+      const answer = body === undefined ? await postJson(path) : await putJson(path, body);
+      if (answer && answer.safety) this.showSafety(answer.safety);
+      return answer;
+    } catch (err) {
+      this.showCommandError(`${name}: ${err.message}`);
+      return null;
+    }
+  }
+
+  sendLevel(level) {
+    // The socket is the low-latency path for a dragged slider; REST when it is down.
+    if (!this.socket.send({ type: "emg", level })) this.command("EMG level", "/api/emg", { level });
+  }
+
+  estop() {
+    // Show the latch at once; the server's state confirms it a moment later. Both paths are
+    // used so the stop gets through if either one is broken (the server's e-stop is idempotent).
+    this.showSafety({ tripped: true, cause: "estop", message: "emergency stop (operator)" });
+    this.socket.send({ type: "estop" });
+    this.command("E-STOP", "/api/estop");
+  }
+
+  bindControls() {
+    const slider = $("emg-slider");
+    slider.addEventListener("input", () => {
+      const level = Number(slider.value);
+      this.setSliderDisplay(level);
+      this.sendLevel(level);
+    });
+    $("estop").addEventListener("click", () => this.estop());
+    $("release").addEventListener("click", async () => {
+      const answer = this.released
+        ? await this.command("Grasp", "/api/grasp")
+        : await this.command("Release", "/api/release");
+      if (answer && typeof answer.released === "boolean") this.showReleased(answer.released);
+    });
+    $("reset").addEventListener("click", () => this.command("Reset", "/api/reset"));
+
+    document.addEventListener("keydown", (ev) => {
+      if (ev.key === "Escape") {
+        ev.preventDefault();
+        this.estop();
+        return;
+      }
+      const t = ev.target;
+      const inControl = t instanceof HTMLElement && t.closest("input, select, textarea, button, a, iframe");
+      if ((ev.key === " " || ev.code === "Space") && !inControl) {
+        ev.preventDefault();
+        this.estop();
+      }
+    });
+
+    document.addEventListener("myohand:unauthorized", () => {
+      $("token-form").hidden = false;
+      $("token-input").focus();
+    });
+    $("token-form").addEventListener("submit", (ev) => {
+      ev.preventDefault();
+      setToken($("token-input").value.trim());
+      $("token-form").hidden = true;
+      this.showCommandError("");
+      this.socket.reconnectNow(); // the socket presents the token when it connects
+    });
+
+    const toneBtn = $("tone-toggle");
+    toneBtn.addEventListener("click", () => {
+      const on = toneBtn.getAttribute("aria-pressed") !== "true";
+      toneBtn.setAttribute("aria-pressed", String(on));
+      toneBtn.textContent = `Tone: ${on ? "on" : "off"}`;
+      this.tone.setOn(on);
+    });
+    $("tone-volume").addEventListener("input", (ev) => this.tone.setVolume(Number(ev.target.value)));
+
+    const pauseBtn = $("pause");
+    pauseBtn.addEventListener("click", () => {
+      this.paused = !this.paused;
+      pauseBtn.setAttribute("aria-pressed", String(this.paused));
+      pauseBtn.textContent = this.paused ? "Resume" : "Pause";
+      this.updateModeBadge();
+    });
+  }
+
+  updateModeBadge() {
+    const el = $("chart-mode");
+    if (this.replaying) {
+      el.textContent = "replay";
+      el.className = "badge badge-warn";
+    } else if (this.paused) {
+      el.textContent = "paused";
+      el.className = "badge badge-warn";
+    } else {
+      el.textContent = "live";
+      el.className = "badge badge-ok";
+    }
+  }
+
+  // ---- replay (used by the trials panel) ---------------------------------------------------
+
+  /** Show a recorded trial in the charts; `columns` has the sample columns as arrays. */
+  enterReplay(columns) {
+    this.replaying = true;
+    const n = columns.t_s.length;
+    const neg = (a) => (a ? a.map((v) => (v === null ? null : -v)) : new Array(n).fill(null));
+    const data = {
+      t_s: columns.t_s,
+      target_grip_nmm: neg(columns.alpha_nmm),
+      est_grip_nmm: neg(columns.xi_hat_nmm),
+      true_grip_nmm: neg(columns.xi_true_nmm),
+      theta_rad: columns.theta_rad,
+      torque_nmm: columns.torque_nmm,
+      emg: columns.emg,
+    };
+    this.charts.setTrueGripAvailable(data.true_grip_nmm.some((v) => v !== null));
+    // The vibrotactile steps the loop produced, replayed through the same quantiser.
+    const q = this.gauge.quantiser;
+    const replayQ = q ? new StepQuantiser(q.n, q.h) : null;
+    this.replaySteps = (columns.feedback_level ?? []).map((v) => (replayQ ? replayQ.step(v ?? NaN) : null));
+    this.charts.setSource(() => data, "replay");
+    this.updateModeBadge();
+  }
+
+  /** Move the replay cursor to sample i of the trial's columns. */
+  showReplaySample(columns, i) {
+    this.charts.setCursorTime(columns.t_s[i]);
+    const at = (c) => (columns[c] ? (columns[c][i] ?? NaN) : NaN);
+    this.showSample({
+      t_s: at("t_s"),
+      emg: at("emg"),
+      alpha_nmm: at("alpha_nmm"),
+      xi_hat_nmm: at("xi_hat_nmm"),
+      xi_true_nmm: at("xi_true_nmm"),
+      theta_rad: at("theta_rad"),
+      torque_nmm: at("torque_nmm"),
+      feedback_level: at("feedback_level"),
+      feedback_step: this.replaySteps ? (this.replaySteps[i] ?? null) : null,
+    });
+  }
+
+  exitReplay() {
+    this.replaying = false;
+    this.charts.setTrueGripAvailable(Boolean(this.hasTrue));
+    this.charts.setCursorTime(null);
+    this.charts.setSource(this.liveSource, "live");
+    if (this.latest) this.showSample(this.latest);
+    this.updateModeBadge();
+  }
+}
+
+const app = new Console();
+app.start();
+// Exposed for the browser test and for debugging from the developer console.
+window.myohand = app;

@@ -1,0 +1,105 @@
+import { getToken } from "./api.js";
+
+// The /ws/telemetry client: connects, reconnects with exponential back-off, dispatches
+// frames by type and sends commands. Commands sent while disconnected are not queued:
+// a stale EMG level or e-stop replayed later would be wrong, so callers fall back to REST.
+
+const BACKOFF_MIN_MS = 250;
+const BACKOFF_MAX_MS = 8000;
+
+export class TelemetryClient {
+  /**
+   * @param {object} handlers { onFrame(type, frame), onState(state, detail) }
+   *   state is "connecting" | "open" | "closed" (detail: seconds until the next attempt).
+   */
+  constructor(handlers) {
+    this.handlers = handlers;
+    this.ws = null;
+    this.backoffMs = BACKOFF_MIN_MS;
+    this.retryTimer = null;
+    this.stopped = false;
+    this.decimate = 1;
+  }
+
+  url() {
+    const scheme = location.protocol === "https:" ? "wss:" : "ws:";
+    const token = getToken();
+    const query = token ? `?token=${encodeURIComponent(token)}` : "";
+    return `${scheme}//${location.host}/ws/telemetry${query}`;
+  }
+
+  /** Drop the connection and connect again now (e.g. with a new token). */
+  reconnectNow() {
+    this.backoffMs = BACKOFF_MIN_MS;
+    const ws = this.ws;
+    this.ws = null;
+    if (ws) {
+      ws.onclose = null;
+      ws.close();
+    }
+    this.connect();
+  }
+
+  start() {
+    this.stopped = false;
+    this.connect();
+  }
+
+  stop() {
+    this.stopped = true;
+    clearTimeout(this.retryTimer);
+    if (this.ws) this.ws.close();
+  }
+
+  connect() {
+    clearTimeout(this.retryTimer);
+    this.handlers.onState("connecting");
+    let ws;
+    try {
+      ws = new WebSocket(this.url());
+    } catch (err) {
+      this.scheduleRetry();
+      return;
+    }
+    this.ws = ws;
+    ws.onopen = () => {
+      this.backoffMs = BACKOFF_MIN_MS;
+      if (this.decimate !== 1) this.send({ type: "subscribe", decimate: this.decimate });
+      this.handlers.onState("open");
+    };
+    ws.onmessage = (ev) => {
+      let frame;
+      try {
+        frame = JSON.parse(ev.data);
+      } catch {
+        return; // the server only sends JSON; anything else is ignored, not fatal
+      }
+      if (frame && typeof frame.type === "string") this.handlers.onFrame(frame.type, frame);
+    };
+    ws.onclose = () => {
+      if (this.ws === ws) this.ws = null;
+      if (!this.stopped) this.scheduleRetry();
+    };
+    // onerror is always followed by onclose, which reconnects.
+    ws.onerror = () => {};
+  }
+
+  scheduleRetry() {
+    // Full jitter keeps many pages from reconnecting in lock-step after a server restart.
+    const delay = Math.round(this.backoffMs * (0.5 + Math.random() * 0.5));
+    this.backoffMs = Math.min(this.backoffMs * 2, BACKOFF_MAX_MS);
+    this.handlers.onState("closed", delay / 1000);
+    this.retryTimer = setTimeout(() => this.connect(), delay);
+  }
+
+  get isOpen() {
+    return this.ws !== null && this.ws.readyState === WebSocket.OPEN;
+  }
+
+  /** Send a command; answers false when the socket is not open (the caller uses REST). */
+  send(msg) {
+    if (!this.isOpen) return false;
+    this.ws.send(JSON.stringify(msg));
+    return true;
+  }
+}
