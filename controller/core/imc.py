@@ -17,12 +17,39 @@ Fig. 2 (sensorless force control), with ``v_a`` the ``v`` the actuator really re
 Fig. 1 (tracking a position reference ``r``): the same observer and estimate, and
 ``v_cmd = Q{r} - xi_hat`` with ``Q{r}`` the state ``eta``.
 
-Either is ONE LTI system from ``w = [y, ref, v_a]`` to ``[xi_hat, v_cmd]`` with state
-``z = [x_bar, mu, x_til, eta]`` (Fig. 1: ``[x_bar, mu, eta]``), discretised with a ZOH for
-``ref`` and ``v_a`` (held by the actuator, exact) and by default a first-order hold for the
-measured ``y`` (scipy's causal FOH form: the discrete state is ``z - Gamma_2 y``). Feeding the
-applied ``v_a`` (not ``v_cmd``) to the observer model keeps the estimate honest when the torque
-saturates. :func:`imc_step` is the numba-jitted tick shared by the live loop and the simulator.
+Either is ONE continuous LTI system ``K`` from ``w = [y, ref, v_a]`` to ``[xi_hat, v_cmd]``
+with state ``z = [x_bar, mu, x_til, eta]`` (Fig. 1: ``[x_bar, mu, eta]``). Feeding the applied
+``v_a`` (not ``v_cmd``) to the observer model keeps the estimate honest when the torque
+saturates.
+
+**Sampled-data discretisation.** The actuator holds one torque ``u_k`` over the tick
+``[t_k, t_k + dt)``; the plant integrates it. Holding the *sampled* torque ``u(t_k)`` of the
+continuous loop is a half-tick delay: the plant then sees ``u(t) - u_k = u'(t_k) (t - t_k)``
+less torque than in the continuous loop every tick, an O(dt) error (3.9 % of the step in the
+lightly damped contact loop at 1 kHz). So the discrete controller is the continuous ``K``
+with two exact-as-possible holds:
+
+1. *State* (what ``K`` receives). ``u`` is truly held, so it is the zero-order-hold input;
+   ``v_a = u - F_eps x`` is not (``x`` moves within the tick), so ``F_eps C^-1 y`` is taken
+   with ``y`` on a first-order hold (linear between the samples ``y_k``, ``y_{k+1}``;
+   scipy's causal FOH form, the discrete state is ``z - Gamma_2 y``). ``ref`` is held.
+2. *Output* (what the actuator holds). ``u_k`` is the **mean over the coming tick** of the
+   continuous controller's own torque ``F_eps x + v_cmd`` (its loop ``v_a = v_cmd`` closed),
+   with ``y`` over the tick extrapolated from the last two samples,
+   ``y(t_k + s) = y_k + (y_k - y_{k-1}) s / dt``, and ``ref`` held. This is the one constant
+   that gives the plant the continuous loop's torque impulse over the tick; it is a linear map
+   of ``(z_k, y_k, y_{k-1}, ref_k)`` from one matrix exponential (the state gains ``y_{k-1}``).
+
+Why it works: for a plant ``x' = A x + B u`` the end-of-tick state under ``u(t)`` and under its
+mean differ by ``int (e^{A(dt-s)} - mean) B (u(t_k+s) - u_k) ds = O(dt^3)``, and the
+extrapolated ``y`` is off by ``O(dt^2 y'')`` within the tick; per tick O(dt^3), so the sampled
+loop follows the continuous one to O(dt^2) (0.03 % of the step at 1 kHz, 0.0003 % at 10 kHz
+for the sponge step; tests/controller/core/test_core_imc.py). Nothing assumes the plant or
+the contact: it is the controller alone, for any ``m``. At an equilibrium the mean is the
+value itself, so settling is unchanged; torque noise from encoder noise grows ~10 %.
+``y_hold="zoh"`` takes ``y`` as held in both (no ``y_{k-1}``; an O(dt) loop).
+
+:func:`imc_step` is the numba-jitted tick shared by the live loop and the simulator.
 """
 
 from __future__ import annotations
@@ -33,7 +60,7 @@ from typing import Literal
 
 import numba
 import numpy as np
-import scipy.signal
+import scipy.linalg
 from numpy.typing import NDArray
 
 from controller.design.types import ImcDesign, Matrix
@@ -51,8 +78,11 @@ class DiscreteForceController:
 
     Shapes (``n`` plant states, ``m`` inputs, ``q`` states of ``Q``): ``Ad`` (nz, nz),
     ``Bd`` (nz, 3m) for ``w = [y, ref, v_applied]``, ``Cd`` (2m, nz), ``Dd`` (2m, 3m) for the
-    outputs ``[xi_hat, v_cmd]``, ``F_eps`` (m, n), ``C_inv`` (n, m); ``nz = 2n + 2q``
-    (Fig. 2) or ``n + 2q`` (Fig. 1). ``continuous`` holds ``(Ac, Bc, Cc, Dc)``.
+    outputs ``[xi_hat, v_cmd]``, ``F_eps`` (m, n), ``C_inv`` (n, m). The state is
+    ``[z - Gamma_2 y, y_prev]``: the continuous state ``z`` (``nc = 2n + 2q`` for Fig. 2,
+    ``n + 2q`` for Fig. 1) in the causal-FOH coordinates, then the previous sample of ``y``
+    (m, only with ``y_hold="foh"``); ``nz = nc + m`` (``nc`` with ``"zoh"``). All zero is the
+    hand at rest at ``y = 0``. ``continuous`` holds ``(Ac, Bc, Cc, Dc)`` of ``K``.
     """
 
     Ad: Matrix
@@ -166,6 +196,21 @@ def _check_dt(dt_s: float) -> float:
     return float(dt_s)
 
 
+def _hold_integrals(M: Matrix, dt_s: float) -> tuple[Matrix, Matrix, Matrix]:
+    """``(e^{M dt}, int_0^dt e^{Ms} ds, (1/dt) int_0^dt (dt - s) e^{Ms} ds)`` from one expm.
+
+    For ``z' = M z + N w``: a held ``w`` adds ``Gamma_1 N w`` over the tick, a ramp of
+    ``w`` rising by ``dw`` adds ``Gamma_2 N dw`` (the first-order-hold term).
+    """
+    n = M.shape[0]
+    big = np.zeros((3 * n, 3 * n))
+    big[:n, :n] = M * dt_s
+    big[:n, n : 2 * n] = np.eye(n) * dt_s
+    big[n : 2 * n, 2 * n :] = np.eye(n)
+    ex = scipy.linalg.expm(big)
+    return ex[:n, :n], ex[:n, n : 2 * n], ex[:n, 2 * n :]
+
+
 def _discretise(
     design: ImcDesign, dt_s: float, structure: Structure, y_hold: Hold
 ) -> DiscreteForceController:
@@ -181,26 +226,58 @@ def _discretise(
         raise ValueError("C must be invertible (x = C^-1 y)") from exc
     builder = continuous_force_controller if structure == "fig2" else continuous_tracking_controller
     Ac, Bc, Cc, Dc = builder(design)
-    m = C.shape[0]
-    # ref and v_applied really are held over the tick: ZOH is exact for them. y moves during
-    # the tick; the first-order hold (scipy's causal 'foh' form, state shifted by Gamma_2 y)
-    # is exact for a ramp and cuts the sampling error of the lightly damped contact loop ~10x.
-    Ad, B_held, _, D_held, _ = scipy.signal.cont2discrete(
-        (Ac, Bc[:, m:], Cc, Dc[:, m:]), dt, method="zoh"
-    )
-    _, B_y, _, D_y, _ = scipy.signal.cont2discrete(
-        (Ac, Bc[:, :m], Cc, Dc[:, :m]), dt, method=y_hold
-    )
-    Bd = np.hstack([B_y, B_held])
-    Dd = np.hstack([D_y, D_held])
-    if np.any(Dd[:, 2 * m :] != 0.0):
-        raise ValueError("internal: the outputs must not depend on v_applied (algebraic loop)")
+    F = np.asarray(design.F_eps, dtype=float)
+    m, nz = C.shape[0], Ac.shape[0]
+    FC = F @ C_inv  # u = F_eps x + v = FC y + v
+    B_y, B_r, B_v = Bc[:, :m], Bc[:, m : 2 * m], Bc[:, 2 * m :]
+    C_xi, C_v = Cc[:m], Cc[m:]
+    D_xi_y, D_v_y, D_v_r = Dc[:m, :m], Dc[m:, :m], Dc[m:, m : 2 * m]
+    foh = y_hold == "foh"
+
+    # 1. State: the applied torque u is what the actuator holds, v_a = u - FC y moves with y.
+    #    So u is the ZOH input (exact) and FC y joins y on the (first-order) y hold.
+    B_yu = B_y - B_v @ FC
+    Phi, G1, G2 = _hold_integrals(Ac, dt)
+    G2_y = G2 @ B_yu if foh else np.zeros((nz, m))
+    # 2. Torque: the mean over the coming tick of the continuous controller's own torque
+    #    (its loop v_a = v_cmd closed), with y extrapolated from the last two samples.
+    #    Augmented state [z, y, dy/dt, ref], all constant but z and y.
+    M = np.zeros((nz + 3 * m, nz + 3 * m))
+    M[:nz, :nz] = Ac + B_v @ C_v
+    M[:nz, nz : nz + m] = B_y + B_v @ D_v_y
+    M[:nz, nz + 2 * m :] = B_r + B_v @ D_v_r
+    M[nz : nz + m, nz + m : nz + 2 * m] = np.eye(m)
+    _, G1_M, _ = _hold_integrals(M, dt)
+    C_u = np.hstack([C_v, D_v_y + FC, np.zeros((m, m)), D_v_r])
+    mean_u = C_u @ G1_M / dt
+    K_z, K_y, K_r = mean_u[:, :nz], mean_u[:, nz : nz + m], mean_u[:, nz + 2 * m :]
+    K_slope = mean_u[:, nz + m : nz + 2 * m] if foh else np.zeros((m, m))
+    K_y = K_y + K_slope / dt  # dy/dt = (y_k - y_{k-1}) / dt
+    K_prev = -K_slope / dt
+    # 3. Realisation: state [z - G2_y y, y_prev] (the causal FOH shift; y_prev only with FOH),
+    #    inputs w = [y, ref, v_a] with u = v_a + FC y, outputs [xi_hat, v_cmd = u_bar - FC y].
+    n_prev = m if foh else 0
+    Ad = np.zeros((nz + n_prev, nz + n_prev))
+    Ad[:nz, :nz] = Phi
+    Bd = np.zeros((nz + n_prev, 3 * m))
+    Bd[:nz, :m] = Phi @ G2_y + G1 @ B_yu - G2_y + G1 @ B_v @ FC
+    Bd[:nz, m : 2 * m] = G1 @ B_r
+    Bd[:nz, 2 * m :] = G1 @ B_v
+    Bd[nz:, :m] = np.eye(n_prev, m)
+    Cd = np.zeros((2 * m, nz + n_prev))
+    Cd[:m, :nz] = C_xi
+    Cd[m:, :nz] = K_z
+    Cd[m:, nz:] = K_prev[:, :n_prev]
+    Dd = np.zeros((2 * m, 3 * m))
+    Dd[:m, :m] = D_xi_y + C_xi @ G2_y
+    Dd[m:, :m] = K_y + K_z @ G2_y - FC
+    Dd[m:, m : 2 * m] = K_r
     return DiscreteForceController(
-        Ad=np.asarray(Ad, dtype=float),
-        Bd=np.asarray(Bd, dtype=float),
-        Cd=np.asarray(Cc, dtype=float),
-        Dd=np.asarray(Dd, dtype=float),
-        F_eps=np.asarray(design.F_eps, dtype=float),
+        Ad=Ad,
+        Bd=Bd,
+        Cd=Cd,
+        Dd=Dd,
+        F_eps=F,
         C_inv=C_inv,
         dt_s=dt,
         structure=structure,
@@ -214,8 +291,9 @@ def discretise_force_controller(
 ) -> DiscreteForceController:
     """The Fig. 2 force controller of ``design`` discretised at the tick ``dt_s`` (s).
 
-    ``alpha`` and ``v_applied`` are held over the tick (ZOH, exact); the measured ``y`` is
-    taken as a first-order hold (``y_hold="foh"``, default) or a zero-order hold (``"zoh"``).
+    The torque held over each tick is the continuous controller's mean torque over that tick
+    (module docstring). ``y_hold="foh"`` (default) takes ``y`` as linear between samples and
+    extrapolates it over the coming tick (O(dt^2) loop); ``"zoh"`` takes it as held (O(dt)).
     """
     return _discretise(design, dt_s, "fig2", y_hold)
 
@@ -223,7 +301,10 @@ def discretise_force_controller(
 def discretise_tracking_controller(
     design: ImcDesign, dt_s: float, *, y_hold: Hold = "foh"
 ) -> DiscreteForceController:
-    """The Fig. 1 tracking controller (reference ``r`` = position) discretised at ``dt_s``."""
+    """The Fig. 1 tracking controller (reference ``r`` = position) discretised at ``dt_s``.
+
+    Same sampled-data discretisation as :func:`discretise_force_controller`.
+    """
     return _discretise(design, dt_s, "fig1", y_hold)
 
 
@@ -364,5 +445,5 @@ class ImcController:
 
     @property
     def state(self) -> NDArray[np.float64]:
-        """A copy of ``z = [x_bar, mu, x_til, eta]``."""
+        """A copy of the discrete state (see :class:`DiscreteForceController`)."""
         return self._z.copy()

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import control
 import numpy as np
 import pytest
+import scipy.integrate
 import scipy.linalg
 
 from controller.core.imc import (
+    DiscreteForceController,
     ImcController,
     discretise_force_controller,
     discretise_tracking_controller,
@@ -86,17 +90,16 @@ def test_discrete_force_control_matches_the_continuous_closed_loop() -> None:
     assert np.max(np.abs(sim[late, 1] - xi_c[late])) < 1e-3 * step_size
     assert np.max(np.abs(sim[late, 2] - xi_hat_c[late])) < 1e-3 * step_size
     assert sim[-1, 1] == pytest.approx(alpha, rel=1e-3)
-    # Transient: the sampled loop (torque held per tick, contact poles -4.5 +- 24.6j, damping
-    # ratio 0.18) peaks 3.9 % of the step away from the continuous one at 1 kHz; the error is
-    # the sampling, O(dt): ten times faster sampling gives ten times less.
+    # Transient (issue 2: within 1 % of the step at 1 kHz). The held torque is the mean of the
+    # continuous controller's torque over the tick, so the sampled loop is second order in dt:
+    # ten times faster sampling gives ~100 times less (a sampled torque would give 10 times).
     err_1k = np.max(np.abs(sim[:, 1] - xi_c))
-    assert err_1k < 0.05 * step_size
-    assert np.max(np.abs(sim[:, 2] - xi_hat_c)) < 0.05 * step_size
+    assert err_1k < 0.01 * step_size
+    assert np.max(np.abs(sim[:, 2] - xi_hat_c)) < 0.01 * step_size
     fine = _force_step_response(DT / 10, 10 * n, alpha)[::10]
     err_10k = np.max(np.abs(fine[:, 1] - xi_c))
-    assert err_10k < 0.01 * step_size
-    assert err_10k < 0.15 * err_1k
-    assert np.max(np.abs(fine[:, 2] - xi_hat_c)) < 0.01 * step_size
+    assert err_10k < 0.02 * err_1k
+    assert np.max(np.abs(fine[:, 2] - xi_hat_c)) < 1e-4 * step_size
 
 
 def test_first_order_hold_on_y_is_closer_than_zero_order_hold() -> None:
@@ -116,7 +119,8 @@ def test_first_order_hold_on_y_is_closer_than_zero_order_hold() -> None:
             xi[k] = s[S_XI]
             plant_advance(p, s, rng, u, DT)
         errors[hold] = np.max(np.abs(xi - xi_c))
-    assert errors["foh"] < 0.7 * errors["zoh"]
+    # foh: O(dt^2) loop (y extrapolated over the tick); zoh: O(dt) (y taken as held)
+    assert errors["foh"] < 0.1 * errors["zoh"]
 
 
 def test_estimate_stays_honest_when_the_torque_saturates() -> None:
@@ -138,10 +142,10 @@ def test_tracking_step_matches_the_continuous_fig1_loop_and_estimates_the_contac
     cl = with_contact(fig1_closed_loop(hand_design()), K_SPRING)
     t = DT * np.arange(n)
     resp = control.forced_response(cl, T=t, U=np.full((1, n), r))
-    # 2 %: the reference feed-through D_Q r (1833 N·mm/rad) makes the first ticks very fast,
-    # where sampling y once per tick costs most; the force loop above meets 1 %.
-    assert np.max(np.abs(sim[:, 0] - resp.outputs[0])) < 0.02 * r
-    assert np.max(np.abs(sim[:, 2] - resp.outputs[1])) < 0.02 * K_SPRING * r
+    # 1 % (0.24 % measured): the reference feed-through D_Q r (1833 N·mm/rad) makes the first
+    # ticks very fast; the held mean torque follows them (a sampled torque is off by 1.8 %).
+    assert np.max(np.abs(sim[:, 0] - resp.outputs[0])) < 0.01 * r
+    assert np.max(np.abs(sim[:, 2] - resp.outputs[1])) < 0.01 * K_SPRING * r
     assert sim[-1, 0] == pytest.approx(r, rel=1e-3)  # H_yr(0) = 1
     assert sim[-1, 2] == pytest.approx(-K_SPRING * r, rel=1e-3)  # H_xihat_xi(0) = 1
 
@@ -181,15 +185,90 @@ def test_live_wrapper_equals_the_kernel_and_resets() -> None:
     assert np.all(live.state == 0.0)
 
 
-def test_discrete_matrices_are_the_zoh_of_the_continuous_controller() -> None:
-    ctrl = discretise_force_controller(hand_design(), DT, y_hold="zoh")
-    sysd = control.sample_system(control.ss(*ctrl.continuous), DT, method="zoh")
-    np.testing.assert_allclose(ctrl.Ad, sysd.A, atol=1e-12)
-    np.testing.assert_allclose(ctrl.Bd, sysd.B, atol=1e-12)
+def _sampled_torque_controller(dt_s: float) -> DiscreteForceController:
+    """The textbook form: the continuous controller sampled (python-control), torque as sampled.
+
+    ZOH for ``alpha`` and ``v_applied``, FOH for ``y``; outputs read at the sample.
+    """
+    ctrl = discretise_force_controller(hand_design(), dt_s)
+    sys = control.ss(*ctrl.continuous)
+    held = control.sample_system(sys[:, 1:], dt_s, method="zoh")
+    ramp = control.sample_system(sys[:, 0], dt_s, method="foh")
+    return dataclasses.replace(
+        ctrl,
+        Ad=held.A,
+        Bd=np.hstack([ramp.B, held.B]),
+        Cd=held.C,
+        Dd=np.hstack([ramp.D, held.D]),
+    )
+
+
+def _run_linear_spring(ctrl: DiscreteForceController, params: TruePlantParams, n: int):
+    arrays, z = ctrl.arrays(), ctrl.initial_state()
+    p, s, rng = pack_plant_params(params), new_plant_state(params), new_rng(3)
+    plant_reset(p, s, rng, 0.0)
+    out = np.empty((n, 2))
+    for k in range(n):
+        u, _ = force_step(arrays, z, s[S_MEAS], -100.0, 600.0)
+        out[k] = (s[S_XI], u)
+        plant_advance(p, s, rng, u, ctrl.dt_s)
+    return out
+
+
+def test_mean_torque_beats_the_sampled_torque_and_keeps_the_noise() -> None:
+    n = 3000
+    t = DT * np.arange(n)
+    cl = with_contact(fig2_closed_loop(hand_design()), K_SPRING)
+    xi_c = -K_SPRING * control.forced_response(cl, T=t, U=np.full((1, n), -100.0)).outputs[0]
+    new, old = discretise_force_controller(hand_design(), DT), _sampled_torque_controller(DT)
+    err_new = np.max(np.abs(_run_linear_spring(new, LINEAR_SPRING, n)[:, 0] - xi_c))
+    err_old = np.max(np.abs(_run_linear_spring(old, LINEAR_SPRING, n)[:, 0] - xi_c))
+    assert err_old > 3.0  # the half-tick delay of a sampled torque: 3.9 % of the step
+    assert err_new < 0.05 * err_old
+    # Encoder noise (1e-4 rad): the torque's spread, settled, stays within 2x the sampled form's.
+    noisy = dataclasses.replace(LINEAR_SPRING, noise_rad=1e-4)
+    std_new = np.std(_run_linear_spring(new, noisy, n)[2000:, 1])
+    std_old = np.std(_run_linear_spring(old, noisy, n)[2000:, 1])
+    assert 0.0 < std_new < 2.0 * std_old
+
+
+def test_held_torque_is_the_continuous_mean_over_the_tick() -> None:
+    """From rest (z = 0) with y a ramp through 0 at t = 0, the first held torque is the mean
+    over [0, dt] of the continuous controller's torque F_eps y + v_cmd, its loop v_a = v_cmd
+    closed, as python-control integrates it."""
+    design = hand_design()
+    ctrl = discretise_force_controller(design, DT)
+    slope, alpha = 2.0, -80.0  # rad/s, N·mm
+    z = ctrl.initial_state()
+    z[-1] = -slope * DT  # y_prev: the ramp one tick ago (y_0 = 0, so the FOH shift is 0)
+    u_held, _ = force_step(ctrl.arrays(), z, 0.0, alpha, 1e6)
+    sys = control.ss(*ctrl.continuous)  # inputs [y, alpha, v_a], outputs [xi_hat, v_cmd]
+    closed = control.feedback(sys, np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 1.0]]), sign=1)
+    ts = np.linspace(0.0, DT, 2001)
+    y = slope * ts
+    u_in = np.vstack([y, np.full_like(ts, alpha), np.zeros_like(ts)])  # v_a: fed back only
+    resp = control.forced_response(closed, T=ts, U=u_in)
+    u_cont = float(design.F_eps[0, 0]) * y + resp.outputs[1]
+    mean = scipy.integrate.trapezoid(u_cont, ts) / DT
+    assert abs(u_cont[-1] - u_cont[0]) > 1.0  # the torque really moves within the tick
+    assert u_held == pytest.approx(mean, abs=1e-6)
+    assert abs(u_held - u_cont[0]) > 0.4  # and the mean is not the sample
+
+
+def test_discrete_state_is_the_exact_sampled_controller_state() -> None:
+    ctrl = discretise_force_controller(hand_design(), DT)
+    Ac, Bc, Cc, Dc = ctrl.continuous
+    nc = Ac.shape[0]
+    sysd = control.sample_system(control.ss(Ac, Bc, Cc, Dc), DT, method="zoh")
+    np.testing.assert_allclose(ctrl.Ad[:nc, :nc], sysd.A, atol=1e-12)
+    # v_applied = u - F_eps x: the held u enters exactly as a ZOH input
+    np.testing.assert_allclose(ctrl.Bd[:nc, 2], sysd.B[:, 2], atol=1e-12)
+    np.testing.assert_array_equal(ctrl.Ad[nc:], 0.0)  # y_prev <- y
+    np.testing.assert_array_equal(ctrl.Bd[nc:], [[1.0, 0.0, 0.0]])
     # free of algebraic loops: no output depends on v_applied
     assert np.all(ctrl.Dd[:, 2] == 0.0)
-    assert np.all(ctrl.continuous[3][1] == 0.0)  # continuous v_cmd: no feed-through at all
-    np.testing.assert_allclose(ctrl.continuous[3][0, 0], 27.5 / 0.015)  # xi_hat = D_Q y + ...
+    assert np.all(Dc[1] == 0.0)  # continuous v_cmd: no feed-through at all
+    np.testing.assert_allclose(Dc[0, 0], 27.5 / 0.015)  # xi_hat = D_Q y + ...
 
 
 @pytest.mark.parametrize("dt", [0.0, -0.001, float("nan"), float("inf")])
