@@ -1,0 +1,599 @@
+"""Running trials: fast ones on their own simulator, live ones on the running control loop.
+
+**Fast** (``pace: "fast"``): :func:`execute_fast_trial` runs ``controller.sim.simulate`` and
+writes the samples and metrics straight into the store. The simulator's numba kernel holds
+the GIL for the whole run, so inside the console it runs in a separate *process*
+(:class:`FastRunner` with one spawned worker): the live loop's thread never waits for it.
+The worker opens the store without crash recovery and finishes the trial itself, so the
+server process only handles errors.
+
+**Live** (``pace: "realtime"`` scripted trials, and recordings of the live session):
+:class:`LiveRun` is a thread that reads the loop's telemetry ring with ``read_since`` and
+forwards every sample to the :class:`~controller.trials.writer.SampleWriter`; for a scripted
+trial it also sets the EMG level from the protocol's steps, timed by the loop's own sample
+count (trial time ``(seq - seq_start) / rate_hz``), not the wall clock. Stored samples have
+trial-relative ``seq`` (0, 1, ...) and ``t_s`` (0 at the first sample); the loop's sequence
+number and time of the first sample are in the snapshot (``live.seq_start``, ``live.t0_s``).
+A ring overrun (should never happen: 65 s of ring at 1 kHz) is stored as a ``gap`` event
+and the sequence numbers show the gap.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import functools
+import logging
+import multiprocessing
+import threading
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+import controller
+from controller.trials.metrics import protocol_segments, trial_metrics
+from controller.trials.store import STORED_COLUMNS, TrialStore, json_safe
+from controller.trials.writer import SampleWriter
+
+log = logging.getLogger(__name__)
+
+WRITE_CHUNK = 20_000
+"""Rows per transaction when a fast trial writes its samples (keeps the write lock short)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Snapshots: every parameter a trial ran with.
+
+
+def _design_report(design: Any) -> dict[str, Any]:
+    """The design report of ``controller.design`` when it exists, else the design's matrices."""
+    import controller.design as cd
+
+    report_fn = getattr(cd, "design_report", None)
+    if report_fn is not None:
+        try:
+            return dict(json_safe(report_fn(design)))
+        except Exception:
+            log.exception("design_report failed; storing the raw design")
+    return {
+        "epsilon": float(design.epsilon),
+        "rho": float(design.rho),
+        "F_eps": np.asarray(design.F_eps).tolist(),
+        "A_f": np.asarray(design.A_f).tolist(),
+        "Q": design.Q.as_lists(),
+        "relative_degrees": list(design.relative_degrees),
+    }
+
+
+def scenario_snapshot(scenario: Any) -> dict[str, Any]:
+    """Snapshot of a fast trial: software version, seed, hand, plant, object, design, maps."""
+    from controller.design import hand_design
+    from controller.plant.hand import HandModel
+
+    design = hand_design(epsilon=scenario.controller.epsilon, rho=scenario.controller.rho)
+    return json_safe(
+        {
+            "software_version": controller.__version__,
+            "seed": scenario.seed,
+            "hand_kind": "sim",
+            "rate_hz": scenario.rate_hz,
+            "model": dataclasses.asdict(HandModel()),
+            "plant": dataclasses.asdict(scenario.plant_params()),
+            "object": scenario.object.model_dump(),
+            "controller": scenario.controller.model_dump(),
+            "setpoint": scenario.setpoint.model_dump(),
+            "feedback": scenario.feedback.model_dump(),
+            "design": _design_report(design),
+        }
+    )
+
+
+def _asdict_or_none(value: Any) -> Any:
+    if value is None:
+        return None
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.asdict(value)
+    dump = getattr(value, "model_dump", None)
+    return dump() if callable(dump) else repr(value)
+
+
+# ---------------------------------------------------------------------------------------------
+# Fast trials.
+
+
+def compute_metrics(
+    protocol: Mapping[str, Any], columns: Mapping[str, NDArray[np.float64]]
+) -> dict[str, Any]:
+    """Per-segment metrics and the summary of a trial's samples (JSON-safe)."""
+    return json_safe(trial_metrics(columns, protocol_segments(protocol, columns)))
+
+
+def execute_fast_trial(data_dir: str, trial_id: str, document: Mapping[str, Any]) -> int:
+    """Simulate the trial, store its samples and metrics, mark it ``done``; return the rows.
+
+    Runs in a worker process (or inline from the CLI). Stops writing when the trial was
+    aborted meanwhile (another process set its final status).
+    """
+    from controller.sim import Scenario, simulate
+
+    store = TrialStore(data_dir, recover=False)
+    try:
+        scenario = Scenario.model_validate(dict(document))
+        if not store.mark_running(trial_id):
+            log.info("trial %s was %s before it ran", trial_id, store.get_trial(trial_id).status)
+            return 0
+        result = simulate(scenario)
+        columns = result.columns
+        n = len(columns["t_s"])
+        store.update_trial(trial_id, progress=50.0)
+        conn = store.open_sample_connection()
+        try:
+            for start in range(0, n, WRITE_CHUNK):
+                if store.get_trial(trial_id).status != "running":
+                    log.info("trial %s no longer running; stopped writing its samples", trial_id)
+                    store.recount(trial_id)
+                    return start
+                chunk = {c: columns[c][start : start + WRITE_CHUNK] for c in STORED_COLUMNS}
+                store.insert_samples(trial_id, start, chunk, conn=conn)
+                store.update_trial(trial_id, progress=50.0 + 45.0 * min(n, start + WRITE_CHUNK) / n)
+        finally:
+            conn.close()
+        metrics = compute_metrics(document, columns)
+        if not store.finish_trial(trial_id, "done", metrics=metrics):
+            store.recount(trial_id)  # aborted while the last chunk was written
+        return n
+    finally:
+        store.close()
+
+
+def warm_up_worker() -> None:
+    """Import and compile the simulator in a fresh worker (numba's cache makes it quick)."""
+    from controller.sim.simulate import warm_up
+
+    warm_up()
+
+
+class FastRunner:
+    """Runs fast trials one at a time off the server's threads.
+
+    Parameters
+    ----------
+    store : TrialStore
+        Where the worker writes (it opens its own connection to ``store.data_dir``).
+    mode : {"process", "thread"}
+        ``process`` (default, for the console: a spawned worker, so the jitted simulator
+        never holds the live loop's GIL) or ``thread`` (tests and scripts without a loop).
+    """
+
+    def __init__(self, store: TrialStore, *, mode: str = "process") -> None:
+        if mode not in ("process", "thread"):
+            raise ValueError(f"mode must be 'process' or 'thread', got {mode!r}")
+        self.store = store
+        self.mode = mode
+        self._executor: cf.Executor | None = None
+        self._futures: dict[str, cf.Future[int]] = {}
+        self._lock = threading.Lock()
+        self._stopping = False
+
+    def start(self) -> None:
+        with self._lock:
+            if self._executor is not None:
+                return
+            self._stopping = False
+            if self.mode == "process":
+                # spawn, not fork: forking a process that runs threads (the loop, uvicorn)
+                # can copy held locks into the child.
+                self._executor = cf.ProcessPoolExecutor(
+                    max_workers=1, mp_context=multiprocessing.get_context("spawn")
+                )
+                self._executor.submit(warm_up_worker)
+            else:
+                self._executor = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="fast")
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """Cancel queued trials; give a running one ``timeout_s`` to end, then (process mode)
+        terminate the worker. Trials that did not finish end ``interrupted``."""
+        with self._lock:
+            executor, self._executor = self._executor, None
+            self._stopping = True
+        if executor is None:
+            return
+        # The executor has no public way to stop a running task: a long fast trial would
+        # hold up the server's shutdown, so the worker process is terminated after a grace.
+        if self.mode == "thread":
+            executor.shutdown(wait=True, cancel_futures=True)
+            return
+        unfinished = self.pending()
+        processes = list(getattr(executor, "_processes", {}).values())
+        executor.shutdown(wait=False, cancel_futures=True)
+        deadline = time.monotonic() + timeout_s
+        for proc in processes:
+            proc.join(max(0.0, deadline - time.monotonic()))
+            if proc.is_alive():
+                log.warning("terminating the fast-trial worker (pid %s)", proc.pid)
+                proc.terminate()
+                proc.join(5.0)
+        # Done callbacks run on the executor's thread, later; the first final status wins.
+        for tid in unfinished:
+            self._finish_safely(tid, "interrupted", "the server stopped during the trial")
+
+    def submit(self, trial_id: str, document: Mapping[str, Any]) -> cf.Future[int]:
+        with self._lock:
+            if self._executor is None:
+                raise RuntimeError("fast trial runner is not started")
+            fut = self._executor.submit(
+                execute_fast_trial, str(self.store.data_dir), trial_id, dict(document)
+            )
+            self._futures[trial_id] = fut
+        fut.add_done_callback(functools.partial(self._done, trial_id))
+        return fut
+
+    def _done(self, trial_id: str, fut: cf.Future[int]) -> None:
+        with self._lock:
+            self._futures.pop(trial_id, None)
+        if fut.cancelled():
+            self._finish_safely(trial_id, "interrupted", "the server stopped before it ran")
+            return
+        exc = fut.exception()
+        if exc is not None and self._stopping:
+            self._finish_safely(trial_id, "interrupted", "the server stopped during the trial")
+        elif exc is not None:
+            log.error("fast trial %s failed: %s", trial_id, exc)
+            self._finish_safely(trial_id, "failed", f"{type(exc).__name__}: {exc}")
+
+    def _finish_safely(self, trial_id: str, status: str, error: str) -> None:
+        try:
+            self.store.finish_trial(trial_id, status, error=error)
+        except Exception:
+            log.exception("could not mark fast trial %s %s", trial_id, status)
+
+    def pending(self) -> list[str]:
+        with self._lock:
+            return list(self._futures)
+
+
+# ---------------------------------------------------------------------------------------------
+# Live trials.
+
+
+class LiveLink:
+    """What a live trial needs from the running console.
+
+    ``live`` is a :class:`controller.runtime.console.Console` (what the server has) or a bare
+    :class:`controller.runtime.loop.ControlLoop`. Used: ``ring`` (telemetry), the loop's
+    ``rate_hz``, the EMG source's ``set_level`` (the slider; scripted trials need it), the
+    event bus (``console.events`` or ``loop.supervisor.events``) and, for the snapshot, the
+    design report, plant, hand, EMG and controller information.
+    """
+
+    def __init__(self, live: Any) -> None:
+        self.live = live
+        inner = getattr(live, "loop", None)
+        self.loop = inner if inner is not None and hasattr(inner, "ring") else live
+        self.ring = live.ring
+        self.rate_hz = float(self.loop.rate_hz)
+
+    @property
+    def emg_settable(self) -> bool:
+        """Whether the EMG level can be set (the slider is the active source)."""
+        return callable(getattr(self.loop.emg, "set_level", None))
+
+    def set_emg(self, level: float) -> None:
+        """Set the EMG level the loop polls (any thread; the next tick uses it)."""
+        setter = getattr(self.loop.emg, "set_level", None)
+        if not callable(setter):
+            raise RuntimeError("the active EMG source cannot be set (it is not the slider)")
+        setter(float(level))
+
+    def emg_level(self) -> float | None:
+        """The slider's level now (to restore after a scripted trial)."""
+        emg = self.loop.emg
+        for source in (emg, getattr(emg, "slider", None)):
+            level = getattr(source, "level", None)
+            if isinstance(level, int | float) and not isinstance(level, bool):
+                return float(level)
+        latest = self.ring.latest()
+        return None if latest is None else float(latest[1]["emg"])
+
+    def subscribe(self, listener: Callable[[dict[str, Any]], None]) -> Callable[[], None]:
+        """Receive safety and runtime events (on the event dispatcher thread)."""
+        events = getattr(self.live, "events", None)
+        if events is None:
+            events = getattr(getattr(self.loop, "supervisor", None), "events", None)
+        subscribe = getattr(events, "subscribe", None)
+        if not callable(subscribe):
+            return lambda: None
+        unsubscribe: Callable[[], None] = subscribe(listener)
+        return unsubscribe
+
+    def snapshot(self) -> dict[str, Any]:
+        """The live session's parameters: hand, plant, object, design, set point, version."""
+        live, loop = self.live, self.loop
+        hand = getattr(loop, "hand", None)
+        out: dict[str, Any] = {
+            "software_version": controller.__version__,
+            "rate_hz": self.rate_hz,
+            "hand_kind": getattr(hand, "kind", None),
+            "emg_kind": getattr(getattr(loop, "emg", None), "kind", None),
+            "seed": getattr(hand, "seed", None),
+        }
+        for key, method in (("hand", "hand_info"), ("emg", "emg_info"),
+                            ("controller", "controller_info"), ("safety", "safety")):  # fmt: skip
+            fn = getattr(live, method, None)
+            if callable(fn):
+                try:
+                    out[key] = fn()
+                except Exception:
+                    log.exception("snapshot: %s() failed", method)
+        plant = getattr(live, "plant", None)
+        if plant is not None and out["hand_kind"] == "sim":
+            out["plant"] = _asdict_or_none(plant)
+            out["object"] = _asdict_or_none(getattr(plant, "contact", None))
+        report = getattr(live, "design_report", None)
+        if isinstance(report, Mapping):
+            out["design"] = dict(report)
+        else:
+            try:
+                out["design"] = _design_report(loop.active.design)
+            except Exception:
+                log.exception("could not snapshot the live controller design")
+        for attr in ("setpoint", "feedback"):
+            params = getattr(getattr(loop, attr, None), "params", None)
+            if params is not None:
+                out[attr] = _asdict_or_none(params)
+        return json_safe(out)
+
+
+class LiveRun:
+    """One live trial: a thread recording the ring (and, for a script, driving the EMG).
+
+    Parameters
+    ----------
+    store, writer : TrialStore, SampleWriter
+        Where the samples go (the writer thread batches them into transactions).
+    link : LiveLink
+        The running loop.
+    trial_id : str
+        The trial's row (already created, status ``queued``).
+    steps : list of (t_s, E), optional
+        EMG script; ``None`` for a recording (the operator drives the EMG).
+    duration_s : float, optional
+        Length of the trial; ``None`` records until :meth:`stop`.
+    protocol : mapping
+        The stored protocol (for metrics).
+    poll_s : float
+        Period of the driver loop, s (the EMG steps are applied within it).
+    forward_s : float
+        How often new ring samples go to the writer, s.
+    stall_s : float
+        The trial fails when the loop delivers no sample for this long, s (a stopped loop
+        would otherwise keep a scripted trial waiting forever).
+    on_exit : callable, optional
+        Called with the trial id when the thread ends.
+    """
+
+    def __init__(
+        self,
+        store: TrialStore,
+        writer: SampleWriter,
+        link: LiveLink,
+        trial_id: str,
+        *,
+        steps: list[tuple[float, float]] | None,
+        duration_s: float | None,
+        protocol: Mapping[str, Any],
+        poll_s: float = 0.005,
+        forward_s: float = 0.05,
+        stall_s: float = 2.0,
+        on_exit: Callable[[str], None] | None = None,
+    ) -> None:
+        self.store = store
+        self.writer = writer
+        self.link = link
+        self.trial_id = trial_id
+        self.steps = sorted(steps) if steps else None
+        self.duration_s = duration_s
+        self.protocol = dict(protocol)
+        self.poll_s = poll_s
+        self.forward_s = forward_s
+        self.stall_s = stall_s
+        self.on_exit = on_exit
+        self.rate_hz = link.rate_hz
+        self.n_target = None if duration_s is None else max(1, round(duration_s * self.rate_hz))
+        self.seq_start: int | None = None
+        self.t0_s: float | None = None
+        self.recorded = 0
+        self.gaps = 0
+        self._end_status: str | None = None
+        self._end_reason: str | None = None
+        self._stop = threading.Event()
+        self._started = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"trial-{trial_id}", daemon=True)
+
+    # -- control from other threads ----------------------------------------------------------
+
+    def start(self, timeout_s: float = 5.0) -> None:
+        """Start the thread and wait until it has fixed its first sample."""
+        self._thread.start()
+        self._started.wait(timeout_s)
+
+    def stop(self, status: str, reason: str | None = None) -> None:
+        """End the trial early with ``status`` (``done`` for a recording's Stop, ``aborted``,
+        ``interrupted``); returns at once, :meth:`join` waits."""
+        if self._end_status is None:
+            self._end_status, self._end_reason = status, reason
+        self._stop.set()
+
+    def join(self, timeout_s: float | None = None) -> bool:
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def now(self) -> tuple[int, float]:
+        """The newest recorded loop sample as trial ``(seq, t_s)``."""
+        if self.seq_start is None:
+            return 0, 0.0
+        seq = max(0, self.link.ring.next_seq - 1 - self.seq_start)
+        return seq, seq / self.rate_hz
+
+    # -- thread ------------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        ring = self.link.ring
+        unsubscribe: Callable[[], None] = lambda: None  # noqa: E731
+        previous_level = self.link.emg_level()
+        try:
+            if not self.store.mark_running(self.trial_id):
+                raise RuntimeError(f"trial {self.trial_id} was not queued")
+            unsubscribe = self.link.subscribe(self._on_event)
+            k = 0
+            if self.steps is not None:
+                level = 0.0  # the script's level before its first step
+                while k < len(self.steps) and self.steps[k][0] <= 0.0:
+                    level = self.steps[k][1]
+                    k += 1
+                self.link.set_emg(level)
+            # The tick in progress may have polled the old level; the next one cannot have.
+            self.seq_start = ring.next_seq + (1 if self.steps is not None else 0)
+            # Where the trial starts in the loop's stream, stored at once: after a crash it
+            # tells how much of the session the stored samples cover.
+            snapshot = dict(self.store.get_trial(self.trial_id).snapshot or {})
+            snapshot["live"] = {"seq_start": self.seq_start}
+            self.store.update_trial(self.trial_id, snapshot=snapshot)
+            self._started.set()
+            next_seq = self.seq_start
+            last_forward = time.monotonic()
+            last_progress = last_forward
+            last_head, last_head_change = ring.next_seq, last_forward
+            while True:
+                head = ring.next_seq
+                trial_seq = max(0, head - self.seq_start)
+                if self.steps is not None:
+                    t_trial = trial_seq / self.rate_hz
+                    while k < len(self.steps) and self.steps[k][0] <= t_trial + 0.5 / self.rate_hz:
+                        self.link.set_emg(self.steps[k][1])
+                        k += 1
+                done = self.n_target is not None and trial_seq >= self.n_target
+                now = time.monotonic()
+                if done or self._stop.is_set() or now - last_forward >= self.forward_s:
+                    next_seq = self._forward(next_seq)
+                    last_forward = now
+                if now - last_progress >= 0.5 and self.n_target:
+                    self.store.update_trial(
+                        self.trial_id, progress=min(100.0, 100.0 * self.recorded / self.n_target)
+                    )
+                    last_progress = now
+                if done and (self.n_target is None or next_seq - self.seq_start >= self.n_target):
+                    break
+                if self._stop.is_set():
+                    break
+                if head != last_head:
+                    last_head, last_head_change = head, now
+                elif now - last_head_change > self.stall_s:
+                    self._end_status = "failed"
+                    self._end_reason = (
+                        f"the control loop delivered no samples for {self.stall_s:g} s "
+                        "(stopped or tripped?)"
+                    )
+                    break
+                if self.writer.failure(self.trial_id) is not None:
+                    self._end_status = "failed"
+                    self._end_reason = self.writer.failure(self.trial_id)
+                    break
+                self._stop.wait(self.poll_s)
+        except Exception as exc:
+            log.exception("live trial %s crashed", self.trial_id)
+            self._end_status, self._end_reason = "failed", f"{type(exc).__name__}: {exc}"
+        finally:
+            self._started.set()
+            unsubscribe()
+            if self.steps is not None and previous_level is not None:
+                try:
+                    self.link.set_emg(previous_level)
+                except Exception:
+                    log.exception("could not restore the EMG level after trial %s", self.trial_id)
+            self._finish()
+            if self.on_exit is not None:
+                self.on_exit(self.trial_id)
+
+    def _forward(self, next_seq: int) -> int:
+        """Send every new ring sample (up to the trial's end) to the writer; returns next seq."""
+        assert self.seq_start is not None
+        max_n = None
+        if self.n_target is not None:
+            max_n = max(0, self.seq_start + self.n_target - next_seq)
+            if max_n == 0:
+                return next_seq
+        seq0, cols, dropped = self.link.ring.read_since(next_seq, max_n)
+        n = len(cols["seq"])
+        if dropped:
+            self.gaps += 1
+            self.store.add_event(
+                self.trial_id,
+                (next_seq - self.seq_start) / self.rate_hz,
+                "gap",
+                {"from_seq": next_seq - self.seq_start, "to_seq": seq0 - self.seq_start,
+                 "dropped": dropped, "message": "telemetry ring overran; samples lost"},
+            )  # fmt: skip
+            log.error("trial %s: ring overran, %d samples lost", self.trial_id, dropped)
+        if n == 0:
+            return next_seq
+        if self.t0_s is None:
+            self.t0_s = float(cols["t_s"][0]) - (seq0 - self.seq_start) / self.rate_hz
+        batch = {c: cols[c] for c in STORED_COLUMNS}
+        batch["t_s"] = cols["t_s"] - self.t0_s
+        self.writer.submit(self.trial_id, seq0 - self.seq_start, batch)
+        self.recorded += n
+        return seq0 + n
+
+    def _on_event(self, event: Mapping[str, Any]) -> None:
+        """Store a safety event with trial time (event dispatcher thread)."""
+        if self.t0_s is None and self.seq_start is None:
+            return
+        t_loop = event.get("t_s")
+        t0 = self.t0_s if self.t0_s is not None else (self.seq_start or 0) / self.rate_hz
+        t_trial = float(t_loop) - t0 if isinstance(t_loop, int | float) else self.now()[1]
+        try:
+            self.store.add_event(self.trial_id, t_trial, str(event.get("kind", "event")), event)
+        except Exception:
+            log.exception("could not store an event of trial %s", self.trial_id)
+
+    def _finish(self) -> None:
+        flushed = self.writer.flush(10.0)
+        status = self._end_status or "done"
+        reason = self._end_reason
+        failure = self.writer.failure(self.trial_id)
+        if failure is not None:
+            status, reason = "failed", failure
+        elif not flushed:
+            status, reason = "failed", "the sample writer did not confirm the last batch"
+        metrics = None
+        snapshot_live = {"seq_start": self.seq_start, "t0_s": self.t0_s, "gaps": self.gaps,
+                         "samples": self.recorded}  # fmt: skip
+        try:
+            record = self.store.get_trial(self.trial_id)
+            snapshot = dict(record.snapshot or {})
+            snapshot["live"] = snapshot_live
+            self.store.update_trial(self.trial_id, snapshot=snapshot)
+            if status in ("done", "aborted") and self.recorded:
+                _, cols = self.store.read_samples(self.trial_id)
+                metrics = compute_metrics(self.protocol, cols)
+        except Exception:
+            log.exception("metrics of trial %s failed", self.trial_id)
+        if status == "done" and self.n_target is not None and self.recorded < self.n_target:
+            status, reason = "failed", f"recorded {self.recorded} of {self.n_target} samples"
+        try:
+            self.store.finish_trial(self.trial_id, status, metrics=metrics, error=reason)
+            self.store.recount(self.trial_id)  # batches that landed after a writer failure
+        except Exception:
+            log.exception("could not finish trial %s", self.trial_id)
+        self.writer.forget(self.trial_id)
+        log.info(
+            "live trial %s %s: %d samples, %d gaps", self.trial_id, status, self.recorded, self.gaps
+        )

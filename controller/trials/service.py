@@ -1,0 +1,401 @@
+"""The trial service behind ``/api/trials`` and ``myohand trial``: create, list, read, export,
+abort, stop, markers, delete.
+
+Lifecycle: ``TrialService(store, loop)`` then :meth:`start` (the writer thread and the fast
+worker) and :meth:`stop` (ends live trials as ``interrupted``, writes what is queued, stops the
+worker); both idempotent. ``loop`` is the console's running ``ControlLoop``, or ``None``
+(no live session: realtime trials and recordings are refused).
+
+Errors: :class:`TrialNotFound` (HTTP 404), :class:`TrialConflict` (409: a second live trial,
+no live session, deleting a running trial), ``pydantic.ValidationError`` /
+:class:`TrialRequestError` (422, naming the field).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Iterator, Mapping
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from controller.sim.samples import samples_to_csv_text
+from controller.trials.runner import (
+    FastRunner,
+    LiveLink,
+    LiveRun,
+    execute_fast_trial,
+    scenario_snapshot,
+)
+from controller.trials.store import (
+    FINAL_STATUSES,
+    STATUSES,
+    STORED_COLUMNS,
+    TrialNotFound,
+    TrialRecord,
+    TrialStateError,
+    TrialStore,
+)
+from controller.trials.writer import SampleWriter
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "RecordingRequest",
+    "TrialConflict",
+    "TrialNotFound",
+    "TrialRequestError",
+    "TrialService",
+]
+
+
+class TrialConflict(TrialStateError):
+    """The request conflicts with the current state (HTTP 409)."""
+
+
+class TrialRequestError(ValueError):
+    """A request value that is wrong (HTTP 422); ``field`` names it."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+
+
+class RecordingRequest(BaseModel):
+    """``POST /api/trials`` body that starts a recording of the live session."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    kind: Literal["recording"]
+    name: str = Field("", max_length=200)
+    max_duration_s: float | None = Field(None, gt=0, le=24 * 3600, allow_inf_nan=False)
+
+
+class TrialService:
+    """Trials over a :class:`TrialStore`, a sample writer, a fast runner and the live loop.
+
+    Parameters
+    ----------
+    store : TrialStore
+        The open store (the service does not close it).
+    loop : ControlLoop or None
+        The live session, or ``None``.
+    fast_mode : {"process", "thread"}
+        How fast trials run (see :class:`~controller.trials.runner.FastRunner`).
+    flush_interval_s : float
+        The writer's longest wait before a commit, s.
+    """
+
+    def __init__(
+        self,
+        store: TrialStore,
+        loop: Any | None = None,
+        *,
+        fast_mode: str = "process",
+        flush_interval_s: float = 0.25,
+    ) -> None:
+        self.store = store
+        self.loop = loop
+        self.writer = SampleWriter(store, flush_interval_s=flush_interval_s)
+        self.fast = FastRunner(store, mode=fast_mode)
+        self._live: dict[str, LiveRun] = {}
+        self._lock = threading.Lock()
+        self._started = False
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def start(self) -> None:
+        if self._started:
+            return
+        self.writer.start()
+        self.fast.start()
+        self._started = True
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """End live trials as ``interrupted``, write what is queued, stop the worker."""
+        if not self._started:
+            return
+        with self._lock:
+            runs = list(self._live.values())
+        for run in runs:
+            run.stop("interrupted", "the server stopped during the trial")
+        for run in runs:
+            run.join(timeout_s)
+        self.fast.stop(timeout_s)
+        self.writer.stop(timeout_s)
+        self._started = False
+
+    def __enter__(self) -> TrialService:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- create ------------------------------------------------------------------------------
+
+    def create(self, document: Mapping[str, Any]) -> TrialRecord:
+        """Create and start a trial from a trial document or a recording request.
+
+        A body with ``"kind": "recording"`` starts a recording of the live session; any
+        other body is a trial document (DESIGN.md §7, plus ``pace``).
+
+        Raises
+        ------
+        pydantic.ValidationError
+            An invalid document (the errors name the field).
+        TrialConflict
+            A live trial is already running, or there is no live session for one.
+        """
+        from controller.sim import Scenario
+
+        if not self._started:
+            raise TrialConflict("the trial service is not running")
+        if not isinstance(document, Mapping):
+            raise TrialRequestError("body", "must be a JSON object")
+        if document.get("kind") == "recording":
+            return self._create_recording(RecordingRequest.model_validate(dict(document)))
+        scenario = Scenario.model_validate(dict(document))
+        protocol = scenario.model_dump(mode="json")
+        name = scenario.name or None
+        if scenario.pace == "fast":
+            snapshot = scenario_snapshot(scenario)
+            tid = self.store.create_trial(protocol, pace="fast", name=name, snapshot=snapshot)
+            self.fast.submit(tid, protocol)
+            return self.store.get_trial(tid)
+        return self._start_live(
+            protocol,
+            name=name,
+            kind="scripted",
+            steps=[(float(t), float(e)) for t, e in scenario.emg.steps],
+            duration_s=scenario.duration_s,
+        )
+
+    def _create_recording(self, request: RecordingRequest) -> TrialRecord:
+        protocol = request.model_dump(mode="json")
+        return self._start_live(
+            protocol,
+            name=request.name or None,
+            kind="recording",
+            steps=None,
+            duration_s=request.max_duration_s,
+        )
+
+    def _start_live(
+        self,
+        protocol: dict[str, Any],
+        *,
+        name: str | None,
+        kind: str,
+        steps: list[tuple[float, float]] | None,
+        duration_s: float | None,
+    ) -> TrialRecord:
+        if self.loop is None:
+            raise TrialConflict("no live control loop: realtime trials need `myohand serve`")
+        link = LiveLink(self.loop)
+        if steps is not None and not link.emg_settable:
+            raise TrialConflict(
+                "a realtime trial sets the EMG level, but the active EMG source is not the "
+                "slider; switch to the slider or record the session instead"
+            )
+        with self._lock:
+            busy = [tid for tid, run in self._live.items() if run.alive]
+            if busy:
+                raise TrialConflict(f"live trial {busy[0]} is running; abort or stop it first")
+            snapshot = link.snapshot()
+            if kind == "scripted":
+                snapshot["protocol_fields_applied"] = ["duration_s", "emg"]
+                snapshot["note"] = (
+                    "a realtime trial drives the live session's EMG level; the hand, object, "
+                    "controller and maps are the live session's (recorded here), and samples "
+                    "come at the loop's rate"
+                )
+            tid = self.store.create_trial(
+                protocol, pace="realtime", name=name, kind=kind, snapshot=snapshot
+            )
+            run = LiveRun(
+                self.store,
+                self.writer,
+                link,
+                tid,
+                steps=steps,
+                duration_s=duration_s,
+                protocol=protocol,
+                on_exit=self._live_exited,
+            )
+            self._live[tid] = run
+        run.start()
+        return self.store.get_trial(tid)
+
+    def _live_exited(self, trial_id: str) -> None:
+        with self._lock:
+            self._live.pop(trial_id, None)
+
+    # -- read --------------------------------------------------------------------------------
+
+    def list_trials(
+        self,
+        *,
+        name: str | None = None,
+        status: str | None = None,
+        limit: int = 100,
+        offset: int = 0,
+    ) -> list[TrialRecord]:
+        if status is not None and status not in STATUSES:
+            raise TrialRequestError("status", f"must be one of {', '.join(STATUSES)}")
+        if not 1 <= limit <= 1000:
+            raise TrialRequestError("limit", "must be between 1 and 1000")
+        if offset < 0:
+            raise TrialRequestError("offset", "must be >= 0")
+        return self.store.list_trials(name=name, status=status, limit=limit, offset=offset)
+
+    def get(self, trial_id: str) -> TrialRecord:
+        return self.store.get_trial(trial_id)
+
+    def detail(self, trial_id: str) -> dict[str, Any]:
+        """The ``GET /api/trials/{id}`` body: the record plus markers and events."""
+        out = self.store.get_trial(trial_id).as_dict()
+        out["markers"] = self.store.markers(trial_id)
+        out["events"] = self.store.events(trial_id)
+        return out
+
+    def samples_csv(self, trial_id: str, *, chunk: int = 10_000) -> Iterator[str]:
+        """The trial's samples as CSV text chunks (header first), exactly like
+        ``myohand simulate --out`` writes them. Raises ``TrialNotFound`` before yielding."""
+        self.store.get_trial(trial_id)
+        return self._csv_chunks(trial_id, chunk)
+
+    def _csv_chunks(self, trial_id: str, chunk: int) -> Iterator[str]:
+        yield ",".join(STORED_COLUMNS) + "\n"
+        for _, cols in self.store.iter_samples(trial_id, chunk=chunk):
+            text = samples_to_csv_text(cols, names=STORED_COLUMNS)
+            yield text[text.index("\n") + 1 :]
+
+    def samples_json(self, trial_id: str, *, chunk: int = 10_000) -> Iterator[str]:
+        """The samples as one JSON object streamed in chunks:
+        ``{"id", "n", "columns": [...], "seq": [...], "<column>": [...], ...}``, column
+        arrays like the telemetry frames (NaN -> null)."""
+        record = self.store.get_trial(trial_id)
+        return self._json_chunks(record, chunk)
+
+    def _json_chunks(self, record: TrialRecord, chunk: int) -> Iterator[str]:
+        head = {"id": record.id, "n": record.n_samples, "columns": list(STORED_COLUMNS)}
+        yield json.dumps(head)[:-1]
+        for name in ("seq", *STORED_COLUMNS):
+            yield f', "{name}": ['
+            first = True
+            for seq, cols in self.store.iter_samples(record.id, chunk=chunk):
+                values = seq if name == "seq" else cols[name]
+                text = _json_numbers(values)
+                if text:
+                    yield text if first else "," + text
+                    first = False
+            yield "]"
+        yield "}"
+
+    # -- change ------------------------------------------------------------------------------
+
+    def abort(self, trial_id: str) -> TrialRecord:
+        """Abort a queued or running trial (live or fast); a finished one is a conflict."""
+        record = self.store.get_trial(trial_id)
+        if record.status in FINAL_STATUSES:
+            raise TrialConflict(f"trial {trial_id} is already {record.status}")
+        with self._lock:
+            run = self._live.get(trial_id)
+        if run is not None:
+            run.stop("aborted", "aborted by the operator")
+            run.join(10.0)
+        else:
+            self.store.finish_trial(trial_id, "aborted", error="aborted by the operator")
+        return self.store.get_trial(trial_id)
+
+    def stop_recording(self, trial_id: str) -> TrialRecord:
+        """End a recording (status ``done``, with metrics over its segments)."""
+        record = self.store.get_trial(trial_id)
+        with self._lock:
+            run = self._live.get(trial_id)
+        if record.kind != "recording":
+            raise TrialConflict(f"trial {trial_id} is not a recording; use abort")
+        if run is None or record.status in FINAL_STATUSES:
+            raise TrialConflict(f"recording {trial_id} is {record.status}")
+        run.stop("done")
+        run.join(10.0)
+        return self.store.get_trial(trial_id)
+
+    def add_marker(self, trial_id: str, label: str, t_s: float | None = None) -> dict[str, Any]:
+        """Mark the current time of a running live trial, or ``t_s`` of any trial."""
+        if not isinstance(label, str) or not label.strip() or len(label) > 200:
+            raise TrialRequestError("label", "must be a non-empty string of at most 200 characters")
+        self.store.get_trial(trial_id)
+        with self._lock:
+            run = self._live.get(trial_id)
+        seq: int | None = None
+        if t_s is None:
+            if run is None or run.seq_start is None:
+                raise TrialConflict(
+                    f"trial {trial_id} is not running live; give t_s to mark a time"
+                )
+            seq, t_s = run.now()
+        elif not math.isfinite(t_s) or t_s < 0:
+            raise TrialRequestError("t_s", "must be a finite number >= 0")
+        self.store.add_marker(trial_id, t_s, label, seq=seq)
+        return {"t_s": t_s, "seq": seq, "label": label}
+
+    def delete(self, trial_id: str) -> None:
+        try:
+            self.store.delete_trial(trial_id)
+        except TrialStateError as exc:
+            if isinstance(exc, TrialConflict):
+                raise
+            raise TrialConflict(str(exc)) from exc
+
+    def live_trial(self) -> str | None:
+        """The id of the running live trial, if any."""
+        with self._lock:
+            for tid, run in self._live.items():
+                if run.alive:
+                    return tid
+        return None
+
+    def wait(self, trial_id: str, timeout_s: float = 60.0, poll_s: float = 0.05) -> TrialRecord:
+        """Block until the trial has a final status (CLI and tests); returns its record."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            record = self.store.get_trial(trial_id)
+            if record.status in FINAL_STATUSES or time.monotonic() > deadline:
+                return record
+            time.sleep(poll_s)
+
+
+def run_fast_inline(store: TrialStore, document: Mapping[str, Any]) -> TrialRecord:
+    """Create a fast trial and run it on the calling thread (``myohand trial run`` without
+    ``--server``). Raises ``pydantic.ValidationError`` for a bad document."""
+    from controller.sim import Scenario
+
+    scenario = Scenario.model_validate(dict(document))
+    if scenario.pace != "fast":
+        raise TrialRequestError("pace", "a realtime trial needs a server (--server URL)")
+    protocol = scenario.model_dump(mode="json")
+    tid = store.create_trial(
+        protocol, pace="fast", name=scenario.name or None, snapshot=scenario_snapshot(scenario)
+    )
+    try:
+        execute_fast_trial(str(store.data_dir), tid, protocol)
+    except BaseException as exc:
+        store.finish_trial(tid, "failed", error=f"{type(exc).__name__}: {exc}")
+        raise
+    return store.get_trial(tid)
+
+
+def _json_numbers(values: np.ndarray) -> str:
+    """Comma-separated JSON numbers (``repr`` precision; NaN -> null)."""
+    items = values.tolist()
+    return ",".join(
+        "null" if isinstance(v, float) and not math.isfinite(v) else repr(v) for v in items
+    )

@@ -1,0 +1,42 @@
+"""The trials component inside the whole console app (lifespan, loop, websocket page)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from fastapi.testclient import TestClient
+
+from server.app import COMPONENTS, Component, create_app
+from server.routes import trials as trials_routes
+from server.settings import Settings
+
+
+def test_realtime_trial_records_every_sample_while_the_page_streams(tmp_path: Path) -> None:
+    settings = Settings(viser_port=0, data_dir=tmp_path / "data")
+    components = (
+        *(c for c in COMPONENTS if c.name != "trials"),
+        Component("trials", trials_routes.router, service=trials_routes.make_service),
+    )
+    app = create_app(settings, components=components)
+    with TestClient(app) as client:
+        doc = {"duration_s": 1.0, "pace": "realtime", "name": "with-page",
+               "emg": {"kind": "steps", "steps": [[0, 0.4], [0.5, 0.9]]}}  # fmt: skip
+        with client.websocket_connect("/ws/telemetry") as ws:
+            r = client.post("/api/trials", json=doc)
+            assert r.status_code == 201, r.text
+            tid = r.json()["id"]
+            frames = 0
+            deadline = time.monotonic() + 30
+            while client.get(f"/api/trials/{tid}").json()["status"] in ("queued", "running"):
+                assert time.monotonic() < deadline
+                frame = ws.receive_json()
+                frames += frame.get("type") == "samples"
+        body = client.get(f"/api/trials/{tid}").json()
+        assert body["status"] == "done", body["error"]
+        assert frames > 0
+        js = client.get(f"/api/trials/{tid}/samples?format=json").json()
+        assert js["seq"] == list(range(1000))  # every loop sample, contiguous
+        assert js["emg"][0] == 0.4 and js["emg"][-1] == 0.9
+        assert body["snapshot"]["hand_kind"] == "sim"
+        assert body["snapshot"]["design"]["F_eps"] is not None
