@@ -1,0 +1,403 @@
+"""Soak test (``make soak``): many telemetry clients, a realtime trial and fast trials at once.
+
+``python -m bench.soak [--seconds 60] [--clients 50]``:
+
+1. ``bare``: the loop's own pacer doing nothing (``bench.loop.bare_loop``) for ``--bare-s`` s,
+   before anything else runs — the baseline of this machine in this run;
+2. ``myohand serve`` as a subprocess on free loopback ports with a temporary data directory;
+3. for ``--seconds`` s: ``--clients`` websocket clients reading ``/ws/telemetry`` at full rate,
+   one realtime trial (``POST /api/trials``, ``pace: realtime``) lasting most of the run, fast
+   trials posted one after another, and ``/api/health`` plus the server's RSS sampled every
+   second;
+4. one ``name: value`` line per figure: loop overruns and lateness p99 against the bare
+   baseline, RSS at the start of the load (after ``--warmup-s``) and at the end with the
+   slope of a straight-line fit, how many clients received contiguous samples, samples lost,
+   the realtime trial's rows against the ticks it spanned, fast trials completed.
+
+Loopback only; bounded in time (every wait has a timeout); the server is always stopped.
+Exit code 0 when the load held (no lost samples for any client, loop overruns per second no
+more than the bare baseline's, no safety trip, the realtime trial done, fast trials completed),
+1 otherwise.
+
+Not named ``run``: ``python -m bench`` runs every module's ``run()``, and this one is long.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import websockets
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLES_HEAD = re.compile(r'^\{"type":"samples","dropped":(\d+),"seq0":(\d+),"n":(\d+)')
+"""Start of a ``samples`` frame as ``server.ws`` writes it (parsed without the columns)."""
+
+REALTIME_STEPS = [[0.0, 0.0], [1.0, 0.6], [4.0, 0.2], [7.0, 0.8], [10.0, 0.0]]
+FAST_TRIAL = {
+    "duration_s": 5.0,
+    "pace": "fast",
+    "emg": {"kind": "steps", "steps": [[0.0, 0.0], [1.0, 0.6], [3.0, 0.2]]},
+}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def rss_mib(pid: int) -> float:
+    """Resident set size of ``pid``, MiB (psutil if installed, else ``/proc/PID/status``)."""
+    try:
+        import psutil
+
+        return float(psutil.Process(pid).memory_info().rss) / 2**20
+    except ImportError:
+        pass
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return float(line.split()[1]) / 1024.0
+    return math.nan
+
+
+@dataclass
+class ClientStats:
+    """What one telemetry client saw."""
+
+    frames: int = 0
+    samples: int = 0
+    gaps: int = 0
+    missing: int = 0
+    dropped: int = 0
+    first_seq: int | None = None
+    next_seq: int | None = None
+    error: str | None = None
+
+    @property
+    def contiguous(self) -> bool:
+        return self.error is None and self.gaps == 0 and self.dropped == 0 and self.samples > 0
+
+
+@dataclass
+class Sample:
+    t_s: float
+    ticks: int
+    overruns: int
+    lateness_p99_ms: float
+    lateness_max_ms: float
+    rss_mib: float
+    trips: int
+    trip_cause: str | None
+
+
+@dataclass
+class Load:
+    clients: list[ClientStats] = field(default_factory=list)
+    health: list[Sample] = field(default_factory=list)
+    realtime: dict[str, Any] = field(default_factory=dict)
+    fast_done: int = 0
+    fast_refused: dict[int, int] = field(default_factory=dict)
+
+
+async def telemetry_client(url: str, stats: ClientStats, stop: asyncio.Event) -> None:
+    """Read every frame at full rate; check that sequence numbers are contiguous."""
+    try:
+        async with websockets.connect(url, max_size=2**24, proxy=None) as ws:
+            while not stop.is_set():
+                try:
+                    text = await asyncio.wait_for(ws.recv(), 1.0)
+                except TimeoutError:
+                    continue
+                if not isinstance(text, str):
+                    continue
+                head = SAMPLES_HEAD.match(text)
+                if head is None:
+                    if text.startswith('{"type":"samples"'):
+                        frame = json.loads(text)
+                        dropped, seq0, n = frame["dropped"], frame["seq0"], frame["n"]
+                    else:
+                        continue
+                else:
+                    dropped, seq0, n = (int(g) for g in head.groups())
+                stats.frames += 1
+                stats.samples += n
+                stats.dropped += dropped
+                if stats.next_seq is None:
+                    stats.first_seq = seq0
+                elif seq0 != stats.next_seq:
+                    stats.gaps += 1
+                    stats.missing += max(0, seq0 - stats.next_seq)
+                stats.next_seq = seq0 + n
+    except Exception as exc:  # a client failure is a result, not a crash of the soak
+        stats.error = repr(exc)
+
+
+async def sample_health(
+    base: str, pid: int, out: list[Sample], stop: asyncio.Event, t0: float
+) -> None:
+    async with httpx.AsyncClient(base_url=base, timeout=5.0) as http:
+        while not stop.is_set():
+            try:
+                body = (await http.get("/api/health")).json()
+                loop, safety = body["loop"], body.get("safety", {})
+                out.append(
+                    Sample(
+                        time.monotonic() - t0,
+                        int(loop["ticks"]),
+                        int(loop["overruns"]),
+                        float(loop.get("lateness_p99_ms") or math.nan),
+                        float(loop.get("lateness_max_ms") or math.nan),
+                        rss_mib(pid),
+                        int(safety.get("trips", 0)),
+                        safety.get("cause"),
+                    )
+                )
+            except (httpx.HTTPError, KeyError, ValueError):
+                pass
+            try:
+                await asyncio.wait_for(stop.wait(), 1.0)
+            except TimeoutError:
+                pass
+
+
+async def wait_trial(http: httpx.AsyncClient, trial_id: str, timeout_s: float) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    status: dict[str, Any] = {}
+    while time.monotonic() < deadline:
+        status = (await http.get(f"/api/trials/{trial_id}")).json()
+        if status.get("status") not in ("queued", "running"):
+            return status
+        await asyncio.sleep(0.2)
+    return status
+
+
+async def realtime_trial(base: str, duration_s: float, out: dict[str, Any]) -> None:
+    doc = {
+        "duration_s": duration_s,
+        "pace": "realtime",
+        "emg": {"kind": "steps", "steps": [s for s in REALTIME_STEPS if s[0] < duration_s]},
+    }
+    async with httpx.AsyncClient(base_url=base, timeout=10.0) as http:
+        r = await http.post("/api/trials", json=doc)
+        out["create_status"] = r.status_code
+        if r.status_code != 201:
+            out["error"] = r.text[:200]
+            return
+        trial_id = r.json()["id"]
+        status = await wait_trial(http, trial_id, duration_s + 30.0)
+        out["status"] = status.get("status")
+        samples = await http.get(f"/api/trials/{trial_id}/samples")
+        rows = samples.text.strip().splitlines()[1:]
+        out["rows"] = len(rows)
+        out["expected_rows"] = round(duration_s * 1000.0)
+        t = np.array([float(line.split(",", 1)[0]) for line in rows]) if rows else np.zeros(0)
+        steps = np.diff(t)
+        out["max_step_ms"] = float(steps.max() * 1e3) if steps.size else math.nan
+
+
+async def fast_trials(base: str, stop: asyncio.Event, load: Load) -> None:
+    async with httpx.AsyncClient(base_url=base, timeout=30.0) as http:
+        while not stop.is_set():
+            r = await http.post("/api/trials", json=FAST_TRIAL)
+            if r.status_code != 201:
+                load.fast_refused[r.status_code] = load.fast_refused.get(r.status_code, 0) + 1
+                try:
+                    await asyncio.wait_for(stop.wait(), 1.0)
+                except TimeoutError:
+                    pass
+                continue
+            status = await wait_trial(http, r.json()["id"], 60.0)
+            if status.get("status") == "done":
+                load.fast_done += 1
+
+
+async def run_load(
+    base: str, ws_url: str, pid: int, seconds: float, n_clients: int, trial_s: float
+) -> Load:
+    load = Load(clients=[ClientStats() for _ in range(n_clients)])
+    stop = asyncio.Event()
+    t0 = time.monotonic()
+    tasks = [asyncio.create_task(telemetry_client(ws_url, stats, stop)) for stats in load.clients]
+    tasks.append(asyncio.create_task(sample_health(base, pid, load.health, stop, t0)))
+    await asyncio.sleep(1.0)  # clients connected before the trials start
+    realtime = asyncio.create_task(realtime_trial(base, trial_s, load.realtime))
+    tasks.append(asyncio.create_task(fast_trials(base, stop, load)))
+    await asyncio.sleep(max(0.0, seconds - (time.monotonic() - t0)))
+    stop.set()
+    await asyncio.wait(tasks, timeout=30.0)
+    await asyncio.wait_for(realtime, timeout=60.0)
+    return load
+
+
+def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str, Path]:
+    port, viser_port = free_port(), free_port()
+    log_path = data_dir / "serve.log"
+    cmd = [
+        sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1",
+        "--port", str(port), "--viser-port", str(viser_port), "--data-dir", str(data_dir),
+        "--log-level", "warning",
+    ]  # fmt: skip
+    with log_path.open("wb") as log:
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"myohand serve exited: {log_path.read_text()[-500:]}")
+        try:
+            if httpx.get(f"{base}/api/health", timeout=1.0).status_code == 200:
+                return proc, base, log_path
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    stop_server(proc)
+    raise RuntimeError("myohand serve did not answer /api/health within 60 s")
+
+
+def stop_server(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(20.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5.0)
+
+
+def soak(seconds: float, n_clients: int, bare_s: float, warmup_s: float) -> list[tuple[str, Any]]:
+    """Run the soak; returns ``(name, value)`` figures in print order."""
+    from bench.loop import bare_loop
+
+    bare_late_s, bare_overruns = bare_loop(bare_s)
+    figures: list[tuple[str, Any]] = [
+        ("seconds", seconds),
+        ("clients", n_clients),
+        ("bare_seconds", bare_s),
+        ("bare_overruns", bare_overruns),
+        ("bare_overruns_per_s", bare_overruns / bare_s),
+        ("bare_lateness_p99_ms", float(np.percentile(bare_late_s, 99)) * 1e3),
+        ("bare_lateness_max_ms", float(bare_late_s.max()) * 1e3),
+    ]
+    trial_s = max(2.0, seconds - 6.0)
+    with tempfile.TemporaryDirectory(prefix="myohand-soak-") as tmp:
+        proc, base, log_path = start_server(Path(tmp))
+        try:
+            ws_url = base.replace("http://", "ws://") + "/ws/telemetry"
+            load = asyncio.run(run_load(base, ws_url, proc.pid, seconds, n_clients, trial_s))
+            alive = proc.poll() is None
+        finally:
+            stop_server(proc)
+        log_tail = log_path.read_text(errors="replace").strip().splitlines()[-3:]
+    health = [h for h in load.health if h.t_s >= warmup_s] or load.health
+    if len(health) >= 2:
+        first, last = health[0], health[-1]
+        span_s = last.t_s - first.t_s
+        t = np.array([h.t_s for h in health])
+        rss = np.array([h.rss_mib for h in health])
+        slope = float(np.polyfit(t, rss, 1)[0]) * 60.0 if np.isfinite(rss).all() else math.nan
+        p99 = np.array([h.lateness_p99_ms for h in health])
+        figures += [
+            ("loop_seconds_measured", span_s),
+            ("loop_ticks", last.ticks - first.ticks),
+            ("loop_rate_hz", (last.ticks - first.ticks) / span_s if span_s > 0 else math.nan),
+            ("loop_overruns", last.overruns - first.overruns),
+            (
+                "loop_overruns_per_s",
+                (last.overruns - first.overruns) / span_s if span_s > 0 else math.nan,
+            ),
+            ("loop_lateness_p99_ms_median", float(np.nanmedian(p99))),
+            ("loop_lateness_p99_ms_worst", float(np.nanmax(p99))),
+            ("loop_lateness_max_ms", float(np.nanmax([h.lateness_max_ms for h in health]))),
+            (
+                "loop_p99_over_bare_p99",
+                float(np.nanmax(p99)) / (float(np.percentile(bare_late_s, 99)) * 1e3),
+            ),
+            ("rss_start_mib", first.rss_mib),
+            ("rss_end_mib", last.rss_mib),
+            ("rss_growth_mib", last.rss_mib - first.rss_mib),
+            ("rss_slope_mib_per_min", slope),
+            ("safety_trips", last.trips - load.health[0].trips),
+            ("safety_trip_causes", sorted({h.trip_cause for h in load.health if h.trip_cause})),
+        ]
+    contiguous = sum(c.contiguous for c in load.clients)
+    lost = sum(c.missing + c.dropped for c in load.clients)
+    errors = [c.error for c in load.clients if c.error]
+    samples = [c.samples for c in load.clients]
+    figures += [
+        ("clients_contiguous", f"{contiguous}/{len(load.clients)}"),
+        ("clients_samples_min", min(samples) if samples else 0),
+        ("clients_samples_max", max(samples) if samples else 0),
+        ("clients_errors", len(errors)),
+        ("samples_lost", lost),
+        ("realtime_trial_status", load.realtime.get("status", load.realtime.get("create_status"))),
+        ("realtime_trial_rows", load.realtime.get("rows", 0)),
+        ("realtime_trial_expected_rows", load.realtime.get("expected_rows", 0)),
+        ("realtime_trial_max_step_ms", load.realtime.get("max_step_ms", math.nan)),
+        ("fast_trials_completed", load.fast_done),
+        ("fast_trials_refused", dict(load.fast_refused) or 0),
+        ("server_alive_at_end", alive),
+    ]
+    if errors:
+        figures.append(("first_client_error", errors[0][:200]))
+    if not alive or errors:
+        figures.append(("server_log_tail", " | ".join(log_tail)[:400]))
+    return figures
+
+
+def held(figures: Sequence[tuple[str, Any]]) -> bool:
+    """Whether the run met the issue's bar (see the module docstring)."""
+    f = dict(figures)
+    n = f["clients"]
+    return (
+        f["samples_lost"] == 0
+        and f["clients_contiguous"] == f"{n}/{n}"
+        and f.get("loop_overruns_per_s", math.inf) <= f["bare_overruns_per_s"]
+        and f.get("safety_trips", 1) == 0
+        and f["realtime_trial_status"] == "done"
+        and f["fast_trials_completed"] > 0
+        and f["server_alive_at_end"] is True
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.soak", description=__doc__.split("\n")[0]
+    )
+    parser.add_argument("--seconds", type=float, default=60.0, help="load duration, s (60)")
+    parser.add_argument("--clients", type=int, default=50, help="telemetry clients (50)")
+    parser.add_argument("--bare-s", type=float, default=10.0, help="bare-loop baseline, s (10)")
+    parser.add_argument("--warmup-s", type=float, default=5.0, help="ignored at the start, s (5)")
+    args = parser.parse_args(argv)
+    if not (args.seconds > 0 and args.clients >= 1 and args.bare_s > 0 and args.warmup_s >= 0):
+        parser.error("--seconds and --bare-s must be > 0, --clients >= 1, --warmup-s >= 0")
+    os.chdir(ROOT)
+    figures = soak(args.seconds, args.clients, args.bare_s, args.warmup_s)
+    for name, value in figures:
+        text = f"{value:.6g}" if isinstance(value, float) else str(value)
+        print(f"soak.{name}: {text}", flush=True)
+    ok = held(figures)
+    print(f"soak.held: {ok}", flush=True)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
