@@ -1,0 +1,204 @@
+/* Reference firmware for an ATmega328P board (Arduino Uno/Nano class, 16 MHz), avr-libc.
+ *
+ * Hardware glue only; the protocol and session logic (protocol.c, hand_logic.c) are
+ * unit-tested on the host. Pins:
+ *   PD0/PD1  UART 1 Mbaud (U2X, UBRR0 = 1: exact at 16 MHz)
+ *   PD2/PD3  quadrature encoder A/B (INT0/INT1, any edge: 4 counts per line)
+ *   PB3      motor PWM (OC2A, fast PWM 62.5 kHz), PB0 direction, PB1 driver enable
+ *   PD6      vibrotactile motor PWM (OC0A)
+ *   PC0      over-current comparator (active low), PC1 over-travel limit switch (active low)
+ * Timer1 (CTC, 2 MHz count) makes the 1 kHz tick and the microsecond clock. The AVR
+ * hardware watchdog (60 ms) resets the board if the main loop ever hangs; the protocol's
+ * torque watchdog (hand_logic.c) covers a silent host.
+ *
+ * Torque to PWM is open loop (duty proportional to |torque| / hardware limit); a board with a
+ * current-sensing driver should close a current loop here.
+ */
+#include <avr/interrupt.h>
+#include <avr/io.h>
+#include <avr/wdt.h>
+#include <util/atomic.h>
+
+#include "hand_logic.h"
+#include "protocol.h"
+
+#define ENCODER_COUNTS_PER_REV 65536UL /* 512 lines x 4 edges x 32:1 gear to the finger */
+#define TICK_RATE_HZ 1000U
+#define HW_TORQUE_LIMIT_MNMM 600000L
+#define FEEDBACK_LEVELS 4U
+
+/* ---- UART: interrupt-driven ring buffers ------------------------------------------------ */
+#define RX_SIZE 128U
+#define TX_SIZE 128U
+static volatile uint8_t rx_buf[RX_SIZE], tx_buf[TX_SIZE];
+static volatile uint8_t rx_head, rx_tail, tx_head, tx_tail;
+
+ISR(USART_RX_vect) {
+    uint8_t b = UDR0;
+    uint8_t next = (uint8_t)((rx_head + 1U) % RX_SIZE);
+    if (next != rx_tail) { /* on overflow the byte is lost; the host's CRC catches it */
+        rx_buf[rx_head] = b;
+        rx_head = next;
+    }
+}
+
+ISR(USART_UDRE_vect) {
+    if (tx_head == tx_tail) {
+        UCSR0B &= (uint8_t)~_BV(UDRIE0);
+        return;
+    }
+    UDR0 = tx_buf[tx_tail];
+    tx_tail = (uint8_t)((tx_tail + 1U) % TX_SIZE);
+}
+
+static void uart_send(const uint8_t *p, size_t n) {
+    for (size_t i = 0; i < n; i++) {
+        uint8_t next = (uint8_t)((tx_head + 1U) % TX_SIZE);
+        if (next == tx_tail) break; /* full: drop the rest of the frame rather than block */
+        tx_buf[tx_head] = p[i];
+        tx_head = next;
+    }
+    UCSR0B |= _BV(UDRIE0);
+}
+
+static int uart_getc(void) {
+    if (rx_head == rx_tail) return -1;
+    uint8_t b = rx_buf[rx_tail];
+    rx_tail = (uint8_t)((rx_tail + 1U) % RX_SIZE);
+    return b;
+}
+
+/* ---- clock and tick ---------------------------------------------------------------------- */
+static volatile uint32_t ms_count;
+static volatile uint8_t tick_pending;
+
+ISR(TIMER1_COMPA_vect) {
+    ms_count++;
+    tick_pending = 1;
+}
+
+static uint32_t micros(void) {
+    uint32_t ms;
+    uint16_t t;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
+        ms = ms_count;
+        t = TCNT1;
+        if ((TIFR1 & _BV(OCF1A)) && t < 1000U) ms++; /* the compare fired, ISR not yet run */
+    }
+    return ms * 1000UL + t / 2U;
+}
+
+/* ---- encoder ------------------------------------------------------------------------------ */
+static volatile int32_t encoder_counts;
+static volatile uint8_t encoder_state;
+static volatile uint8_t encoder_error;
+
+static void encoder_update(void) {
+    /* Gray-code transition table: +1, -1, 0, or 2 (an impossible jump: a missed edge). */
+    static const int8_t table[16] = {0, 1, -1, 2, -1, 0, 2, 1, 1, 2, 0, -1, 2, -1, 1, 0};
+    uint8_t ab = (uint8_t)((PIND >> 2) & 0x03U);
+    int8_t step = table[(encoder_state << 2) | ab];
+    encoder_state = ab;
+    if (step == 2) {
+        encoder_error = 1;
+    } else {
+        encoder_counts += step;
+    }
+}
+
+ISR(INT0_vect) { encoder_update(); }
+ISR(INT1_vect) { encoder_update(); }
+
+/* ---- outputs and fault inputs ------------------------------------------------------------- */
+static void drive_motor(int32_t torque_mnmm) {
+    uint32_t magnitude = (uint32_t)(torque_mnmm < 0 ? -torque_mnmm : torque_mnmm);
+    uint32_t duty = magnitude * 255UL / (uint32_t)HW_TORQUE_LIMIT_MNMM;
+    if (torque_mnmm < 0) {
+        PORTB |= _BV(PB0);
+    } else {
+        PORTB &= (uint8_t)~_BV(PB0);
+    }
+    OCR2A = (uint8_t)(duty > 255UL ? 255UL : duty);
+    if (torque_mnmm == 0) {
+        PORTB &= (uint8_t)~_BV(PB1);
+    } else {
+        PORTB |= _BV(PB1);
+    }
+}
+
+static uint8_t read_faults(void) {
+    uint8_t f = 0;
+    if (!(PINC & _BV(PC0))) f |= PROTO_F_OVER_CURRENT;
+    if (!(PINC & _BV(PC1))) f |= PROTO_F_LIMIT_SWITCH;
+    if (encoder_error) f |= PROTO_F_ENCODER;
+    return f;
+}
+
+static void hardware_init(void) {
+    /* UART 1 Mbaud, 8N1 */
+    UCSR0A = _BV(U2X0);
+    UBRR0 = 1;
+    UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
+    UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
+    /* Timer1: CTC, prescaler 8 (2 MHz), 1 kHz compare */
+    TCCR1A = 0;
+    TCCR1B = _BV(WGM12) | _BV(CS11);
+    OCR1A = 1999;
+    TIMSK1 = _BV(OCIE1A);
+    /* Encoder inputs with pull-ups, any-edge interrupts */
+    DDRD &= (uint8_t)~(_BV(PD2) | _BV(PD3));
+    PORTD |= _BV(PD2) | _BV(PD3);
+    EICRA = _BV(ISC00) | _BV(ISC10);
+    EIMSK = _BV(INT0) | _BV(INT1);
+    encoder_state = (uint8_t)((PIND >> 2) & 0x03U);
+    /* Motor: PB3 PWM (Timer2 fast PWM, no prescaler), PB0 direction, PB1 enable (off) */
+    DDRB |= _BV(PB3) | _BV(PB0) | _BV(PB1);
+    PORTB &= (uint8_t)~_BV(PB1);
+    TCCR2A = _BV(COM2A1) | _BV(WGM21) | _BV(WGM20);
+    TCCR2B = _BV(CS20);
+    OCR2A = 0;
+    /* Vibrotactile: PD6 PWM (Timer0 fast PWM) */
+    DDRD |= _BV(PD6);
+    TCCR0A = _BV(COM0A1) | _BV(WGM01) | _BV(WGM00);
+    TCCR0B = _BV(CS01);
+    OCR0A = 0;
+    /* Fault inputs with pull-ups */
+    DDRC &= (uint8_t)~(_BV(PC0) | _BV(PC1));
+    PORTC |= _BV(PC0) | _BV(PC1);
+}
+
+int main(void) {
+    static hand_state hand;
+    static proto_parser parser;
+    static proto_frame frame;
+    static uint8_t out[PROTO_MAX_FRAME];
+
+    wdt_enable(WDTO_60MS);
+    hardware_init();
+    drive_motor(0);
+    hand_init(&hand, ENCODER_COUNTS_PER_REV, TICK_RATE_HZ, HW_TORQUE_LIMIT_MNMM, FEEDBACK_LEVELS);
+    proto_parser_init(&parser);
+    sei();
+
+    for (;;) {
+        wdt_reset();
+        int c;
+        while ((c = uart_getc()) >= 0) {
+            if (proto_parser_feed(&parser, (uint8_t)c, &frame)) {
+                size_t n = hand_on_frame(&hand, &frame, micros(), read_faults(), out);
+                if (n) uart_send(out, n);
+            }
+        }
+        if (tick_pending) {
+            tick_pending = 0;
+            int32_t counts;
+            ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { counts = encoder_counts; }
+            int32_t applied;
+            uint8_t level;
+            size_t n = hand_tick(&hand, micros(), counts, read_faults(), &applied, &level, out);
+            drive_motor(applied);
+            OCR0A = (uint8_t)(FEEDBACK_LEVELS > 1U ? level * 255U / (FEEDBACK_LEVELS - 1U) : 0U);
+            if (n) uart_send(out, n);
+        }
+    }
+}

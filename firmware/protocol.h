@@ -1,0 +1,93 @@
+/* Serial hand protocol, version 1 (docs/serial-protocol.md): framing, CRC, parser.
+ *
+ * Portable C99 with no dynamic memory: the same code runs on the AVR and in the host
+ * unit test (firmware/test/test_protocol.c). Frames are
+ *   A5 5A | LEN | TYPE | SEQ | PAYLOAD[LEN] | CRC16 (little-endian)
+ * with CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF) over LEN..PAYLOAD.
+ */
+#ifndef MYOHAND_PROTOCOL_H
+#define MYOHAND_PROTOCOL_H
+
+#include <stdbool.h>
+#include <stddef.h>
+#include <stdint.h>
+
+#define PROTO_VERSION 1u
+#define PROTO_SYNC0 0xA5u
+#define PROTO_SYNC1 0x5Au
+#define PROTO_MAX_PAYLOAD 32u
+#define PROTO_MAX_FRAME (5u + PROTO_MAX_PAYLOAD + 2u)
+
+enum proto_type {
+    PROTO_HELLO = 0x01,
+    PROTO_TORQUE = 0x02,
+    PROTO_ENABLE = 0x03,
+    PROTO_CONFIG = 0x04,
+    PROTO_HEARTBEAT = 0x05,
+    PROTO_HELLO_REPLY = 0x81,
+    PROTO_ENCODER = 0x82,
+    PROTO_ACK = 0x83,
+    PROTO_PONG = 0x84
+};
+
+enum proto_status { PROTO_ST_ENABLED = 0x01, PROTO_ST_WATCHDOG = 0x02, PROTO_ST_SATURATED = 0x04 };
+
+enum proto_fault {
+    PROTO_F_OVER_CURRENT = 0x01,
+    PROTO_F_LIMIT_SWITCH = 0x02,
+    PROTO_F_ENCODER = 0x04,
+    PROTO_F_OVER_TEMPERATURE = 0x08,
+    PROTO_F_SUPPLY = 0x10
+};
+
+enum proto_ack { PROTO_ACK_OK = 0, PROTO_ACK_REFUSED = 1, PROTO_ACK_BAD_PAYLOAD = 2,
+                 PROTO_ACK_UNKNOWN_TYPE = 3 };
+
+/* One CRC-checked frame. */
+typedef struct {
+    uint8_t type;
+    uint8_t seq;
+    uint8_t len;
+    uint8_t payload[PROTO_MAX_PAYLOAD];
+} proto_frame;
+
+/* Byte-at-a-time parser (small enough for a UART receive interrupt). On a bad length or
+ * CRC it rescans the bytes after the first sync byte, as the host's parser does. */
+typedef struct {
+    uint8_t buf[PROTO_MAX_FRAME];
+    uint8_t n;
+    uint32_t frames;
+    uint32_t crc_errors;
+    uint32_t length_errors;
+    uint32_t dropped_bytes;
+} proto_parser;
+
+uint16_t proto_crc16(const uint8_t *data, size_t n, uint16_t crc);
+
+void proto_parser_init(proto_parser *p);
+
+/* Add one byte; returns true and fills *out when it completes a valid frame. At most one
+ * frame completes per byte. */
+bool proto_parser_feed(proto_parser *p, uint8_t byte, proto_frame *out);
+
+/* Frame a payload into out (PROTO_MAX_FRAME bytes); returns the frame length, 0 if too long. */
+size_t proto_encode(uint8_t type, uint8_t seq, const uint8_t *payload, uint8_t len, uint8_t *out);
+
+/* Little-endian field access. */
+void proto_put_u16(uint8_t *p, uint16_t v);
+void proto_put_u32(uint8_t *p, uint32_t v);
+uint16_t proto_get_u16(const uint8_t *p);
+uint32_t proto_get_u32(const uint8_t *p);
+
+/* Hand -> host messages, each written into out; return the frame length. */
+size_t proto_encode_hello_reply(uint8_t seq, uint8_t fw_major, uint8_t fw_minor, uint8_t fw_patch,
+                                uint32_t counts_per_rev, uint16_t rate_hz, uint16_t watchdog_ms,
+                                int32_t torque_limit_mnmm, uint8_t feedback_levels, uint8_t *out);
+size_t proto_encode_encoder(uint8_t seq, uint32_t timestamp_us, int32_t counts,
+                            int32_t torque_mnmm, uint8_t status, uint8_t faults, uint8_t cmd_seq,
+                            uint8_t *out);
+size_t proto_encode_ack(uint8_t seq, uint8_t acked_type, uint8_t acked_seq, uint8_t result,
+                        uint8_t *out);
+size_t proto_encode_pong(uint8_t seq, uint32_t nonce, uint32_t timestamp_us, uint8_t *out);
+
+#endif

@@ -1,0 +1,119 @@
+"""``myohand emulate``: the simulated hand behind the serial protocol, on a pseudo-terminal.
+
+Prints the device path (``/dev/pts/N``) as the first line of standard output, then runs the
+emulated firmware at the tick rate until SIGINT or SIGTERM (exit code 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from types import FrameType
+from typing import Any
+
+from server.commands import UsageError
+
+log = logging.getLogger(__name__)
+
+
+def add_parser(sub: Any) -> None:
+    """Register ``emulate`` on the ``myohand`` subparsers."""
+    parser = sub.add_parser(
+        "emulate",
+        help="run the simulated hand behind the serial protocol (pty or serial device)",
+        description=(
+            "Emulate the hand's firmware: the simulated plant behind the serial protocol "
+            "(docs/serial-protocol.md). With --pty, prints the pseudo-terminal's path first."
+        ),
+    )
+    where = parser.add_mutually_exclusive_group(required=True)
+    where.add_argument("--pty", action="store_true", help="open a new pseudo-terminal")
+    where.add_argument("--port", metavar="DEVICE", help="serve an existing serial device")
+    parser.add_argument(
+        "--link",
+        metavar="PATH",
+        help="symlink re-pointed at the pty (hosts open it to survive a reopen)",
+    )
+    parser.add_argument("--baudrate", type=int, default=1_000_000, help="baud rate of --port")
+    parser.add_argument(
+        "--object",
+        choices=("none", "sponge", "rigid"),
+        default="sponge",
+        help="object between the fingers (default sponge)",
+    )
+    parser.add_argument("--contact-rad", type=float, default=None, help="contact angle, rad")
+    parser.add_argument("--stiffness", type=float, default=None, help="object stiffness, N·mm/rad")
+    parser.add_argument("--rate-hz", type=int, default=1000, help="tick rate, Hz (1000)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the encoder noise")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    parser.set_defaults(run=run)
+
+
+def _build(args: argparse.Namespace) -> Any:
+    from controller.devices.serial import Emulator, EmulatorSettings
+    from controller.devices.simulated import SimulatedHand
+    from controller.plant import ContactParams, TruePlantParams
+
+    if args.link is not None and args.port is not None:
+        raise UsageError("--link works with --pty only")
+    contact_fields: dict[str, Any] = {"kind": args.object}
+    if args.contact_rad is not None:
+        contact_fields["contact_rad"] = args.contact_rad
+    if args.stiffness is not None:
+        contact_fields["stiffness_nmm_per_rad"] = args.stiffness
+    try:
+        params = TruePlantParams(contact=ContactParams(**contact_fields))
+        settings = EmulatorSettings(
+            tick_rate_hz=args.rate_hz, torque_limit_nmm=params.torque_limit_nmm
+        )
+        hand = SimulatedHand(params, dt_s=1.0 / settings.tick_rate_hz, seed=args.seed)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from exc
+    return Emulator(
+        hand,
+        settings=settings,
+        port=args.port,
+        baudrate=args.baudrate,
+        link_path=args.link,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Open the port, print its path, run until SIGINT/SIGTERM."""
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    emulator = _build(args)
+    try:
+        path = emulator.open_port()
+    except (OSError, ValueError) as exc:
+        print(f"myohand emulate: error: cannot open the port: {exc}", file=sys.stderr)
+        return 1
+    stop = threading.Event()
+
+    def _on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        print(emulator.device_path, flush=True)
+        if args.link is not None:
+            print(f"link {path} -> {emulator.device_path}", file=sys.stderr, flush=True)
+        emulator.run(stop)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        stats = emulator.stats()
+        emulator.stop()
+        print(
+            "emulator stopped: {ticks} ticks, {overruns} overruns, {frames_rx} frames in, "
+            "{frames_tx} out, tick lateness mean {late_mean_us:.0f} us "
+            "(std {late_std_us:.0f}, max {late_max_us:.0f})".format(**stats),
+            file=sys.stderr,
+        )
+    return 0
