@@ -1,0 +1,290 @@
+"""Loop timing under load, and EMG command to telemetry latency (issue 3's benchmark).
+
+In one run, at 1 kHz:
+
+1. ``bare``: the loop's own pacer (same hybrid sleep, same GIL switch interval) with no work,
+   on a thread of this process — the baseline;
+2. ``idle``: the console server (uvicorn on a thread, the control loop, the viser view), no
+   clients;
+3. ``clients20``: the same with 20 telemetry websocket clients and one viser client, all in a
+   separate process (as browsers would be); one of the clients also sends an EMG level every
+   150 ms and times the first ``samples`` frame showing the new target ``alpha``.
+
+Each phase lasts ``PHASE_S``; lateness percentiles are over the phase's ticks. Where the OS
+allows SCHED_FIFO (root or CAP_SYS_NICE), all three run again with the loop thread (and the
+bare pacer) at real-time priority (``MYOHAND_LOOP_RT_PRIORITY``); those figures are ``rt_*``.
+Goals (issue 3): ``clients20_lateness_p99_ms <= 1.5 x bare``; ``emg_to_frame_p95_ms <= 40``.
+
+``python -m bench.loop --clients N --port P --viser-port V --seconds S`` is the client process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import resource
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+PHASE_S = 5.0
+N_CLIENTS = 20
+RATE_HZ = 1000.0
+# The same switch interval as the server (Settings.gil_switch_interval_s, env overrides both).
+SWITCH_INTERVAL_S = float(os.environ.get("MYOHAND_GIL_SWITCH_INTERVAL_S", "5e-5"))
+RT_PRIORITY = 50
+"""SCHED_FIFO priority of the ``rt_`` runs (only when the OS allows it)."""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _p(values: np.ndarray, q: float) -> float:
+    return float(np.percentile(values, q)) if values.size else float("nan")
+
+
+def bare_loop(seconds: float, rt_priority: int = 0) -> tuple[np.ndarray, int]:
+    """Lateness (s) of every tick and the overruns of a pacer doing nothing."""
+    from controller.runtime.loop import Pacer
+
+    pacer = Pacer(1.0 / RATE_HZ)
+    n = int(seconds * RATE_HZ)
+    late = np.empty(n)
+    result: dict[str, Any] = {}
+
+    def body() -> None:
+        if rt_priority:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+        for i in range(n):
+            late[i] = pacer.wait()[1]
+        result["overruns"] = pacer.overruns
+
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    try:
+        thread = threading.Thread(target=body, name="bench-bare-loop")
+        thread.start()
+        thread.join()
+    finally:
+        sys.setswitchinterval(previous)
+    return late, int(result["overruns"])
+
+
+def _phase(loop: Any, seconds: float) -> tuple[np.ndarray, int]:
+    overruns0 = loop.overruns
+    time.sleep(seconds)
+    window = int(seconds * RATE_HZ)
+    return loop.recent_lateness_s()[-window:], loop.overruns - overruns0
+
+
+def _rt_allowed() -> bool:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
+    except (AttributeError, OSError):
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
+def _server_phases(prefix: str, rt_priority: int, bare_p99_ms: float) -> list[tuple[str, object]]:
+    import uvicorn
+
+    from server.app import create_app
+    from server.commands.serve import WS_MAX_SIZE_BYTES
+    from server.settings import Settings
+
+    out: list[tuple[str, object]] = []
+    port, viser_port = _free_port(), _free_port()
+    with tempfile.TemporaryDirectory() as tmp:
+        settings = Settings(
+            port=port,
+            viser_port=viser_port,
+            data_dir=Path(tmp),
+            rate_hz=RATE_HZ,
+            loop_rt_priority=rt_priority,
+        )
+        app = create_app(settings)
+        server = uvicorn.Server(
+            uvicorn.Config(
+                app,
+                host="127.0.0.1",
+                port=port,
+                log_level="warning",
+                ws_max_size=WS_MAX_SIZE_BYTES,
+            )
+        )
+        thread = threading.Thread(target=server.run, name="bench-uvicorn", daemon=True)
+        thread.start()
+        while not server.started:
+            time.sleep(0.05)
+        try:
+            loop = app.state.ctx.console.loop
+            time.sleep(1.0)  # warm-up
+            late, overruns = _phase(loop, PHASE_S)
+            out += [
+                (f"{prefix}idle_lateness_p99_ms", _p(late, 99) * 1e3),
+                (f"{prefix}idle_overruns", overruns),
+            ]
+            client = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "bench.loop",
+                    "--clients",
+                    str(N_CLIENTS),
+                    "--port",
+                    str(port),
+                    "--viser-port",
+                    str(viser_port),
+                    "--seconds",
+                    str(PHASE_S + 3.0),
+                ],
+                stdout=subprocess.PIPE,
+                text=True,
+            )
+            time.sleep(2.0)  # clients connected and streaming
+            cpu0 = time.process_time()
+            late, overruns = _phase(loop, PHASE_S)
+            server_cpu = (time.process_time() - cpu0) / PHASE_S
+            children0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            stdout, _ = client.communicate(timeout=60)
+            children1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            client_cpu = (
+                children1.ru_utime + children1.ru_stime - children0.ru_utime - children0.ru_stime
+            ) / (PHASE_S + 3.0)
+            report = json.loads(stdout.strip().splitlines()[-1])
+            p99 = _p(late, 99) * 1e3
+            latency = np.array(report["latency_ms"])
+            ratio = p99 / bare_p99_ms if bare_p99_ms > 0 else float("nan")
+            out += [
+                (f"{prefix}clients20_lateness_p50_ms", _p(late, 50) * 1e3),
+                (f"{prefix}clients20_lateness_p99_ms", p99),
+                (f"{prefix}clients20_lateness_max_ms", float(late.max()) * 1e3),
+                (f"{prefix}clients20_overruns", overruns),
+                (f"{prefix}clients20_p99_over_bare", ratio),
+                (f"{prefix}clients20_samples_per_client_per_s", report["samples_per_client_per_s"]),
+                (f"{prefix}clients20_gaps", report["gaps"]),
+                (f"{prefix}clients20_server_cpu_cores", server_cpu),
+                (f"{prefix}clients20_client_process_cpu_cores", client_cpu),
+                (f"{prefix}clients20_dropped", report["dropped"]),
+                (f"{prefix}viser_client_messages", report["viser_messages"]),
+                (f"{prefix}emg_to_frame_p50_ms", _p(latency, 50)),
+                (f"{prefix}emg_to_frame_p95_ms", _p(latency, 95)),
+                (f"{prefix}emg_to_frame_probes", int(latency.size)),
+            ]
+        finally:
+            server.should_exit = True
+            thread.join(15)
+    return out
+
+
+def run() -> list[tuple[str, object]]:
+    out: list[tuple[str, object]] = []
+    modes = [("", 0)] + ([("rt_", RT_PRIORITY)] if _rt_allowed() else [])
+    for prefix, priority in modes:
+        late, overruns = bare_loop(PHASE_S, priority)
+        bare_p99 = _p(late, 99) * 1e3
+        out += [
+            (f"{prefix}bare_lateness_p50_ms", _p(late, 50) * 1e3),
+            (f"{prefix}bare_lateness_p99_ms", bare_p99),
+            (f"{prefix}bare_overruns", overruns),
+        ]
+        out += _server_phases(prefix, priority, bare_p99)
+    return out
+
+
+# ---------------------------------------------------------------------- client process
+async def _clients(n: int, port: int, viser_port: int, seconds: float) -> dict[str, Any]:
+    import viser
+    from websockets.asyncio.client import connect
+    from websockets.typing import Subprotocol
+
+    url = f"ws://127.0.0.1:{port}/ws/telemetry"
+    samples = [0] * n
+    stats = {"gaps": 0, "dropped": 0, "viser": 0}
+    latency_ms: list[float] = []
+    pending: dict[str, Any] = {"target": None, "sent": 0.0}
+    stop_at = time.monotonic() + seconds
+
+    async def telemetry(i: int) -> None:
+        async with connect(url, max_size=2**24) as ws:
+            last_end: int | None = None
+            while time.monotonic() < stop_at:
+                try:
+                    frame = json.loads(await asyncio.wait_for(ws.recv(), 1.0))
+                except TimeoutError:
+                    continue
+                if frame["type"] != "samples":
+                    continue
+                if last_end is not None and frame["seq0"] != last_end + frame["dropped"]:
+                    stats["gaps"] += 1
+                last_end = frame["seq0"] + frame["n"]
+                samples[i] += frame["n"]
+                stats["dropped"] += frame["dropped"]
+                target = pending["target"]
+                if i == 0 and target is not None and target in frame["alpha_nmm"]:
+                    latency_ms.append((time.perf_counter() - pending["sent"]) * 1e3)
+                    pending["target"] = None
+
+    async def probe() -> None:
+        async with connect(url) as ws:
+            await asyncio.sleep(1.0)
+            level = 0.2
+            while time.monotonic() < stop_at - 0.5:
+                level = 0.8 if level == 0.2 else 0.2
+                pending["target"] = -50.0 * level - 100.0
+                pending["sent"] = time.perf_counter()
+                await ws.send(json.dumps({"type": "emg", "level": level}))
+                await asyncio.sleep(0.15)
+
+    async def viser_client() -> None:
+        sub = Subprotocol(f"viser-v{viser.__version__}")
+        async with connect(
+            f"ws://127.0.0.1:{viser_port}",
+            subprotocols=[sub],
+            max_size=2**24,
+        ) as ws:
+            while time.monotonic() < stop_at:
+                try:
+                    await asyncio.wait_for(ws.recv(), 1.0)
+                    stats["viser"] += 1
+                except TimeoutError:
+                    continue
+
+    measured_s = seconds
+    await asyncio.gather(*(telemetry(i) for i in range(n)), probe(), viser_client())
+    return {
+        "samples_per_client_per_s": float(np.mean(samples) / measured_s),
+        "gaps": stats["gaps"],
+        "dropped": stats["dropped"],
+        "viser_messages": stats["viser"],
+        "latency_ms": latency_ms,
+    }
+
+
+def _client_main() -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.loop")
+    parser.add_argument("--clients", type=int, required=True)
+    parser.add_argument("--port", type=int, required=True)
+    parser.add_argument("--viser-port", type=int, required=True)
+    parser.add_argument("--seconds", type=float, required=True)
+    args = parser.parse_args()
+    result = asyncio.run(_clients(args.clients, args.port, args.viser_port, args.seconds))
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_client_main())

@@ -1,0 +1,351 @@
+"""The running console: hand, EMG source, control loop, telemetry, supervisor, as one unit.
+
+:class:`Console` is what the server (and a script) drives: it builds the loop from a
+:class:`ConsoleConfig`, starts and stops it with its helper threads, and turns operator
+requests into loop commands. Every request is validated *before* it reaches the loop, so a bad
+one raises here (``ValueError``, ``DesignError``, :class:`NotSupported`) and the loop keeps
+running with what it had.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from controller.core.feedback import FeedbackMap, FeedbackParams
+from controller.core.imc import discretise_force_controller
+from controller.core.setpoint import SetpointMap, SetpointParams
+from controller.design import hand_design
+from controller.design.types import DesignError
+from controller.devices.base import EmgSource, Hand
+from controller.plant.contact import ContactParams
+from controller.plant.true_plant import TruePlantParams
+from controller.runtime.events import EventBus
+from controller.runtime.loop import ActiveController, ControlLoop
+from controller.runtime.mailbox import (
+    Command,
+    Grasp,
+    Mailbox,
+    Release,
+    Reset,
+    SetObject,
+    SetPlant,
+    SwapController,
+)
+from controller.runtime.supervisor import LoopWatchdog, SafetyLimits, SafetySupervisor
+from controller.runtime.telemetry import DEFAULT_CAPACITY, TelemetryRing
+from controller.sim.samples import SAMPLE_COLUMNS
+
+logger = logging.getLogger(__name__)
+
+COMMAND_TIMEOUT_S = 1.0
+"""How long a request waits for the loop to apply its command."""
+
+
+class NotSupported(RuntimeError):
+    """The request does not apply to this console (e.g. a plant change on a serial hand)."""
+
+
+@dataclass(frozen=True)
+class ConsoleConfig:
+    """How to build a console (the server maps its settings onto this).
+
+    Parameters
+    ----------
+    rate_hz : float
+        Loop rate, Hz.
+    spin_s : float
+        Busy-wait before each deadline, s.
+    epsilon, rho : float
+        Initial design (eq. 4 and 6).
+    setpoint : SetpointParams
+        Eq. 37 and release.
+    feedback : FeedbackParams
+        Bio-feedback map.
+    limits : SafetyLimits
+        Supervisor limits.
+    ring_capacity : int
+        Telemetry samples kept.
+    rt_priority : int
+        SCHED_FIFO priority of the loop thread, 0 = normal scheduling.
+    """
+
+    rate_hz: float = 1000.0
+    spin_s: float = 2e-4
+    epsilon: float = 0.00408
+    rho: float = 0.015
+    setpoint: SetpointParams = field(default_factory=SetpointParams)
+    feedback: FeedbackParams = field(default_factory=FeedbackParams)
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
+    ring_capacity: int = DEFAULT_CAPACITY
+    rt_priority: int = 0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ValueError(f"rate_hz must be a finite number > 0, got {self.rate_hz!r}")
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+def build_controller(epsilon: float, rho: float, dt_s: float) -> tuple[ActiveController, dict]:
+    """Design, check and discretise a controller off the control thread.
+
+    Returns the controller and its design report. Raises ``DesignError`` with the reason when
+    the design is refused or not stable.
+    """
+    from controller.design.report import design_report
+
+    for name, value in (("epsilon", epsilon), ("rho", rho)):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise DesignError(f"{name} must be a number, got {type(value).__name__}")
+        if not (math.isfinite(value) and value > 0):
+            raise DesignError(f"{name} must be a finite number > 0, got {value!r}")
+    where = f"epsilon {epsilon:g}, rho {rho:g}"
+    try:
+        design = hand_design(epsilon=float(epsilon), rho=float(rho))
+        report = design_report(design)
+    except DesignError:
+        raise
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+        # Extreme values can defeat the numerics before the design can say why.
+        raise DesignError(f"{where}: the design cannot be computed ({exc})") from exc
+    if not report.get("stable", False):
+        raise DesignError(
+            f"design with {where} is not stable "
+            f"(eigenvalues of A_e: {report.get('eigenvalues_Ae')})"
+        )
+    try:
+        controller = discretise_force_controller(design, dt_s)
+        matrices = (controller.Ad, controller.Bd, controller.Cd, controller.Dd)
+        if not all(np.all(np.isfinite(m)) for m in matrices):
+            raise ValueError("the discrete controller has non-finite entries")
+        active = ActiveController(design, controller)
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+        raise DesignError(f"{where} at dt {dt_s:g} s: {exc}") from exc
+    return active, report
+
+
+class Console:
+    """A control loop with its devices, telemetry and safety, started and stopped as one.
+
+    Parameters
+    ----------
+    hand : Hand
+        Built, not opened (the console opens and closes it).
+    emg : EmgSource
+        Built, not opened.
+    config : ConsoleConfig
+        Rates, design, set point, limits.
+    plant : TruePlantParams, optional
+        The simulated hand's current physics (what object and mismatch changes start from).
+    clock, sleep : callable
+        Injected into the loop (tests).
+    """
+
+    def __init__(
+        self,
+        hand: Hand,
+        emg: EmgSource,
+        config: ConsoleConfig | None = None,
+        *,
+        plant: TruePlantParams | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.config = ConsoleConfig() if config is None else config
+        self.hand = hand
+        self.emg = emg
+        self.plant = plant if plant is not None else TruePlantParams()
+        self.events = EventBus()
+        self.supervisor = SafetySupervisor(self.config.limits, self.events)
+        self.watchdog = LoopWatchdog(self.supervisor, self._watchdog_disable, clock=clock)
+        self.ring = TelemetryRing(SAMPLE_COLUMNS, self.config.ring_capacity)
+        self.mailbox = Mailbox()
+        active, self._report = build_controller(
+            self.config.epsilon, self.config.rho, self.config.dt_s
+        )
+        self.loop = ControlLoop(
+            hand,
+            emg,
+            active,
+            SetpointMap(self.config.setpoint, dt_s=self.config.dt_s),
+            FeedbackMap(self.config.feedback),
+            self.supervisor,
+            self.ring,
+            self.mailbox,
+            watchdog=self.watchdog,
+            rate_hz=self.config.rate_hz,
+            clock=clock,
+            sleep=sleep,
+            spin_s=self.config.spin_s,
+            rt_priority=self.config.rt_priority,
+        )
+        self._lock = threading.Lock()
+        self._opened = False
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> None:
+        """Open the devices and start the event dispatcher (no loop thread yet); idempotent."""
+        with self._lock:
+            if self._opened:
+                return
+            self.hand.open()
+            try:
+                self.emg.open()
+            except Exception:
+                self.hand.close()
+                raise
+            self.events.start()
+            self._opened = True
+
+    def start(self) -> None:
+        """Open the devices if needed and start the loop and the watchdog (idempotent)."""
+        self.open()
+        self.loop.start()
+
+    def stop(self) -> None:
+        """Stop the loop (hand disabled), close the devices, stop the dispatcher (idempotent)."""
+        self.loop.stop()
+        with self._lock:
+            if not self._opened:
+                return
+            self._opened = False
+            for closer in (self.emg.close, self.hand.close):
+                try:
+                    closer()
+                except Exception:
+                    logger.exception("closing %r failed", closer)
+            self.events.stop()
+
+    def __enter__(self) -> Console:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _watchdog_disable(self) -> None:
+        self.hand.disable()
+
+    # ------------------------------------------------------------------ commands
+    def _post(self, command: Command, wait: bool) -> Command:
+        self.mailbox.post(command)
+        if wait and self.loop.running and not command.wait(COMMAND_TIMEOUT_S):
+            raise TimeoutError(f"the control loop did not apply {type(command).__name__}")
+        return command
+
+    @property
+    def emg_settable(self) -> bool:
+        """Whether the EMG level can be set by the operator (the slider)."""
+        return callable(getattr(self.emg, "set_level", None))
+
+    def set_emg_level(self, level: float) -> None:
+        """Set the slider's level ``E`` (any thread; the next tick uses it).
+
+        Raises ``NotSupported`` for a device EMG source, ``ValueError`` for a bad level.
+        """
+        setter = getattr(self.emg, "set_level", None)
+        if not callable(setter):
+            raise NotSupported(
+                f"the EMG level comes from the {getattr(self.emg, 'kind', '?')} source; "
+                "it cannot be set by hand"
+            )
+        setter(level)
+
+    def release(self, wait: bool = False) -> Command:
+        """Open the hand (set point to the release level) until a grasp or a fresh contraction."""
+        return self._post(Release(), wait)
+
+    def grasp(self, wait: bool = False) -> Command:
+        """End a release: the set point follows the EMG level again."""
+        return self._post(Grasp(), wait)
+
+    def estop(self, cause: str = "operator") -> None:
+        """Latch the emergency stop now (the next tick writes zero torque and disables the hand)."""
+        self.supervisor.estop(cause)
+
+    def reset(self, wait: bool = True) -> Command:
+        """Clear latched trips; the controller restarts bumplessly from zero torque."""
+        return self._post(Reset(), wait)
+
+    @property
+    def simulated(self) -> bool:
+        return getattr(self.hand, "kind", None) == "sim"
+
+    def set_object(self, contact: ContactParams, wait: bool = True) -> Command:
+        """Put another object in the simulated hand (``NotSupported`` on hardware)."""
+        if not self.simulated:
+            raise NotSupported("the object can only be changed on the simulated hand")
+        cmd = self._post(SetObject(contact=contact), wait)
+        self.plant = dataclasses.replace(self.plant, contact=contact)
+        return cmd
+
+    def set_plant(self, k_scale: float, c_scale: float, wait: bool = True) -> TruePlantParams:
+        """Change the simulated hand's true spring and damping (model mismatch)."""
+        if not self.simulated:
+            raise NotSupported("model mismatch can only be set on the simulated hand")
+        params = dataclasses.replace(self.plant, k_scale=k_scale, c_scale=c_scale)
+        self._post(SetPlant(params=params), wait)
+        self.plant = params
+        return params
+
+    def redesign(self, epsilon: float, rho: float, wait: bool = True) -> dict:
+        """Design, check and swap in a new controller bumplessly; returns its report.
+
+        Raises ``DesignError`` with the reason if it is refused; the loop keeps the old one.
+        """
+        active, report = build_controller(epsilon, rho, self.config.dt_s)
+        self._post(SwapController(active=active), wait)
+        self._report = report
+        return report
+
+    @property
+    def design_report(self) -> dict:
+        """The design report of the controller in use."""
+        return self._report
+
+    # ------------------------------------------------------------------ status
+    def safety(self) -> dict[str, Any]:
+        return {**self.supervisor.state(), "watchdog_trips": self.watchdog.trips}
+
+    def controller_info(self) -> dict[str, Any]:
+        design = self.loop.active.design
+        return {
+            "epsilon": design.epsilon,
+            "rho": design.rho,
+            "F_eps": float(design.F_eps.ravel()[0]),
+            "A_f": float(design.A_f.ravel()[0]),
+            "dt_s": self.config.dt_s,
+            "setpoint": dataclasses.asdict(self.loop.setpoint.params),
+            "released": self.loop.setpoint.released,
+            "feedback": dataclasses.asdict(self.config.feedback),
+        }
+
+    def hand_info(self) -> dict[str, Any]:
+        try:
+            stats = dict(self.hand.stats())
+        except Exception as exc:
+            stats = {"error": repr(exc)}
+        stats.setdefault("kind", getattr(self.hand, "kind", "?"))
+        if self.simulated:
+            stats["plant"] = dataclasses.asdict(self.plant)
+        return stats
+
+    def emg_info(self) -> dict[str, Any]:
+        try:
+            stats = dict(self.emg.stats())
+        except Exception as exc:
+            stats = {"error": repr(exc)}
+        stats.setdefault("kind", getattr(self.emg, "kind", "?"))
+        stats["settable"] = self.emg_settable
+        return stats

@@ -1,0 +1,346 @@
+"""The FastAPI application factory: ``create_app(settings)`` assembles, the lifespan runs.
+
+The app is a list of :class:`Component` s — a router and/or a service with a lifecycle.
+The lifespan builds the :class:`~controller.runtime.console.Console` (hand, EMG source,
+control loop), starts each service in order, then opens the devices and starts the loop;
+shutdown stops the services in reverse, then the loop and the devices.
+Adding a feature is one line in :data:`COMPONENTS` (or the ``components`` argument)::
+
+    Component("trials", trials.router, service=trials.make_service)
+
+A service factory takes the :class:`~server.deps.AppContext` and returns an object with
+``start()`` and ``stop()`` (plain or ``async``; optionally ``stats()`` for ``/api/health``), or
+``None`` to stay out; routes reach it with ``server.deps.get_service(ctx, name)``.
+"""
+
+from __future__ import annotations
+
+import gc
+import importlib
+import inspect
+import logging
+import sys
+from collections.abc import AsyncIterator, Callable, Sequence
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from fastapi import APIRouter, FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from controller.core.feedback import FeedbackParams
+from controller.core.setpoint import SetpointParams
+from controller.plant.contact import ContactParams
+from controller.plant.true_plant import TruePlantParams
+from controller.runtime.console import Console, ConsoleConfig
+from controller.runtime.factory import make_emg, make_hand
+from controller.runtime.supervisor import SafetyLimits
+from server import ws
+from server.deps import AppContext, jsonable
+from server.routes import commands, controller, health, state
+from server.settings import Settings
+
+logger = logging.getLogger(__name__)
+
+WEB_DIST = Path(__file__).resolve().parent.parent / "web" / "dist"
+MAX_BODY_BYTES = 64 * 1024
+"""Largest HTTP request body, bytes (413 beyond)."""
+
+ServiceFactory = Callable[[AppContext], Any]
+
+
+@dataclass(frozen=True)
+class Component:
+    """A router and/or a service (see the module docstring)."""
+
+    name: str
+    router: APIRouter | None = None
+    service: ServiceFactory | None = None
+
+
+def make_scene(ctx: AppContext) -> Any:
+    """The viser 3D view fed from the latest sample, or ``None`` if disabled (port 0)."""
+    if ctx.settings.viser_port == 0:
+        return None
+    try:
+        scene_mod = importlib.import_module("server.scene")
+    except ModuleNotFoundError as exc:
+        if exc.name != "server.scene":
+            raise
+        logger.warning("server.scene is missing: no 3D view")
+        return None
+    return _SceneService(scene_mod, ctx)
+
+
+class _SceneService:
+    """``HandScene`` plus its ``SceneFeeder`` as one service."""
+
+    def __init__(self, scene_mod: Any, ctx: AppContext) -> None:
+        console = ctx.console
+        self.scene = scene_mod.HandScene(
+            ctx.settings.host,
+            ctx.settings.viser_port,
+            full_scale_grip_nmm=console.config.feedback.full_scale_nmm,
+        )
+
+        def object_info() -> tuple[str, float]:
+            contact = console.plant.contact
+            if not console.simulated:
+                return "none", contact.contact_rad
+            return contact.kind, contact.contact_rad
+
+        self.feeder = scene_mod.SceneFeeder(self.scene, console.ring.latest, object_info)
+
+    def start(self) -> None:
+        self.scene.start()
+        self.feeder.start()
+
+    def stop(self) -> None:
+        self.feeder.stop()
+        self.scene.stop()
+
+    def stats(self) -> dict[str, object]:
+        return dict(self.feeder.stats())
+
+
+COMPONENTS: tuple[Component, ...] = (
+    Component("health", health.router),
+    Component("state", state.router),
+    Component("commands", commands.router),
+    Component("controller", controller.router),
+    Component("telemetry", ws.router, service=ws.make_hub),
+    Component("scene", service=make_scene),
+)
+
+
+def console_config(settings: Settings) -> ConsoleConfig:
+    """The console's configuration from the server settings."""
+    return ConsoleConfig(
+        rate_hz=settings.rate_hz,
+        spin_s=settings.spin_s,
+        epsilon=settings.epsilon,
+        rho=settings.rho,
+        setpoint=SetpointParams(
+            gain_nmm=settings.setpoint_gain_nmm,
+            offset_nmm=settings.setpoint_offset_nmm,
+            mode=settings.setpoint_mode,
+        ),
+        feedback=FeedbackParams(),
+        limits=SafetyLimits(
+            torque_limit_nmm=settings.torque_limit_nmm,
+            grip_limit_nmm=settings.grip_limit_nmm,
+            grip_trip_nmm=settings.grip_trip_nmm,
+            theta_min_rad=settings.theta_min_rad,
+            theta_max_rad=settings.theta_max_rad,
+            joint_margin_rad=settings.joint_margin_rad,
+            alpha_slew_nmm_per_s=settings.alpha_slew_nmm_per_s,
+            watchdog_s=settings.watchdog_s,
+            emg_timeout_s=settings.emg_timeout_s,
+            emg_stale_action=settings.emg_stale_action,
+        ),
+        ring_capacity=settings.ring_capacity,
+        rt_priority=settings.loop_rt_priority,
+    )
+
+
+def build_console(settings: Settings) -> Console:
+    """Hand, EMG source and loop from the settings (devices built, not opened)."""
+    plant = TruePlantParams(
+        theta_min_rad=settings.theta_min_rad,
+        theta_max_rad=settings.theta_max_rad,
+        contact=ContactParams(
+            kind=settings.object_kind,
+            contact_rad=settings.object_contact_rad,
+            stiffness_nmm_per_rad=settings.object_stiffness_nmm_per_rad,
+            damping_nmms_per_rad=settings.object_damping_nmms_per_rad,
+        ),
+    )
+    hand = make_hand(settings.hand, plant=plant, seed=settings.seed, dt_s=settings.dt_s)
+    emg = make_emg(settings.emg)
+    return Console(hand, emg, console_config(settings), plant=plant)
+
+
+async def _maybe_await(result: Any) -> None:
+    if inspect.isawaitable(result):
+        await result
+
+
+def create_app(
+    settings: Settings,
+    *,
+    components: Sequence[Component] = COMPONENTS,
+    console_factory: Callable[[Settings], Console] = build_console,
+) -> FastAPI:
+    """The console's FastAPI app. Nothing starts until the lifespan runs.
+
+    Parameters
+    ----------
+    settings : Settings
+        Server settings.
+    components : sequence of Component
+        Routers and services, in start order.
+    console_factory : callable
+        Builds the console at start-up (tests inject fakes).
+    """
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        try:
+            console = console_factory(settings)
+        except Exception as exc:
+            app.state.startup_error = str(exc)
+            raise
+        previous_switch = sys.getswitchinterval()
+        # The loop thread needs the GIL every tick: a short switch interval bounds how long
+        # the event loop can hold it (CPython's default is 5 ms, five ticks).
+        sys.setswitchinterval(settings.gil_switch_interval_s)
+        ctx = AppContext(settings=settings, console=console)
+        started: list[tuple[str, Any]] = []
+        try:
+            # Services first, then the devices and the loop together: starting a service
+            # (viser builds its scene) can hold the GIL for tens of ms, which would trip the
+            # loop's watchdog, and a serial hand switches itself off when no torque arrives
+            # within its own watchdog (100 ms) after the handshake.
+            for component in components:
+                if component.service is None:
+                    continue
+                service = component.service(ctx)
+                if service is None:
+                    continue
+                await _maybe_await(service.start())
+                started.append((component.name, service))
+                ctx.services[component.name] = service
+            # A full collection of the ~200k start-up objects (numba, scipy, viser) holds the
+            # GIL for 50-800 ms: a loop stall. Freezing them leaves the collector only the
+            # objects made while serving.
+            gc.collect()
+            gc.freeze()
+            try:
+                console.start()
+            except Exception as exc:
+                app.state.startup_error = str(exc)  # e.g. a serial hand that does not answer
+                raise
+            app.state.ctx = ctx
+            logger.info(
+                "console on http://%s:%d (hand %s, emg %s)",
+                settings.host,
+                settings.port,
+                settings.hand,
+                settings.emg,
+            )
+            yield
+        finally:
+            app.state.ctx = None
+            for name, service in reversed(started):
+                try:
+                    await _maybe_await(service.stop())
+                except Exception:
+                    logger.exception("stopping %s failed", name)
+            console.stop()
+            gc.unfreeze()
+            sys.setswitchinterval(previous_switch)
+
+    app = FastAPI(
+        title="myohand",
+        summary="Bio-feedback console for a myoelectric hand with sensorless force control",
+        version="0.1.0",
+        lifespan=lifespan,
+    )
+    app.state.ctx = None
+    app.state.settings = settings
+    app.state.startup_error = None
+    for component in components:
+        if component.router is not None:
+            app.include_router(component.router)
+    if settings.allowed_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=list(settings.allowed_origins),
+            allow_methods=["GET", "PUT", "POST"],
+            allow_headers=["Authorization", "Content-Type"],
+        )
+    app.add_middleware(BodySizeLimit, max_bytes=MAX_BODY_BYTES)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    _mount_web(app, settings.web_dir or WEB_DIST)
+    return app
+
+
+async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
+    """422 with FastAPI's usual body, made JSON-safe (a NaN input is echoed as null)."""
+    errors = exc.errors() if isinstance(exc, RequestValidationError) else [str(exc)]
+    return JSONResponse({"detail": jsonable(jsonable_encoder(errors))}, status_code=422)
+
+
+def _mount_web(app: FastAPI, web_dir: Path) -> None:
+    if (web_dir / "index.html").is_file():
+        app.mount("/", StaticFiles(directory=web_dir, html=True), name="web")
+        return
+
+    @app.get("/", include_in_schema=False)
+    def web_missing() -> HTMLResponse:
+        return HTMLResponse(
+            "<!doctype html><html><head><title>myohand</title></head><body>"
+            "<h1>myohand: the operator page is not built</h1>"
+            f"<p>No <code>{web_dir}/index.html</code>. Run <code>make web</code> (npm) and "
+            "restart <code>myohand serve</code>. The API is up: "
+            '<a href="/docs">/docs</a>, <a href="/api/health">/api/health</a>.</p>'
+            "</body></html>",
+            status_code=503,
+        )
+
+
+class BodySizeLimit:
+    """Refuse HTTP request bodies above ``max_bytes`` with 413 (declared or streamed)."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        for key, value in scope.get("headers", ()):
+            if key == b"content-length" and value.isdigit() and int(value) > self.max_bytes:
+                await _reject_413(send, self.max_bytes)
+                return
+        seen = 0
+
+        async def limited() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.max_bytes:
+                    raise _TooLarge()
+            return message
+
+        try:
+            await self.app(scope, limited, send)
+        except _TooLarge:
+            await _reject_413(send, self.max_bytes)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+async def _reject_413(send: Send, max_bytes: int) -> None:
+    body = f'{{"detail":"request body larger than {max_bytes} bytes"}}'.encode()
+    await send(
+        {
+            "type": "http.response.start",
+            "status": 413,
+            "headers": [
+                (b"content-type", b"application/json"),
+                (b"content-length", b"%d" % len(body)),
+            ],
+        }
+    )
+    await send({"type": "http.response.body", "body": body})

@@ -1,0 +1,95 @@
+"""``myohand serve``: the operator console (FastAPI + the control loop + the viser view).
+
+Options override the ``MYOHAND_*`` environment (see ``server.settings.Settings``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from typing import Any
+
+from pydantic import ValidationError
+
+from server.commands import UsageError
+
+WS_MAX_SIZE_BYTES = 64 * 1024
+"""uvicorn closes a websocket with 1009 on a message beyond this (smaller ones are checked
+by the app against ``ws_max_message_bytes``)."""
+
+
+def add_parser(sub: Any) -> None:
+    """Register ``serve`` on the CLI's subparsers."""
+    p = sub.add_parser(
+        "serve",
+        help="run the operator console",
+        description="Run the operator console: http://HOST:PORT (page and API), viser on "
+        "VISER_PORT, the control loop on its own thread.",
+    )
+    p.add_argument("--host", help="interface to listen on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="HTTP port (default 8000)")
+    p.add_argument("--viser-port", type=int, help="viser 3D view port (default 8080; 0 = off)")
+    p.add_argument("--hand", help="'sim' (default) or 'serial://DEVICE'")
+    p.add_argument("--emg", help="EMG source: 'slider' (default), 'lsl:NAME', 'brainflow:...'")
+    p.add_argument("--data-dir", help="where trials are stored (default ./data)")
+    p.add_argument("--rate-hz", type=float, help="control loop rate, Hz (default 1000)")
+    p.add_argument("--token", help="token for state changes (required beyond loopback)")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.set_defaults(run=run)
+
+
+def settings_from_args(args: argparse.Namespace) -> Any:
+    """``Settings`` from the environment with the given options on top (``UsageError`` if bad)."""
+    from server.settings import Settings
+
+    overrides = {
+        key: getattr(args, key, None)
+        for key in ("host", "port", "viser_port", "hand", "emg", "data_dir", "rate_hz", "token")
+    }
+    try:
+        return Settings(**{k: v for k, v in overrides.items() if v is not None})
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or 'settings'}: {e['msg']}" for e in exc.errors()
+        )
+        raise UsageError(problems) from None
+
+
+def run(args: argparse.Namespace) -> int:
+    """Serve until interrupted; exit code 1 if the console cannot start."""
+    import uvicorn
+
+    from controller.runtime.factory import make_emg
+    from server.app import create_app
+
+    settings = settings_from_args(args)
+    try:
+        make_emg(settings.emg)  # refuse a bad EMG URL before anything starts
+    except ValueError as exc:
+        raise UsageError(f"--emg: {exc}") from None
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    try:
+        app = create_app(settings)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    config = uvicorn.Config(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=args.log_level,
+        ws_max_size=WS_MAX_SIZE_BYTES,
+        lifespan="on",
+    )
+    server = uvicorn.Server(config)
+    try:
+        server.run()
+    except SystemExit as exc:  # uvicorn exits 3 when the lifespan (or the bind) fails
+        logging.getLogger(__name__).debug("uvicorn exited with %s", exc.code)
+    if not server.started:
+        reason = getattr(app.state, "startup_error", None) or "see the log above"
+        print(f"myohand serve: error: the console did not start: {reason}", file=sys.stderr)
+        return 1
+    return 0

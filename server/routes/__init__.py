@@ -1,0 +1,1 @@
+"""One router per file; ``server.app`` includes them (``trials`` is added by its own package)."""

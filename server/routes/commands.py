@@ -1,0 +1,122 @@
+"""Operator commands: EMG level, release / grasp, e-stop / reset, simulated object and plant.
+
+Every body is a pydantic model with ``extra="forbid"`` and finite, bounded numbers, so a bad
+request gets a 422 naming the field and never reaches the control loop. A request that does
+not apply to this console (a plant change on a serial hand, a level for a device EMG source)
+gets a 409 with the reason.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, HTTPException, Response, status
+from pydantic import BaseModel, ConfigDict, Field, Strict
+
+from controller.devices.emg.slider import MAX_LEVEL
+from controller.plant.contact import ContactParams
+from controller.runtime.console import NotSupported
+from server.deps import ConsoleDep, OperatorDep, jsonable, problem_responses, unprocessable
+
+router = APIRouter(
+    tags=["commands"],
+    dependencies=[OperatorDep],
+    responses=problem_responses(401, 409, 413, 503),
+)
+
+Number = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+
+
+class _Body(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class EmgLevel(_Body):
+    """The slider's EMG level ``E`` (0 at rest, 1 at the calibrated maximum)."""
+
+    level: Annotated[Number, Field(ge=0.0, le=MAX_LEVEL)]
+
+
+class ObjectBody(_Body):
+    """The simulated object (DESIGN.md §3)."""
+
+    kind: Literal["none", "sponge", "rigid"] = "sponge"
+    contact_rad: Annotated[Number, Field(ge=0.0, le=3.2)] = 0.35
+    stiffness_nmm_per_rad: Annotated[Number, Field(gt=0.0, le=1e7)] | None = None
+    damping_nmms_per_rad: Annotated[Number, Field(ge=0.0, le=1e4)] = 0.2
+
+
+class PlantBody(_Body):
+    """True spring and damping of the simulated hand relative to the model (mismatch)."""
+
+    k_scale: Annotated[Number, Field(gt=0.0, le=100.0)] = 1.0
+    c_scale: Annotated[Number, Field(gt=0.0, le=100.0)] = 1.0
+
+
+def _conflict(exc: Exception) -> HTTPException:
+    return HTTPException(status.HTTP_409_CONFLICT, str(exc))
+
+
+@router.put("/api/emg", status_code=204, summary="Set the slider's EMG level")
+def put_emg(body: EmgLevel, console: ConsoleDep) -> Response:
+    """Set ``E``; with the default set point, level 1.0 gives ``alpha = -150`` N·mm."""
+    try:
+        console.set_emg_level(body.level)
+    except NotSupported as exc:
+        raise _conflict(exc) from exc
+    except ValueError as exc:
+        raise unprocessable(str(exc)) from exc
+    return Response(status_code=204)
+
+
+@router.post("/api/release", summary="Open the hand")
+def release(console: ConsoleDep) -> dict[str, Any]:
+    """The set point goes to the release level (the hand opens) until a grasp."""
+    console.release(wait=True)
+    return {"released": console.loop.setpoint.released}
+
+
+@router.post("/api/grasp", summary="End a release")
+def grasp(console: ConsoleDep) -> dict[str, Any]:
+    """The set point follows the EMG level again."""
+    console.grasp(wait=True)
+    return {"released": console.loop.setpoint.released}
+
+
+@router.post("/api/estop", summary="Emergency stop (latched)")
+def estop(console: ConsoleDep) -> dict[str, Any]:
+    """Torque off at the next tick; stays off until ``POST /api/reset``."""
+    console.estop("operator (REST)")
+    return jsonable(console.safety())
+
+
+@router.post("/api/reset", summary="Clear a latched trip")
+def reset(console: ConsoleDep) -> dict[str, Any]:
+    """Explicit recovery: the controller restarts bumplessly from zero torque."""
+    console.reset(wait=True)
+    return jsonable(console.safety())
+
+
+@router.put("/api/object", summary="Change the simulated object")
+def put_object(body: ObjectBody, console: ConsoleDep) -> dict[str, Any]:
+    """409 on a serial hand."""
+    try:
+        contact = ContactParams(**body.model_dump())
+        console.set_object(contact)
+    except NotSupported as exc:
+        raise _conflict(exc) from exc
+    except ValueError as exc:
+        raise unprocessable(str(exc)) from exc
+    return body.model_dump()
+
+
+@router.put("/api/plant", summary="Set the simulated hand's model mismatch")
+def put_plant(body: PlantBody, console: ConsoleDep) -> dict[str, Any]:
+    """409 on a serial hand."""
+    try:
+        console.set_plant(body.k_scale, body.c_scale)
+    except NotSupported as exc:
+        raise _conflict(exc) from exc
+    except ValueError as exc:
+        raise unprocessable(str(exc)) from exc
+    return body.model_dump()

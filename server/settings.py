@@ -1,0 +1,123 @@
+"""Server settings (pydantic-settings, environment prefix ``MYOHAND_``).
+
+Built by ``myohand serve`` (or a test) and passed to :func:`server.app.create_app`; nothing
+creates settings at import time. Every field can be set from the environment, e.g.
+``MYOHAND_PORT=9000`` or ``MYOHAND_HAND=serial:///dev/ttyACM0``.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import math
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Everything ``myohand serve`` can be told; defaults are the paper's set-up.
+
+    Units are in the field names; see DESIGN.md §2.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="MYOHAND_", extra="forbid", frozen=True)
+
+    # network
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    viser_port: int = Field(default=8080, ge=0, le=65535, description="0 disables the 3D view")
+    token: str | None = Field(default=None, description="bearer token for state-changing requests")
+    allowed_origins: tuple[str, ...] = Field(
+        default=(), description="extra Origins allowed on /ws (same-origin is always allowed)"
+    )
+
+    # devices
+    hand: str = Field(default="sim", description="'sim' or 'serial://DEVICE'")
+    emg: str = Field(default="slider", description="'slider' or a source URL for the EMG factory")
+    data_dir: Path = Path("./data")
+    web_dir: Path | None = Field(default=None, description="built page (default: web/dist)")
+
+    # loop
+    rate_hz: float = Field(default=1000.0, gt=0, le=20000)
+    spin_s: float = Field(default=2e-4, ge=0, le=0.01, description="busy-wait before each deadline")
+    gil_switch_interval_s: float = Field(
+        default=5e-5, gt=0, le=0.01, description="sys.setswitchinterval while the loop runs"
+    )
+    loop_rt_priority: int = Field(
+        default=0, ge=0, le=99, description="SCHED_FIFO priority of the loop, 0 = off"
+    )
+    seed: int = 0
+
+    # simulated object and plant
+    object_kind: Literal["none", "sponge", "rigid"] = "sponge"
+    object_contact_rad: float = 0.35
+    object_stiffness_nmm_per_rad: float = Field(default=300.0, gt=0)
+    object_damping_nmms_per_rad: float = Field(default=0.2, ge=0)
+
+    # controller (eq. 4 and 6) and set point (eq. 37)
+    epsilon: float = Field(default=0.00408, gt=0)
+    rho: float = Field(default=0.015, gt=0)
+    setpoint_gain_nmm: float = -50.0
+    setpoint_offset_nmm: float = -100.0
+    setpoint_mode: Literal["proportional", "integrating"] = "proportional"
+
+    # telemetry
+    ws_frame_hz: float = Field(default=50.0, gt=0, le=1000)
+    ws_status_hz: float = Field(default=2.0, gt=0, le=50)
+    ws_queue_frames: int = Field(default=100, ge=2, le=100000, description="per-client queue")
+    ws_max_message_bytes: int = Field(default=4096, ge=64, le=1 << 20)
+    ring_capacity: int = Field(default=1 << 16, ge=1024, le=1 << 24)
+
+    # safety (controller.runtime.supervisor.SafetyLimits)
+    torque_limit_nmm: float = Field(default=400.0, gt=0)
+    grip_limit_nmm: float = Field(default=300.0, gt=0)
+    grip_trip_nmm: float = Field(default=450.0, gt=0)
+    theta_min_rad: float = 0.0
+    theta_max_rad: float = 1.6
+    joint_margin_rad: float = Field(default=0.05, ge=0)
+    alpha_slew_nmm_per_s: float = Field(default=5000.0, gt=0)
+    watchdog_s: float = Field(default=0.05, gt=0)
+    emg_timeout_s: float = Field(default=0.25, gt=0)
+    emg_stale_action: Literal["hold", "release"] = "hold"
+
+    @field_validator("*", mode="after")
+    @classmethod
+    def _finite(cls, value: object) -> object:
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError("must be finite")
+        return value
+
+    @field_validator("hand")
+    @classmethod
+    def _hand_url(cls, value: str) -> str:
+        if value != "sim" and not value.startswith("serial://"):
+            raise ValueError(f"hand must be 'sim' or 'serial://DEVICE', got {value!r}")
+        if value.startswith("serial://") and not value[len("serial://") :]:
+            raise ValueError("hand 'serial://' needs a device, e.g. serial:///dev/ttyACM0")
+        return value
+
+    @model_validator(mode="after")
+    def _token_beyond_loopback(self) -> Settings:
+        if not self.is_loopback and not self.token:
+            raise ValueError(
+                f"host {self.host!r} is not a loopback address: set a token (MYOHAND_TOKEN) "
+                "before listening beyond this machine"
+            )
+        return self
+
+    @property
+    def is_loopback(self) -> bool:
+        """Whether :attr:`host` only accepts connections from this machine."""
+        if self.host == "localhost":
+            return True
+        try:
+            return ipaddress.ip_address(self.host).is_loopback
+        except ValueError:
+            return False
+
+    @property
+    def dt_s(self) -> float:
+        """Loop period, s."""
+        return 1.0 / self.rate_hz
