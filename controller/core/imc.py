@@ -327,6 +327,14 @@ def _imc_core(
     nz = z.shape[0]
     ix = 6 * m
     iz = 6 * m + n
+    for j in range(2 * m):
+        if not math.isfinite(work[j]):
+            # A bad measurement or set point must not poison the state: hold z, output zero
+            # torque and no estimate. The caller detects the bad input itself (the loop's
+            # sensor check) and restarts the controller bumplessly afterwards.
+            for k in range(2 * m, 6 * m):
+                work[k] = 0.0
+            return
     for i in range(n):
         acc = 0.0
         for j in range(m):
@@ -372,7 +380,8 @@ def imc_step(
 
     ``y`` is the measured output (rad), ``ref`` the force set point ``alpha`` (N·mm, Fig. 2)
     or the position reference ``r`` (rad, Fig. 1), ``u_limit_nmm`` the torque saturation.
-    Hot path: runs on the control thread, allocates nothing.
+    A non-finite ``y`` or ``ref`` returns ``(0.0, 0.0)`` and leaves ``z`` unchanged (never
+    NaN in the state). Hot path: runs on the control thread, allocates nothing.
     """
     Ad, Bd, Cd, Dd, F, Cinv, work = arrays
     work[0] = y
@@ -393,7 +402,9 @@ def imc_step_vector(
 ) -> None:
     """One tick for ``m`` inputs: fills ``u_out`` and ``xi_hat_out`` (m,), updates ``z``.
 
-    Every torque channel saturates at ``±u_limit_nmm``. Hot path, allocates nothing.
+    Every torque channel saturates at ``±u_limit_nmm``. Any non-finite ``y`` or ``ref`` gives
+    zero torque and estimate on every channel and leaves ``z`` unchanged. Hot path, allocates
+    nothing.
     """
     Ad, Bd, Cd, Dd, F, Cinv, work = arrays
     m = F.shape[0]

@@ -44,6 +44,15 @@ SP_SLEW = 9
 SP_REGRASP = 10
 N_SP_PARAMS = 11
 
+#: Largest accepted magnitude of ``gain_nmm``, ``offset_nmm`` and ``release_nmm``, N·mm
+#: (10 N·m, far beyond the hand); it keeps ``gain_nmm * E + offset_nmm`` finite.
+MAX_TORQUE_NMM = 1.0e4
+#: Largest accepted ``e_max`` and threshold magnitude (EMG level units).
+MAX_LEVEL = 1.0e3
+#: Largest accepted ramp rate, 1/s, and slew rate, N·mm/s.
+MAX_RATE_PER_S = 1.0e6
+MAX_SLEW_NMM_PER_S = 1.0e12
+
 # State vector layout.
 SS_E = 0  # E after the mode (integrated or clamped input)
 SS_ALPHA = 1  # last alpha, N·mm
@@ -60,18 +69,22 @@ class SetpointParams:
     Parameters
     ----------
     gain_nmm, offset_nmm : float
-        ``alpha = gain_nmm * E + offset_nmm``, N·mm (-50, -100).
+        ``alpha = gain_nmm * E + offset_nmm``, N·mm (-50, -100; magnitude <= 1e4).
     mode : {"proportional", "integrating"}
     rise_per_s, fall_per_s : float
-        Ramp rates of the integrated ``E``, 1/s (> 0).
+        Ramp rates of the integrated ``E``, 1/s (0 < rate <= 1e6).
     threshold_on, threshold_off : float
-        Input levels that start the ramp up / down, ``threshold_off <= threshold_on``.
+        Input levels that start the ramp up / down, ``threshold_off <= threshold_on``
+        (magnitude <= 1e3).
     e_max : float
-        Largest ``E`` (> 0, 2).
+        Largest ``E`` (0 < e_max <= 1e3, 2).
     release_nmm : float
-        ``alpha`` while released, N·mm (> 0 opens the hand, 50).
+        ``alpha`` while released, N·mm (> 0 opens the hand, 50; magnitude <= 1e4).
     max_slew_nmm_per_s : float
-        Largest rate of change of ``alpha``, N·mm/s (> 0).
+        Largest rate of change of ``alpha``, N·mm/s (0 < slew <= 1e12).
+
+    The bounds keep every ``alpha`` finite for every input (no overflow of
+    ``gain_nmm * E + offset_nmm``); errors name the field.
     regrasp_on_emg : bool
         Whether a fresh contraction ends a release.
     """
@@ -89,11 +102,30 @@ class SetpointParams:
     regrasp_on_emg: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("gain_nmm", "offset_nmm", "threshold_on", "threshold_off", "release_nmm"):
-            _finite(name, getattr(self, name))
-        for name in ("rise_per_s", "fall_per_s", "e_max", "max_slew_nmm_per_s"):
-            if _finite(name, getattr(self, name)) <= 0.0:
+        bounds = {
+            "gain_nmm": MAX_TORQUE_NMM,
+            "offset_nmm": MAX_TORQUE_NMM,
+            "release_nmm": MAX_TORQUE_NMM,
+            "threshold_on": MAX_LEVEL,
+            "threshold_off": MAX_LEVEL,
+        }
+        for name, bound in bounds.items():
+            if abs(_finite(name, getattr(self, name))) > bound:
+                raise ValueError(
+                    f"{name} must be in [{-bound:g}, {bound:g}], got {getattr(self, name)!r}"
+                )
+        positive = {
+            "rise_per_s": MAX_RATE_PER_S,
+            "fall_per_s": MAX_RATE_PER_S,
+            "e_max": MAX_LEVEL,
+            "max_slew_nmm_per_s": MAX_SLEW_NMM_PER_S,
+        }
+        for name, bound in positive.items():
+            value = _finite(name, getattr(self, name))
+            if value <= 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+            if value > bound:
+                raise ValueError(f"{name} must be <= {bound:g}, got {getattr(self, name)!r}")
         if self.mode not in ("proportional", "integrating"):
             raise ValueError(f"mode must be 'proportional' or 'integrating', got {self.mode!r}")
         if self.threshold_off > self.threshold_on:

@@ -3,6 +3,14 @@
 ``design_imc`` accepts any square (m inputs, m outputs), controllable, observable,
 minimum-phase ``(A, B, C)`` whose decoupling matrix is nonsingular, and refuses anything else
 with a :class:`~controller.design.types.DesignError` naming the parameter and the reason.
+
+Bounds: ``epsilon`` in ``[EPSILON_MIN, EPSILON_MAX]`` = [1e-6, 1e3] and ``rho`` in
+``[RHO_MIN_S, RHO_MAX_S]`` = [1e-6, 1e3] s. Outside them the numbers of the design stop
+meaning anything in float64: ``C^T C / eps^2`` overflows the Riccati equation as ``eps -> 0``,
+and ``Q``'s feed-through ``~ 1 / rho^d`` and its poles ``-1 / rho`` make ``A_e`` so
+ill-conditioned that its eigenvalues (the stability verdict) are noise. A failure of the
+numerics inside the bounds (a Riccati or eigenvalue solver that does not converge, an overflow)
+is also a ``DesignError`` naming ``epsilon`` and ``rho``, never a numpy exception.
 ``Q`` is the right inverse ``Sigma_bar_f Q = diag((rho s + 1)^(-d_i))``; see
 :mod:`controller.design.inverse` for why (the left form of eq. 6 is only guaranteed proper
 for SISO/diagonal plants, where both coincide).
@@ -24,6 +32,10 @@ from controller.design.types import DesignError, ImcDesign, Matrix
 from controller.plant.hand import HandModel
 
 __all__ = [
+    "EPSILON_MAX",
+    "EPSILON_MIN",
+    "RHO_MAX_S",
+    "RHO_MIN_S",
     "DesignError",
     "ImcDesign",
     "approximate_inverse",
@@ -34,6 +46,16 @@ __all__ = [
     "relative_degrees",
     "validate_plant",
 ]
+
+#: Accepted range of the LQR weight ``epsilon`` (eq. 5); see the module docstring.
+EPSILON_MIN = 1e-6
+EPSILON_MAX = 1e3
+#: Accepted range of the inverse-filter time constant ``rho`` (eq. 6), s.
+RHO_MIN_S = 1e-6
+RHO_MAX_S = 1e3
+
+#: What numpy/scipy raise when extreme (but accepted) numbers defeat them.
+NUMERIC_ERRORS = (np.linalg.LinAlgError, ValueError, ArithmeticError)
 
 #: Zeros with real part above ``-ZERO_MARGIN * scale`` count as closed right half-plane.
 ZERO_MARGIN = 1e-9
@@ -128,24 +150,53 @@ def design_imc(A: object, B: object, C: object, *, epsilon: float, rho: float) -
     Raises
     ------
     DesignError
-        For ``epsilon <= 0``, ``rho <= 0``, NaN/inf anywhere, inconsistent shapes, a non-square,
-        uncontrollable, unobservable or non-minimum-phase plant, or a singular decoupling
-        matrix; the message names the parameter.
+        For ``epsilon`` or ``rho`` not finite and > 0 or outside their bounds (module
+        docstring), NaN/inf anywhere, inconsistent shapes, a non-square, uncontrollable,
+        unobservable or non-minimum-phase plant, a singular decoupling matrix, or numerics that
+        fail (Riccati, eigenvalues, overflow); the message names the parameter and the reason.
     """
-    eps = _positive("epsilon", epsilon)
-    rho_s = _positive("rho", rho)
+    eps = _within("epsilon", _positive("epsilon", epsilon), EPSILON_MIN, EPSILON_MAX, "")
+    rho_s = _within("rho", _positive("rho", rho), RHO_MIN_S, RHO_MAX_S, " s")
     a, b, c = validate_plant(A, B, C)
-    # Relative degrees and the decoupling matrix are invariant under state feedback, so they
-    # are checked on the plant first: a singular one also makes the zero computation meaningless.
-    check_decoupling(a, b, c)
-    _check_minimum_phase(a, b, c)
-    f_eps = lqr_gain(a, b, c, eps)
-    a_f = a + b @ f_eps
-    degrees = relative_degrees(a_f, b, c)
-    q = approximate_inverse(a_f, b, c, rho_s)
+    where = f"epsilon {eps:g}, rho {rho_s:g} s"
+    try:
+        # Overflow/invalid are checked below as non-finite results, with a clear message.
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            # Relative degrees and the decoupling matrix are invariant under state feedback,
+            # so they are checked on the plant first: a singular one also makes the zero
+            # computation meaningless.
+            check_decoupling(a, b, c)
+            _check_minimum_phase(a, b, c)
+            f_eps = lqr_gain(a, b, c, eps)
+            a_f = a + b @ f_eps
+            degrees = relative_degrees(a_f, b, c)
+            q = approximate_inverse(a_f, b, c, rho_s)
+    except DesignError:
+        raise
+    except NUMERIC_ERRORS as exc:
+        raise DesignError(f"{where}: the design cannot be computed ({exc})") from exc
+    parts = {"F_eps": f_eps, "A_f": a_f, "Q.A": q.A, "Q.B": q.B, "Q.C": q.C, "Q.D": q.D}
+    bad = [name for name, value in parts.items() if not np.all(np.isfinite(value))]
+    if bad:
+        raise DesignError(
+            f"{where}: the design is numerically ill-conditioned ({', '.join(bad)} overflow); "
+            "move epsilon or rho towards the paper's 0.00408 and 0.015 s"
+        )
     return ImcDesign(
         A=a, B=b, C=c, epsilon=eps, rho=rho_s, F_eps=f_eps, A_f=a_f, Q=q, relative_degrees=degrees
     )
+
+
+def _within(name: str, value: float, lo: float, hi: float, unit: str) -> float:
+    """``value`` if ``lo <= value <= hi``, else a ``DesignError`` naming ``name`` and why."""
+    if lo <= value <= hi:
+        return value
+    why = (
+        "so small that the design is numerically ill-conditioned"
+        if value < lo
+        else "so large that the design is numerically meaningless"
+    )
+    raise DesignError(f"{name} must be in [{lo:g}, {hi:g}]{unit}, got {value!r} ({why})")
 
 
 def hand_design(

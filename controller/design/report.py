@@ -38,7 +38,7 @@ from controller.design.transfer import (
     loop_gain_hinf_control,
     model_sigma_f,
 )
-from controller.design.types import ImcDesign, Matrix
+from controller.design.types import DesignError, ImcDesign, Matrix
 from controller.plant.hand import HandModel
 
 __all__ = ["design_report", "format_report"]
@@ -71,7 +71,32 @@ def design_report(
         and ``estimation_bias``.
     contact_stiffnesses_nmm_per_rad : sequence of float
         Stiffnesses ``K`` of a linear contact ``xi = -K y`` for the stability sweep.
+
+    Raises
+    ------
+    DesignError
+        If the numerics fail (an eigenvalue or linear solve that does not converge, an
+        overflow); the message names ``epsilon`` and ``rho``, never a numpy exception.
     """
+    try:
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            return _design_report(design, true_plant, contact_stiffnesses_nmm_per_rad)
+    except DesignError as exc:
+        if str(exc).startswith("epsilon "):
+            raise
+        raise DesignError(f"epsilon {design.epsilon:g}, rho {design.rho:g} s: {exc}") from exc
+    except (np.linalg.LinAlgError, ValueError, ArithmeticError) as exc:
+        raise DesignError(
+            f"epsilon {design.epsilon:g}, rho {design.rho:g} s: the design report cannot be "
+            f"computed, the design is numerically ill-conditioned ({exc!r})"
+        ) from exc
+
+
+def _design_report(
+    design: ImcDesign,
+    true_plant: TruePlant | None,
+    contact_stiffnesses_nmm_per_rad: Sequence[float],
+) -> dict[str, object]:
     m = design.n_inputs
     aug = augmented_system(design)
     verdict = classify(aug.A_e, expected_integrators=m)

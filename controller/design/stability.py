@@ -15,9 +15,10 @@ from dataclasses import dataclass
 
 import control
 import numpy as np
+import scipy.linalg
 
 from controller.design.structures import with_contact
-from controller.design.types import Matrix
+from controller.design.types import DesignError, Matrix
 
 #: An eigenvalue with ``|lambda| <= ZERO_TOL * max(1, max |lambda|)`` counts as 0.
 ZERO_TOL = 1e-8
@@ -40,9 +41,27 @@ class StabilityClass:
 
 
 def classify(A: Matrix, expected_integrators: int = 0) -> StabilityClass:
-    """Classify ``A`` (N, N), allowing ``expected_integrators`` semisimple zero eigenvalues."""
+    """Classify ``A`` (N, N), allowing ``expected_integrators`` semisimple zero eigenvalues.
+
+    ``A`` is balanced first (a diagonal similarity, ``scipy.linalg.matrix_balance``): the
+    eigenvalues and the rank are those of ``A``, but a small ``rho`` scales the blocks of
+    ``A_e`` by up to ``1 / rho^2``, and unbalanced the rank test at ``ZERO_TOL`` would count
+    genuine small singular values as zero (a stable loop reported as not semisimple).
+
+    Raises
+    ------
+    DesignError
+        If ``A`` has non-finite entries or the eigenvalue solver fails.
+    """
     A = np.asarray(A, dtype=float)
-    eig = np.linalg.eigvals(A)
+    if not np.all(np.isfinite(A)):
+        raise DesignError("the closed-loop matrix has NaN or infinite entries (ill-conditioned)")
+    try:
+        if A.size:
+            A, _scale = scipy.linalg.matrix_balance(A, permute=False)
+        eig = np.linalg.eigvals(A)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise DesignError(f"the closed-loop eigenvalues cannot be computed ({exc})") from exc
     scale = max(1.0, float(np.max(np.abs(eig)))) if eig.size else 1.0
     at_zero = np.abs(eig) <= ZERO_TOL * scale
     n_zero = int(np.sum(at_zero))

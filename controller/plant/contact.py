@@ -26,12 +26,24 @@ RIGID_STIFFNESS_NMM_PER_RAD = 1.0e5
 """Stiffness of a rigid object (and of the hard stops) when none is given, N·mm/rad."""
 
 
-def _check_finite(name: str, value: object, *, minimum: float, strict: bool) -> None:
+CONTACT_RAD_RANGE = (-10.0, 10.0)
+"""Accepted contact angles, rad (the same range as the hard stops)."""
+STIFFNESS_MAX_NMM_PER_RAD = 1.0e8
+"""Largest accepted object stiffness, N·mm/rad (1000 x a rigid object)."""
+DAMPING_MAX_NMMS_PER_RAD = 1.0e5
+"""Largest accepted object damping, N·mm·s/rad."""
+
+
+def _check_finite(
+    name: str, value: object, *, minimum: float, strict: bool, maximum: float = math.inf
+) -> None:
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
     if value < minimum or (strict and value == minimum):
         relation = ">" if strict else ">="
         raise ValueError(f"{name} must be {relation} {minimum:g}, got {value!r}")
+    if value > maximum:
+        raise ValueError(f"{name} must be <= {maximum:g}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -43,12 +55,12 @@ class ContactParams:
     kind : {"none", "sponge", "rigid"}
         Contact model.
     contact_rad : float
-        Angle ``theta_c`` at which the fingers touch the object, rad (0.35).
+        Angle ``theta_c`` at which the fingers touch the object, rad (-10 .. 10, 0.35).
     stiffness_nmm_per_rad : float or None
-        Object stiffness ``k_o``, N·mm/rad (> 0). ``None``: 300 for a sponge, 1e5 for a
-        rigid object.
+        Object stiffness ``k_o``, N·mm/rad (0 < k_o <= 1e8). ``None``: 300 for a sponge, 1e5
+        for a rigid object.
     damping_nmms_per_rad : float
-        Object damping ``c_o``, N·mm·s/rad (>= 0, 0.2).
+        Object damping ``c_o``, N·mm·s/rad (0 .. 1e5, 0.2).
     """
 
     kind: ContactKind = "sponge"
@@ -59,12 +71,23 @@ class ContactParams:
     def __post_init__(self) -> None:
         if self.kind not in CONTACT_KINDS:
             raise ValueError(f"kind must be one of {', '.join(CONTACT_KINDS)}, got {self.kind!r}")
-        _check_finite("contact_rad", self.contact_rad, minimum=-math.inf, strict=False)
+        lo, hi = CONTACT_RAD_RANGE
+        _check_finite("contact_rad", self.contact_rad, minimum=lo, strict=False, maximum=hi)
         if self.stiffness_nmm_per_rad is not None:
             _check_finite(
-                "stiffness_nmm_per_rad", self.stiffness_nmm_per_rad, minimum=0.0, strict=True
+                "stiffness_nmm_per_rad",
+                self.stiffness_nmm_per_rad,
+                minimum=0.0,
+                strict=True,
+                maximum=STIFFNESS_MAX_NMM_PER_RAD,
             )
-        _check_finite("damping_nmms_per_rad", self.damping_nmms_per_rad, minimum=0.0, strict=False)
+        _check_finite(
+            "damping_nmms_per_rad",
+            self.damping_nmms_per_rad,
+            minimum=0.0,
+            strict=False,
+            maximum=DAMPING_MAX_NMMS_PER_RAD,
+        )
 
     @property
     def effective_stiffness_nmm_per_rad(self) -> float:

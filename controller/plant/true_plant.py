@@ -66,11 +66,34 @@ STOP_STIFFNESS_NMM_PER_RAD = RIGID_STIFFNESS_NMM_PER_RAD
 
 _MAX_SEGMENTS = 8  # regime changes handled per tick; the last segment ignores boundaries
 
+SCALE_RANGE = (0.2, 5.0)
+"""Accepted ``k_scale`` / ``c_scale``: a true plant 5x softer to 5x stiffer (or less/more
+damped) than the model is already far beyond any identification error; outside it the
+mismatch means nothing physical, and near 0 the massless plant has no spring or no damping
+(its time constant ``c / k`` divides by zero)."""
+THETA_RANGE_RAD = (-10.0, 10.0)
+"""Accepted hard-stop angles, rad (a finger turns well under a revolution)."""
+TORQUE_LIMIT_MAX_NMM = 1.0e5
+"""Largest accepted motor torque saturation, N·mm (100 N·m, far beyond any finger motor)."""
+COUNTS_PER_RAD_MAX = 1.0e9
+"""Largest accepted encoder resolution, counts/rad."""
+COULOMB_MAX_NMM = 1.0e4
+"""Largest accepted Coulomb friction, N·mm."""
+NOISE_MAX_RAD = 1.0
+"""Largest accepted encoder noise standard deviation, rad."""
+
 
 def _finite(name: str, value: object) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
     return float(value)
+
+
+def _in_range(name: str, value: object, lo: float, hi: float, unit: str = "") -> float:
+    out = _finite(name, value)
+    if not lo <= out <= hi:
+        raise ValueError(f"{name} must be in [{lo:g}, {hi:g}]{unit}, got {value!r}")
+    return out
 
 
 @dataclass(frozen=True)
@@ -80,17 +103,19 @@ class TruePlantParams:
     Parameters
     ----------
     k_scale, c_scale : float
-        True spring and damping relative to the model's ``HandModel`` (model mismatch), > 0.
+        True spring and damping relative to the model's ``HandModel`` (model mismatch),
+        in ``SCALE_RANGE`` = [0.2, 5].
     theta_min_rad, theta_max_rad : float
-        Open and closed hard stops, rad (0 and 1.6), ``theta_min_rad < theta_max_rad``.
+        Open and closed hard stops, rad (0 and 1.6), ``theta_min_rad < theta_max_rad``, both
+        in ``THETA_RANGE_RAD`` = [-10, 10].
     torque_limit_nmm : float
-        Motor torque saturation, N·mm (> 0, 600).
+        Motor torque saturation, N·mm (0 < limit <= 1e5, 600).
     encoder_counts_per_rad : float
-        Encoder resolution, counts/rad; 0 means no quantisation.
+        Encoder resolution, counts/rad (0 .. 1e9); 0 means no quantisation.
     coulomb_nmm : float
-        Coulomb friction torque, N·mm (>= 0).
+        Coulomb friction torque, N·mm (0 .. 1e4).
     noise_rad : float
-        Standard deviation of the seeded Gaussian encoder noise, rad (>= 0).
+        Standard deviation of the seeded Gaussian encoder noise, rad (0 .. 1).
     delay_ticks : int
         Sensor delay in ticks (0 .. 10000).
     contact : ContactParams
@@ -109,14 +134,16 @@ class TruePlantParams:
     contact: ContactParams = field(default_factory=ContactParams)
 
     def __post_init__(self) -> None:
-        for name in ("k_scale", "c_scale", "torque_limit_nmm"):
-            if _finite(name, getattr(self, name)) <= 0.0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("encoder_counts_per_rad", "coulomb_nmm", "noise_rad"):
-            if _finite(name, getattr(self, name)) < 0.0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
-        lo = _finite("theta_min_rad", self.theta_min_rad)
-        hi = _finite("theta_max_rad", self.theta_max_rad)
+        for name in ("k_scale", "c_scale"):
+            _in_range(name, getattr(self, name), *SCALE_RANGE)
+        if _finite("torque_limit_nmm", self.torque_limit_nmm) <= 0.0:
+            raise ValueError(f"torque_limit_nmm must be > 0, got {self.torque_limit_nmm!r}")
+        _in_range("torque_limit_nmm", self.torque_limit_nmm, 0.0, TORQUE_LIMIT_MAX_NMM, " N·mm")
+        _in_range("encoder_counts_per_rad", self.encoder_counts_per_rad, 0.0, COUNTS_PER_RAD_MAX)
+        _in_range("coulomb_nmm", self.coulomb_nmm, 0.0, COULOMB_MAX_NMM, " N·mm")
+        _in_range("noise_rad", self.noise_rad, 0.0, NOISE_MAX_RAD, " rad")
+        lo = _in_range("theta_min_rad", self.theta_min_rad, *THETA_RANGE_RAD, " rad")
+        hi = _in_range("theta_max_rad", self.theta_max_rad, *THETA_RANGE_RAD, " rad")
         if not lo < hi:
             raise ValueError(f"theta_max_rad ({hi}) must be > theta_min_rad ({lo})")
         d = self.delay_ticks
@@ -278,11 +305,12 @@ def plant_advance(
 ) -> None:
     """Advance the true plant by one tick of ``dt_s`` with ``torque_nmm`` held (ZOH).
 
-    Saturates the torque, integrates exactly per regime, then updates the external torque
-    and the measured angle. Hot path: runs on the control thread, allocates nothing.
+    Saturates the torque (a non-finite one counts as 0), integrates exactly per regime, then
+    updates the external torque and the measured angle. Hot path: runs on the control
+    thread, allocates nothing.
     """
     limit = p[P_TORQUE_LIMIT]
-    tau = min(max(torque_nmm, -limit), limit)
+    tau = min(max(torque_nmm, -limit), limit) if math.isfinite(torque_nmm) else 0.0
     s[S_TAU] = tau
     theta = s[S_THETA]
     theta_dot = 0.0

@@ -11,10 +11,15 @@ short ``sleep(0)`` yields until it passes (Linux's timer slack makes a plain sle
 late). Clock and sleep are injected; tests drive :meth:`ControlLoop.run_ticks` with a fake
 clock and ``spin_s=0``.
 
-Per tick: drain the mailbox -> ``hand.read()`` -> EMG poll (EMG watchdog) -> set point
-(target limits) -> controller step (``force_step``) -> supervisor (torque bounds, trips) ->
-``hand.write`` (or ``hand.disable`` while tripped) -> ``hand.advance(dt)`` -> ring append ->
-watchdog heartbeat.
+Per tick: drain the mailbox -> ``hand.read()`` -> sensor check -> EMG poll (EMG watchdog) ->
+set point (target limits) -> controller step (``force_step``) -> supervisor (torque bounds,
+trips) -> ``hand.write`` (or ``hand.disable`` while tripped) -> ``hand.advance(dt)`` -> ring
+append -> watchdog heartbeat.
+
+A bad angle (non-finite, or beyond the joint limits by more than ``sensor_margin_rad``) trips
+``sensor`` and the controller step is skipped that tick (zero torque, the estimate held), so
+NaN never enters the controller state; the first good reading afterwards restarts the
+controller bumplessly from it, and :class:`~controller.runtime.mailbox.Reset` clears the trip.
 """
 
 from __future__ import annotations
@@ -46,7 +51,7 @@ from controller.core.setpoint import (
     setpoint_release,
     setpoint_step,
 )
-from controller.design.types import ImcDesign
+from controller.design.types import DesignError, ImcDesign
 from controller.devices.base import EmgSource, Hand, HandStatus
 from controller.plant.true_plant import (
     TruePlantParams,
@@ -76,17 +81,47 @@ logger = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class ActiveController:
-    """A checked design with its discrete controller (swapped in as one unit)."""
+    """A checked design with its discrete controller (swapped in as one unit).
+
+    Raises
+    ------
+    ValueError
+        If the controller is not a single-input Fig. 2 force controller.
+    DesignError
+        If the discrete controller has non-finite matrices or is unstable at its tick
+        (spectral radius of ``Ad`` >= 1); the message names ``epsilon``, ``rho`` and the tick.
+    """
 
     design: ImcDesign
     controller: DiscreteForceController
 
     def __post_init__(self) -> None:
-        if self.controller.structure != "fig2" or self.controller.n_inputs != 1:
+        ctrl = self.controller
+        if ctrl.structure != "fig2" or ctrl.n_inputs != 1:
             raise ValueError("the loop runs a single-input Fig. 2 force controller")
-        radius = float(np.max(np.abs(np.linalg.eigvals(self.controller.Ad))))
+        where = (
+            f"epsilon {self.design.epsilon:g}, rho {self.design.rho:g} s at the tick "
+            f"{ctrl.dt_s:g} s"
+        )
+        bad = [
+            name
+            for name, m in (("Ad", ctrl.Ad), ("Bd", ctrl.Bd), ("Cd", ctrl.Cd), ("Dd", ctrl.Dd))
+            if not np.all(np.isfinite(m))
+        ]
+        if bad:
+            raise DesignError(
+                f"{where}: the discrete controller has non-finite entries in {', '.join(bad)} "
+                "(the design is too extreme for this tick)"
+            )
+        try:
+            radius = float(np.max(np.abs(np.linalg.eigvals(ctrl.Ad))))
+        except np.linalg.LinAlgError as exc:
+            raise DesignError(f"{where}: the discrete controller's poles failed ({exc})") from exc
         if not radius < 1.0:
-            raise ValueError(f"discrete controller is unstable (spectral radius {radius:.6f} >= 1)")
+            raise DesignError(
+                f"{where}: the discrete controller is unstable (spectral radius {radius:.6f} "
+                ">= 1); the design is too fast for this tick: raise rho or epsilon, or the rate"
+            )
 
 
 class _Timing:
@@ -309,6 +344,8 @@ class ControlLoop:
         self.last_theta_rad = 0.0
         self.last_alpha_nmm = 0.0
         self.hand_faults = 0
+        self.sensor_faults = 0
+        self._sensor_bad = False
         self.tick_errors = 0
         self._disabled = False
         self.pacer = Pacer(self.dt_s, clock=clock, sleep=sleep, spin_s=self.spin_s)
@@ -353,6 +390,11 @@ class ControlLoop:
     @property
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def controller_state(self) -> NDArray[np.float64]:
+        """A copy of the controller state ``z`` (diagnostics and tests; not the hot path)."""
+        return self._z.copy()
 
     @property
     def active(self) -> ActiveController:
@@ -437,38 +479,51 @@ class ControlLoop:
 
         reading = self.hand.read()
         theta = reading.theta_rad
-        if not math.isfinite(theta):
-            # Never feed NaN into the controller state; the supervisor trips on the status.
+        sensor_ok = sup.check_sensor(theta)
+        if not sensor_ok:
+            # Never feed a bad angle to the controller: hold the last good one for the record
+            # and skip the controller step below (its state stays as it was).
+            self.sensor_faults += 1
+            self._sensor_bad = True
             theta = self.last_theta_rad
+        elif self._sensor_bad:
+            # The first good reading after bad ones: the held state is stale (y_prev, the
+            # observer without its inputs), so restart from this reading at zero torque.
+            self._sensor_bad = False
+            if self._pending_restart is None:
+                self._pending_restart = (self._active, 0.0)
         emg = self.emg.poll(now)
         level = sup.filter_emg(emg.level, emg.age_s)
         if sup.emg_release and not self.setpoint.released:
             self.setpoint.release()
         alpha = sup.filter_alpha(self.setpoint.step(level), dt)
 
-        if (reading.status is not HandStatus.OK or theta != reading.theta_rad) and not sup.tripped:
+        if reading.status is not HandStatus.OK and not sup.tripped:
             self.hand_faults += 1
             sup.trip(
                 "hand",
                 f"hand reports {reading.status.value} {', '.join(reading.faults)}".rstrip(),
             )
-        if self._first_tick:
+        if self._first_tick and sensor_ok:
             self._first_tick = False
             if theta != 0.0 and self._pending_restart is None:
                 # The zero state is the hand at rest at theta = 0; anywhere else start
                 # bumplessly from zero torque.
                 self._pending_restart = (self._active, 0.0)
-        if self._pending_restart is not None:
-            self._complete_restart(theta, alpha)
-        u_cmd, xi_hat = force_step(
-            self._arrays, self._z, theta, alpha, self.supervisor.limits.torque_limit_nmm
-        )
-        u = sup.filter_torque(u_cmd, theta, xi_hat)
-        if u != u_cmd:
-            # The observer model must see the torque the motor really gets (estimate stays
-            # honest): z_next is linear in v_applied with the column Bd[:, 2].
-            np.multiply(self._bd_v, u - u_cmd, out=self._dz)
-            np.add(self._z, self._dz, out=self._z)
+        if sensor_ok:
+            if self._pending_restart is not None:
+                self._complete_restart(theta, alpha)
+            u_cmd, xi_hat = force_step(
+                self._arrays, self._z, theta, alpha, self.supervisor.limits.torque_limit_nmm
+            )
+            u = sup.filter_torque(u_cmd, theta, xi_hat)
+            if u != u_cmd:
+                # The observer model must see the torque the motor really gets (estimate
+                # stays honest): z_next is linear in v_applied with the column Bd[:, 2].
+                np.multiply(self._bd_v, u - u_cmd, out=self._dz)
+                np.add(self._z, self._dz, out=self._z)
+        else:
+            u, xi_hat = 0.0, self.last_xi_hat_nmm  # tripped: torque off, estimate held
         level_fb, step = self.feedback.step(xi_hat)
         if sup.tripped:
             if not self._disabled:
@@ -593,6 +648,7 @@ class ControlLoop:
             "ticks": self.ticks,
             "overruns": self.overruns,
             "hand_faults": self.hand_faults,
+            "sensor_faults": self.sensor_faults,
             "tick_errors": self.tick_errors,
             "realtime": self.rt_active,
             "t_s": self.ticks * self.dt_s,

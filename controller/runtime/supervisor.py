@@ -2,6 +2,11 @@
 
 What it enforces, in the order the loop applies it each tick:
 
+0. Sensor check — a measured angle that is not finite (a broken encoder, a corrupt frame) or
+   further than ``sensor_margin_rad`` beyond the joint limits (physically impossible: the hard
+   stops are there) latches a ``sensor`` trip before the controller sees it
+   (:meth:`SafetySupervisor.check_sensor`); the loop then skips the controller step, so its
+   state is not poisoned, and restarts it bumplessly from the next good reading.
 1. EMG watchdog — an EMG reading older than ``emg_timeout_s`` (or non-finite) is stale; the
    supervisor then *holds* the last good level or *releases* the hand (``emg_stale_action``).
 2. Target limits — ``alpha`` is clamped to ``[-grip_limit_nmm, +grip_limit_nmm]`` and its rate
@@ -13,6 +18,13 @@ What it enforces, in the order the loop applies it each tick:
    estimated grip ``|xi_hat|`` above ``grip_trip_nmm``, and the loop watchdog
    (:class:`LoopWatchdog`, a separate thread that disables the hand when the loop's heartbeat is
    older than ``watchdog_s``).
+
+Why ``watchdog_s = 0.1`` s by default: the watchdog must catch a loop that has really stopped
+(a deadlock, a crashed device call), not scheduler noise. On a shared 2-core machine start-up
+and heavy load (50 telemetry clients competing for the GIL) stall the loop thread for 66-88 ms
+now and then; 50 ms tripped spuriously. 0.1 s is still 100 ticks at 1 kHz, and the same as the
+serial hand's own firmware watchdog (0.1 s), which stops the motor on the hand itself whatever
+the host does; a shorter host watchdog adds nothing the firmware does not already give.
 
 Every trip, clear and limit entry is an event on the :class:`~controller.runtime.events.EventBus`
 (limit events are throttled per cause).
@@ -54,13 +66,17 @@ class SafetyLimits:
     alpha_slew_nmm_per_s : float
         Largest rate of change of ``alpha``, N·mm/s.
     watchdog_s : float
-        Largest age of the loop heartbeat before the hand is disabled, s.
+        Largest age of the loop heartbeat before the hand is disabled, s (0.1; see the module
+        docstring for why).
     emg_timeout_s : float
         Largest age of an EMG reading before it is stale, s.
     emg_stale_action : {"hold", "release"}
         What a stale EMG stream does: hold the last good level, or release the hand.
     limit_event_interval_s : float
         Shortest interval between two limit events of the same cause, s.
+    sensor_margin_rad : float
+        How far beyond ``[theta_min_rad, theta_max_rad]`` a measured angle may be before it
+        counts as a broken sensor (a ``sensor`` trip), rad (> 0, 0.5).
     """
 
     torque_limit_nmm: float = 400.0
@@ -70,10 +86,11 @@ class SafetyLimits:
     theta_max_rad: float = 1.6
     joint_margin_rad: float = 0.05
     alpha_slew_nmm_per_s: float = 5000.0
-    watchdog_s: float = 0.05
+    watchdog_s: float = 0.1
     emg_timeout_s: float = 0.25
     emg_stale_action: EmgStaleAction = "hold"
     limit_event_interval_s: float = 1.0
+    sensor_margin_rad: float = 0.5
 
     def __post_init__(self) -> None:
         positive = (
@@ -83,6 +100,7 @@ class SafetyLimits:
             "alpha_slew_nmm_per_s",
             "watchdog_s",
             "emg_timeout_s",
+            "sensor_margin_rad",
         )
         for name in positive:
             value = getattr(self, name)
@@ -213,6 +231,32 @@ class SafetySupervisor:
         }
 
     # ----------------------------------------------------------------- control thread
+    def check_sensor(self, theta_rad: float) -> bool:
+        """Whether the measured angle is usable; trips ``sensor`` if not. Hot path.
+
+        Usable: finite and within ``sensor_margin_rad`` of ``[theta_min_rad, theta_max_rad]``.
+        """
+        lim = self.limits
+        margin = lim.sensor_margin_rad
+        if (
+            math.isfinite(theta_rad)
+            and lim.theta_min_rad - margin <= theta_rad <= lim.theta_max_rad + margin
+        ):
+            return True
+        if not math.isfinite(theta_rad):
+            why = "is not finite (broken encoder or corrupt reading)"
+        else:
+            why = (
+                f"is outside the physical range [{lim.theta_min_rad - margin:g}, "
+                f"{lim.theta_max_rad + margin:g}] rad (joint limits +/- {margin:g} rad)"
+            )
+        self.trip(
+            "sensor",
+            f"sensor fault: measured angle {theta_rad!r} rad {why}; hand disabled",
+            theta_rad=theta_rad if math.isfinite(theta_rad) else None,
+        )
+        return False
+
     def begin_tick(self, t_s: float, alpha_nmm: float | None = None) -> None:
         """Note the control time of this tick (used to stamp events). Hot path."""
         self._t_s = t_s

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from controller.core.feedback import FeedbackMap, FeedbackParams
 
@@ -41,3 +45,22 @@ def test_steps_round_to_the_nearest_with_hysteresis() -> None:
 def test_bad_parameters_name_the_field(kwargs: dict, field: str) -> None:
     with pytest.raises(ValueError, match=field):
         FeedbackParams(**kwargs)
+
+
+@settings(max_examples=150, deadline=None, derandomize=True, database=None)
+@given(
+    full_scale=st.floats(5e-324, 1e300),
+    n_steps=st.integers(1, 100),
+    xs=st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=1, max_size=100),
+)
+def test_any_estimate_gives_a_level_in_0_1(full_scale: float, n_steps: int, xs: list) -> None:
+    # A non-finite xi_hat is level 0 (documented): a broken estimate never buzzes full scale.
+    fb = FeedbackMap(FeedbackParams(full_scale_nmm=full_scale, n_steps=n_steps, hysteresis=0.0))
+    for x in xs:
+        level, step = fb.step(x)
+        assert math.isfinite(level) and 0.0 <= level <= 1.0
+        assert 0 <= step <= n_steps
+        if not math.isfinite(x):
+            assert level == 0.0
+        else:
+            assert level == min(abs(x) / full_scale, 1.0)

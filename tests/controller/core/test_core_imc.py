@@ -280,3 +280,37 @@ def test_bad_tick_names_dt(dt: float) -> None:
 def test_live_wrapper_refuses_a_bad_limit() -> None:
     with pytest.raises(ValueError, match="u_limit_nmm"):
         ImcController(discretise_force_controller(hand_design(), DT), u_limit_nmm=0.0)
+
+
+# --------------------------------------------------------------- bad inputs (issue 6)
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+@pytest.mark.parametrize("which", ["y", "ref"])
+def test_a_non_finite_input_leaves_the_state_untouched(which: str, bad: float) -> None:
+    # Regression: a NaN angle used to return NaN and leave z NaN until a reset.
+    ctrl = discretise_force_controller(hand_design(), DT)
+    arrays, z = ctrl.arrays(), ctrl.initial_state()
+    for _ in range(200):
+        force_step(arrays, z, 0.3, -150.0, 600.0)
+    before = z.copy()
+    y, ref = (bad, -150.0) if which == "y" else (0.3, bad)
+    u, xi_hat = force_step(arrays, z, y, ref, 600.0)
+    assert (u, xi_hat) == (0.0, 0.0)
+    assert np.array_equal(z, before)
+    # The next good tick is the one the controller would have computed without the bad one.
+    z_ref = before.copy()
+    expected = force_step(ctrl.arrays(), z_ref, 0.3, -150.0, 600.0)
+    assert force_step(arrays, z, 0.3, -150.0, 600.0) == expected
+    assert np.array_equal(z, z_ref)
+
+
+def test_vector_step_with_a_non_finite_channel_holds_every_channel() -> None:
+    A = np.diag([-1.0, -2.0])
+    design = design_imc(A, np.eye(2), np.eye(2), epsilon=0.05, rho=0.02)
+    ctrl = discretise_force_controller(design, DT)
+    arrays, z = ctrl.arrays(), ctrl.initial_state()
+    u, xi = np.zeros(2), np.zeros(2)
+    imc_step_vector(arrays, z, np.array([0.1, 0.2]), np.array([-1.0, -2.0]), 50.0, u, xi)
+    before = z.copy()
+    imc_step_vector(arrays, z, np.array([0.1, np.nan]), np.array([-1.0, -2.0]), 50.0, u, xi)
+    assert np.array_equal(z, before)
+    assert np.array_equal(u, [0.0, 0.0]) and np.array_equal(xi, [0.0, 0.0])

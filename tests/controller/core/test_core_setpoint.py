@@ -2,9 +2,20 @@
 
 from __future__ import annotations
 
-import pytest
+import math
 
-from controller.core.setpoint import SetpointMap, SetpointParams
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from controller.core.setpoint import (
+    MAX_LEVEL,
+    MAX_RATE_PER_S,
+    MAX_SLEW_NMM_PER_S,
+    MAX_TORQUE_NMM,
+    SetpointMap,
+    SetpointParams,
+)
 
 DT = 0.001
 
@@ -77,3 +88,65 @@ def test_slew_limit_bounds_the_rate_of_alpha() -> None:
 def test_bad_parameters_name_the_field(kwargs: dict, field: str) -> None:
     with pytest.raises(ValueError, match=field):
         SetpointParams(**kwargs)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"gain_nmm": -1e308}, "gain_nmm"),  # was accepted: alpha = -inf at E = 2
+        ({"offset_nmm": 1e5}, "offset_nmm"),
+        ({"release_nmm": 1e300}, "release_nmm"),
+        ({"e_max": 1e306}, "e_max"),
+        ({"rise_per_s": 1e300}, "rise_per_s"),
+        ({"threshold_on": 1e9}, "threshold_on"),
+        ({"max_slew_nmm_per_s": 1e300}, "max_slew_nmm_per_s"),
+    ],
+)
+def test_magnitudes_that_overflow_are_refused(kwargs: dict, field: str) -> None:
+    with pytest.raises(ValueError, match=rf"^{field} must be"):
+        SetpointParams(**kwargs)
+
+
+BOUNDED = st.builds(
+    SetpointParams,
+    gain_nmm=st.floats(-MAX_TORQUE_NMM, MAX_TORQUE_NMM),
+    offset_nmm=st.floats(-MAX_TORQUE_NMM, MAX_TORQUE_NMM),
+    mode=st.sampled_from(["proportional", "integrating"]),
+    rise_per_s=st.floats(1e-3, MAX_RATE_PER_S),
+    fall_per_s=st.floats(1e-3, MAX_RATE_PER_S),
+    threshold_on=st.just(MAX_LEVEL),
+    threshold_off=st.floats(-MAX_LEVEL, MAX_LEVEL),
+    e_max=st.floats(1e-3, MAX_LEVEL),
+    release_nmm=st.floats(-MAX_TORQUE_NMM, MAX_TORQUE_NMM),
+    max_slew_nmm_per_s=st.floats(1e-3, MAX_SLEW_NMM_PER_S),
+    regrasp_on_emg=st.booleans(),
+)
+
+
+@settings(max_examples=150, deadline=None, derandomize=True, database=None)
+@given(
+    params=BOUNDED,
+    levels=st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=1, max_size=100),
+)
+def test_any_accepted_parameters_and_any_level_give_a_finite_target(
+    params: SetpointParams, levels: list[float]
+) -> None:
+    # Non-finite levels count as 0 (rest, documented in setpoint_step); extremes of every
+    # accepted parameter keep alpha finite and within the reach of eq. 37 and the release.
+    sp = SetpointMap(params, dt_s=0.001)
+    ends = (params.offset_nmm, params.offset_nmm + params.gain_nmm * params.e_max)
+    lo, hi = min(*ends, params.release_nmm), max(*ends, params.release_nmm)
+    for k, level in enumerate(levels):
+        if k == len(levels) // 2:
+            sp.release()
+        alpha = sp.step(level)
+        assert math.isfinite(alpha), (level, alpha)
+        assert lo - 1e-9 * (1 + abs(lo)) <= alpha <= hi + 1e-9 * (1 + abs(hi))
+        assert 0.0 <= sp.e_level <= params.e_max
+
+
+def test_a_non_finite_level_is_rest() -> None:
+    sp = SetpointMap(SetpointParams())
+    assert sp.step(1.0) == pytest.approx(-150.0)
+    sp2 = SetpointMap(SetpointParams())
+    assert [sp2.step(x) for x in (math.nan, math.inf, -math.inf)] == [-100.0, -100.0, -100.0]

@@ -9,7 +9,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.design import design_imc, design_report, format_report, hand_design
+from controller.design import (
+    design_imc,
+    design_report,
+    fig2_closed_loop,
+    format_report,
+    hand_design,
+)
 from controller.plant.hand import HandModel
 
 RHO = 0.015
@@ -158,3 +164,31 @@ def test_format_report(report: dict, mismatched: dict) -> None:
         assert needle in text, needle
     text = format_report(mismatched)
     assert "mismatched true plant" in text and "UNSTABLE" in text
+
+
+@pytest.mark.parametrize("rho", [1e-3, 1e-4, 1e-6])
+def test_a_fast_inverse_filter_is_still_reported_stable(rho: float) -> None:
+    # Regression: A_e's blocks scale like 1/rho^2, and the unbalanced rank test counted a
+    # genuine small singular value as zero, so rho <= 1e-3 s was reported "not semisimple".
+    # Independent check: python-control's poles of the Fig. 2 loop with xi as an input.
+    design = hand_design(rho=rho)
+    report = design_report(design)
+    poles = np.sort_complex(np.asarray(fig2_closed_loop(design).poles()))
+    scale = float(np.max(np.abs(poles)))
+    at_zero = np.abs(poles) <= 1e-8 * scale
+    assert int(at_zero.sum()) == 1  # the IMC integrator
+    assert np.all(poles[~at_zero].real < 0.0)
+    assert report["stable"] is True
+    assert report["integrator_modes"] == 1
+
+
+def test_report_numerics_failing_is_a_design_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    import controller.design.report as report_module
+    from controller.design import DesignError
+
+    def fail(*_args: object, **_kwargs: object) -> object:
+        raise np.linalg.LinAlgError("Array must not contain infs or NaNs")
+
+    monkeypatch.setattr(report_module, "augmented_system", fail)
+    with pytest.raises(DesignError, match=r"^epsilon 0.00408, rho 0.015 s: .*ill-conditioned"):
+        design_report(hand_design())

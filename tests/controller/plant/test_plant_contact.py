@@ -50,3 +50,17 @@ def test_settled_angle_is_contact_plus_alpha_over_stiffness() -> None:
 def test_bad_contact_names_the_field(kwargs: dict, field: str) -> None:
     with pytest.raises(ValueError, match=field):
         ContactParams(**kwargs)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"stiffness_nmm_per_rad": 1e300}, "stiffness_nmm_per_rad"),
+        ({"damping_nmms_per_rad": 1e300}, "damping_nmms_per_rad"),
+        ({"contact_rad": 1e300}, "contact_rad"),
+        ({"contact_rad": -11.0}, "contact_rad"),
+    ],
+)
+def test_contact_values_beyond_the_physical_range_are_refused(kwargs: dict, field: str) -> None:
+    with pytest.raises(ValueError, match=rf"^{field} must be"):
+        ContactParams(**kwargs)

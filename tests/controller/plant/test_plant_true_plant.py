@@ -6,7 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
+from scipy.optimize import brentq
 
 from controller.plant import (
     ContactParams,
@@ -18,7 +21,7 @@ from controller.plant import (
     plant_advance,
     plant_reset,
 )
-from controller.plant.true_plant import S_MEAS, S_TAU, S_THETA, S_XI
+from controller.plant.true_plant import S_MEAS, S_TAU, S_THETA, S_XI, SCALE_RANGE
 
 K = 6.0  # 2 k r^2, N·mm/rad
 D = 27.5  # 2 c r^2, N·mm·s/rad
@@ -199,3 +202,114 @@ def test_bad_parameters_name_the_field(kwargs: dict, field: str) -> None:
 def test_rng_seed_must_be_an_integer() -> None:
     with pytest.raises(ValueError, match="seed"):
         new_rng(1.5)  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------- accepted ranges (issue 6)
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"k_scale": 5e-324}, "k_scale"),  # was accepted: every tick divided by zero
+        ({"c_scale": 5e-324}, "c_scale"),
+        ({"k_scale": 0.19}, "k_scale"),
+        ({"c_scale": 5.01}, "c_scale"),
+        ({"k_scale": 100.0}, "k_scale"),
+        ({"torque_limit_nmm": 1e300}, "torque_limit_nmm"),
+        ({"encoder_counts_per_rad": 1e300}, "encoder_counts_per_rad"),
+        ({"coulomb_nmm": 1e300}, "coulomb_nmm"),
+        ({"noise_rad": 1e10}, "noise_rad"),
+        ({"theta_min_rad": -1e300}, "theta_min_rad"),
+        ({"theta_max_rad": 1e300}, "theta_max_rad"),
+    ],
+)
+def test_values_outside_the_physical_range_are_refused(kwargs: dict, field: str) -> None:
+    with pytest.raises(ValueError, match=rf"^{field} must be"):
+        TruePlantParams(**kwargs)
+
+
+def test_the_scale_bounds_themselves_are_accepted() -> None:
+    lo, hi = SCALE_RANGE
+    assert (lo, hi) == (0.2, 5.0)
+    for k_scale, c_scale in ((lo, hi), (hi, lo)):
+        TruePlantParams(k_scale=k_scale, c_scale=c_scale)
+
+
+CONTACTS = st.builds(
+    ContactParams,
+    kind=st.sampled_from(["none", "sponge", "rigid"]),
+    contact_rad=st.floats(-10.0, 10.0),
+    stiffness_nmm_per_rad=st.none() | st.floats(5e-324, 1e8),
+    damping_nmms_per_rad=st.floats(0.0, 1e5),
+)
+TORQUES = st.floats(-2e5, 2e5) | st.sampled_from([math.nan, math.inf, -math.inf])
+
+
+@st.composite
+def accepted_plants(draw: st.DrawFn) -> tuple[TruePlantParams, float]:
+    t_min = draw(st.floats(-10.0, 9.9))
+    t_max = draw(st.floats(t_min + 1e-3, 10.0))
+    params = TruePlantParams(
+        k_scale=draw(st.floats(*SCALE_RANGE)),
+        c_scale=draw(st.floats(*SCALE_RANGE)),
+        theta_min_rad=t_min,
+        theta_max_rad=t_max,
+        torque_limit_nmm=draw(st.floats(1e-3, 1e5)),
+        encoder_counts_per_rad=draw(st.sampled_from([0.0, 1.0, 4096.0 / math.pi, 1e9])),
+        coulomb_nmm=draw(st.floats(0.0, 1e4)),
+        noise_rad=draw(st.floats(0.0, 1.0)),
+        delay_ticks=draw(st.integers(0, 20)),
+        contact=draw(CONTACTS),
+    )
+    return params, draw(st.floats(t_min, t_max))
+
+
+def _static_angle(params: TruePlantParams, tau_nmm: float) -> float:
+    """Where the hand settles under a held torque (independent: brentq on the torque balance).
+
+    The net torque is strictly decreasing in theta (every spring pushes back), so the root
+    is unique; a first-order plant approaches it monotonically and never overshoots.
+    """
+    c = params.contact
+    k_obj, t_c = c.effective_stiffness_nmm_per_rad, c.contact_rad
+    k_stop = 1e5
+
+    def net(theta: float) -> float:
+        out = tau_nmm - K * params.k_scale * theta
+        if c.kind != "none" and theta > t_c:
+            out -= k_obj * (theta - t_c)
+        if theta < params.theta_min_rad:
+            out += k_stop * (params.theta_min_rad - theta)
+        if theta > params.theta_max_rad:
+            out -= k_stop * (theta - params.theta_max_rad)
+        return out
+
+    return float(brentq(net, -1e12, 1e12, xtol=1e-14, rtol=1e-14))
+
+
+@settings(max_examples=200, deadline=None, derandomize=True, database=None)
+@given(plant=accepted_plants(), torques=st.lists(TORQUES, min_size=200, max_size=200))
+def test_any_accepted_plant_stays_finite_and_within_the_stops(
+    plant: tuple[TruePlantParams, float], torques: list[float]
+) -> None:
+    # Whatever the torques, theta stays between the start and the angles the hand settles at
+    # under the full torque each way (the stops' reach, an object pressing on them included).
+    params, theta0 = plant
+    p, s, rng = make(params, theta0)
+    limit = params.torque_limit_nmm
+    lo = min(theta0, _static_angle(params, -limit))
+    hi = max(theta0, _static_angle(params, limit))
+    tol = 1e-9 * (1.0 + max(abs(lo), abs(hi)))
+    for tau in torques:
+        plant_advance(p, s, rng, tau, DT)
+        theta = s[S_THETA]
+        assert math.isfinite(theta) and math.isfinite(s[S_XI]) and math.isfinite(s[S_MEAS])
+        assert lo - tol <= theta <= hi + tol, (theta, lo, hi)
+        assert abs(s[S_TAU]) <= limit
+
+
+def test_a_non_finite_torque_counts_as_zero() -> None:
+    params = TruePlantParams(contact=ContactParams(kind="none"))
+    p, s, rng = make(params, 0.5)
+    plant_advance(p, s, rng, math.nan, DT)
+    assert s[S_TAU] == 0.0
+    # Free decay of the return spring over one tick: theta = 0.5 exp(-K/D dt).
+    assert s[S_THETA] == pytest.approx(0.5 * math.exp(-K / D * DT), rel=1e-12)

@@ -7,6 +7,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
+from re import search as re_search
 from typing import Any
 
 import numpy as np
@@ -279,8 +280,21 @@ def test_active_controller_refuses_an_unstable_discretisation() -> None:
     design = hand_design()
     ctrl = discretise_force_controller(design, 1e-3)
     unstable = dataclasses.replace(ctrl, Ad=ctrl.Ad * 1.5)
-    with pytest.raises(ValueError, match="unstable"):
+    # A DesignError (so the console answers 422) naming the design and the tick.
+    with pytest.raises(
+        DesignError,
+        match=r"^epsilon 0.00408, rho 0.015 s at the tick 0.001 s: the discrete controller "
+        r"is unstable \(spectral radius 1.4",
+    ):
         ActiveController(design, unstable)
+
+
+def test_active_controller_refuses_non_finite_matrices() -> None:
+    design = hand_design()
+    ctrl = discretise_force_controller(design, 1e-3)
+    broken = dataclasses.replace(ctrl, Ad=np.full_like(ctrl.Ad, np.inf))
+    with pytest.raises(DesignError, match=r"non-finite entries in Ad"):
+        ActiveController(design, broken)
 
 
 def test_object_and_plant_changes_reach_the_simulated_hand(make_console: ConsoleMaker) -> None:
@@ -369,3 +383,81 @@ def test_a_hand_starting_away_from_zero_starts_without_a_torque_step(
     # A zero controller state would command about -80 N·mm and estimate +700 N·mm at once.
     assert abs(console.loop.last_u_nmm) < 1.0
     assert console.loop.last_xi_hat_nmm == pytest.approx(0.0, abs=1e-6)
+
+
+# ------------------------------------------------------------------------- sensor faults
+def _glitching(console: Console) -> dict[str, Any]:
+    """Make the hand return ``bad["theta"]`` as its angle once (then the real angle again)."""
+    original = console.hand.read
+    bad: dict[str, Any] = {"theta": None}
+
+    def read() -> HandReading:
+        reading = original()
+        value, bad["theta"] = bad["theta"], None
+        return reading if value is None else dataclasses.replace(reading, theta_rad=value)
+
+    console.hand.read = read  # type: ignore[method-assign]
+    return bad
+
+
+@pytest.mark.parametrize(
+    ("theta", "why"),
+    [
+        (math.nan, "is not finite"),
+        (math.inf, "is not finite"),
+        (5.0, r"outside the physical range \[-0.5, 2.1\] rad"),
+    ],
+)
+def test_a_bad_angle_trips_sensor_and_the_controller_resumes_cleanly(
+    make_console: ConsoleMaker, theta: float, why: str
+) -> None:
+    # Regression: a NaN angle tripped as "hand" (or, fed to force_step, poisoned the state).
+    console = make_console()
+    events: list[dict[str, Any]] = []
+    console.events.subscribe(events.append)
+    bad = _glitching(console)
+    console.set_emg_level(1.0)
+    console.loop.run_ticks(3000)
+    assert console.loop.last_u_nmm > 100.0  # squeezing the sponge at -150 N·mm
+    z_before = console.loop.controller_state
+    bad["theta"] = theta
+    console.loop.run_ticks(1)
+    assert console.supervisor.trip_cause == "sensor"
+    assert re_search(why, str(console.supervisor.state()["message"]))
+    assert console.loop.sensor_faults == 1 and console.loop.hand_faults == 0
+    assert console.loop.last_u_nmm == 0.0
+    assert console.hand.stats()["enabled"] is False
+    # The bad value never reached the controller: its state is exactly as before.
+    assert np.array_equal(console.loop.controller_state, z_before)
+    row = console.ring.latest()[1]  # type: ignore[index]
+    assert row["torque_nmm"] == 0.0 and math.isfinite(row["theta_rad"])  # type: ignore[index]
+    console.loop.run_ticks(500)  # good readings again, still latched: torque stays off
+    tail = console.ring.read_since(console.ring.next_seq - 500)[1]
+    assert np.all(tail["torque_nmm"] == 0.0)
+    assert np.all(np.isfinite(console.loop.controller_state))
+    console.reset()
+    console.loop.run_ticks(1)
+    assert not console.supervisor.tripped
+    assert abs(console.loop.last_u_nmm) < 10.0  # bumpless from zero torque
+    console.loop.run_ticks(3000)
+    assert console.ring.latest()[1]["xi_true_nmm"] == pytest.approx(-150.0, abs=1.0)  # type: ignore[index]
+    console.events.flush()
+    trips = [e for e in events if e["kind"] == "trip"]
+    assert [e["cause"] for e in trips] == ["sensor"]
+
+
+def test_a_bad_angle_while_already_tripped_is_counted_and_kept_out(
+    make_console: ConsoleMaker,
+) -> None:
+    console = make_console()
+    bad = _glitching(console)
+    console.set_emg_level(1.0)
+    console.loop.run_ticks(1000)
+    console.estop("test")
+    console.loop.run_ticks(10)
+    z_before = console.loop.controller_state
+    bad["theta"] = math.nan
+    console.loop.run_ticks(1)
+    assert console.supervisor.trip_cause == "estop"  # the first cause wins
+    assert console.loop.sensor_faults == 1
+    assert np.array_equal(console.loop.controller_state, z_before)

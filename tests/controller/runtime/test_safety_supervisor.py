@@ -35,6 +35,8 @@ def _events(sup: SafetySupervisor, seen: list[dict]) -> list[tuple[str, str]]:
         ("theta_max_rad", 0.05),
         ("grip_trip_nmm", 100.0),
         ("emg_stale_action", "panic"),
+        ("sensor_margin_rad", 0.0),
+        ("sensor_margin_rad", math.nan),
     ],
 )
 def test_bad_limits_name_the_field(field: str, value: object) -> None:
@@ -163,3 +165,35 @@ def test_events_are_delivered_on_the_dispatcher_thread_and_listeners_may_fail() 
     bus.publish({"type": "event", "kind": "info", "cause": "x", "t_s": 0.0, "message": ""})
     bus.flush()
     assert len(names) == 1
+
+
+def test_the_loop_watchdog_defaults_to_the_firmware_s_100_ms() -> None:
+    # 50 ms tripped spuriously on a loaded 2-core machine (66-88 ms stalls seen); the serial
+    # hand's firmware watchdog is 0.1 s too (module docstring).
+    assert SafetyLimits().watchdog_s == 0.1
+
+
+@pytest.mark.parametrize(
+    ("theta", "ok"),
+    [
+        (0.8, True),
+        (-0.5, True),  # theta_min - margin: a stop squeezed hard is still physical
+        (2.1, True),
+        (-0.5000001, False),
+        (2.1000001, False),
+        (math.nan, False),
+        (math.inf, False),
+        (-math.inf, False),
+    ],
+)
+def test_sensor_check_trips_on_an_impossible_angle(theta: float, ok: bool) -> None:
+    sup, seen = _sup(theta_min_rad=0.0, theta_max_rad=1.6, sensor_margin_rad=0.5)
+    assert sup.check_sensor(theta) is ok
+    assert sup.tripped is (not ok)
+    if not ok:
+        assert sup.trip_cause == "sensor"
+        assert "sensor fault: measured angle" in str(sup.state()["message"])
+        assert _events(sup, seen) == [("trip", "sensor")]
+        assert sup.torque_bounds(0.8) == (0.0, 0.0)  # torque off until reset
+        assert sup.reset()
+        assert sup.check_sensor(0.8)
