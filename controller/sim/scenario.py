@@ -17,8 +17,22 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from controller.core.feedback import FeedbackParams
 from controller.core.setpoint import SetpointParams
-from controller.plant.contact import ContactParams
-from controller.plant.true_plant import MAX_DELAY_TICKS, TruePlantParams
+from controller.plant.contact import (
+    CONTACT_RAD_RANGE,
+    DAMPING_MAX_NMMS_PER_RAD,
+    STIFFNESS_MAX_NMM_PER_RAD,
+    ContactParams,
+)
+from controller.plant.true_plant import (
+    COULOMB_MAX_NMM,
+    COUNTS_PER_RAD_MAX,
+    MAX_DELAY_TICKS,
+    NOISE_MAX_RAD,
+    SCALE_RANGE,
+    THETA_RANGE_RAD,
+    TORQUE_LIMIT_MAX_NMM,
+    TruePlantParams,
+)
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 
@@ -31,14 +45,16 @@ class HandSpec(_Model):
     """``hand``: which hand, and the simulated true plant (model mismatch, imperfections)."""
 
     kind: Literal["sim", "serial"] = "sim"
-    k_scale: FiniteFloat = Field(default=1.0, gt=0)
-    c_scale: FiniteFloat = Field(default=1.0, gt=0)
-    theta_min_rad: FiniteFloat = 0.0
-    theta_max_rad: FiniteFloat = 1.6
-    torque_limit_nmm: FiniteFloat = Field(default=600.0, gt=0)
-    encoder_counts_per_rad: FiniteFloat = Field(default=0.0, ge=0)
-    coulomb_nmm: FiniteFloat = Field(default=0.0, ge=0)
-    noise_rad: FiniteFloat = Field(default=0.0, ge=0)
+    # The bounds are the true plant's own (controller.plant.true_plant), so a document is
+    # refused here, with the field's name, rather than when the simulator is built.
+    k_scale: FiniteFloat = Field(default=1.0, ge=SCALE_RANGE[0], le=SCALE_RANGE[1])
+    c_scale: FiniteFloat = Field(default=1.0, ge=SCALE_RANGE[0], le=SCALE_RANGE[1])
+    theta_min_rad: FiniteFloat = Field(default=0.0, ge=THETA_RANGE_RAD[0], le=THETA_RANGE_RAD[1])
+    theta_max_rad: FiniteFloat = Field(default=1.6, ge=THETA_RANGE_RAD[0], le=THETA_RANGE_RAD[1])
+    torque_limit_nmm: FiniteFloat = Field(default=600.0, gt=0, le=TORQUE_LIMIT_MAX_NMM)
+    encoder_counts_per_rad: FiniteFloat = Field(default=0.0, ge=0, le=COUNTS_PER_RAD_MAX)
+    coulomb_nmm: FiniteFloat = Field(default=0.0, ge=0, le=COULOMB_MAX_NMM)
+    noise_rad: FiniteFloat = Field(default=0.0, ge=0, le=NOISE_MAX_RAD)
     delay_ticks: int = Field(default=0, ge=0, le=MAX_DELAY_TICKS)
 
     @model_validator(mode="after")
@@ -52,9 +68,11 @@ class ObjectSpec(_Model):
     """``object``: the grasped object (DESIGN.md §3)."""
 
     kind: Literal["none", "sponge", "rigid"] = "sponge"
-    contact_rad: FiniteFloat = 0.35
-    stiffness_nmm_per_rad: FiniteFloat | None = Field(default=None, gt=0)
-    damping_nmms_per_rad: FiniteFloat = Field(default=0.2, ge=0)
+    contact_rad: FiniteFloat = Field(default=0.35, ge=CONTACT_RAD_RANGE[0], le=CONTACT_RAD_RANGE[1])
+    stiffness_nmm_per_rad: FiniteFloat | None = Field(
+        default=None, gt=0, le=STIFFNESS_MAX_NMM_PER_RAD
+    )
+    damping_nmms_per_rad: FiniteFloat = Field(default=0.2, ge=0, le=DAMPING_MAX_NMMS_PER_RAD)
 
     def to_contact(self) -> ContactParams:
         return ContactParams(
