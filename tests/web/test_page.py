@@ -1,154 +1,30 @@
 """The operator page in a real browser (Debian's Chromium via Playwright) against the real server.
 
 One module-scoped ``myohand serve`` subprocess (simulated hand grasping the default sponge,
-slider EMG) and one browser. The test walks the operator's path: the page connects and the
-charts fill at the loop rate, the slider sets the level and the target and gauge follow, E-STOP
-takes the torque to zero (on the page and in ``GET /api/state``), Reset recovers, the
-controller panel re-designs and reports a refusal inline. No console or page errors are
-allowed. A screenshot goes to ``artifacts/console.png`` and ``docs/console.png`` (README).
+slider EMG) and one browser (fixtures in ``tests/web/conftest.py``). The test walks the
+operator's path: the page connects and the charts fill at the loop rate, the slider sets the
+level and the target and gauge follow, E-STOP takes the torque to zero (on the page and in
+``GET /api/state``), Reset recovers, the controller panel re-designs and reports a refusal
+inline. No console or page errors are allowed. A screenshot goes to ``artifacts/console.png``
+and ``docs/console.png`` (README).
 """
 
 from __future__ import annotations
 
-import os
-import socket
-import subprocess
-import sys
 import time
-from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import httpx
 import pytest
-from playwright.sync_api import Browser, ConsoleMessage, Page, expect, sync_playwright
+from playwright.sync_api import Browser, expect
+from web_page_tools import ROOT, ConsoleLog
+from web_page_tools import number as _number
+from web_page_tools import wait_number as _wait_number
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(120)]
 
-ROOT = Path(__file__).resolve().parents[2]
-DIST = ROOT / "web" / "dist"
-CHROMIUM = os.environ.get("MYOHAND_CHROMIUM", "/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--no-first-run",
-    "--disable-sync",
-]
-SERVER_START_TIMEOUT_S = 60.0
 # eq. 37 with the paper's gain -50 N·mm and offset -100 N·mm: E = 1 gives alpha = -150 N·mm.
 TARGET_GRIP_AT_LEVEL_1_NMM = 150.0
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _myohand() -> list[str]:
-    exe = Path(sys.executable).with_name("myohand")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "server.cli"]
-
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """Base URL of a running ``myohand serve`` (killed and reaped afterwards)."""
-    if not (DIST / "index.html").exists():
-        pytest.fail(f"{DIST} is not built: run `make web` (cd web && npm ci && npm run build)")
-    port, viser_port = _free_port(), _free_port()
-    data_dir = tmp_path_factory.mktemp("data")
-    log_path = data_dir / "server.log"
-    # The loop watchdog (50 ms by default) guards a real hand; on a shared 2-core CI machine a
-    # browser rendering the viser view in software can starve the loop that long, and a trip
-    # would end the grasp this test is about. The trip itself is tested with the supervisor.
-    env = {**os.environ, "MYOHAND_WATCHDOG_S": "0.5"}
-    cmd = [
-        *_myohand(),
-        "serve",
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(port),
-        "--viser-port",
-        str(viser_port),
-        "--data-dir",
-        str(data_dir),
-    ]
-    with log_path.open("wb") as log:
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + SERVER_START_TIMEOUT_S
-        while True:
-            if proc.poll() is not None:
-                pytest.fail(f"myohand serve exited with {proc.returncode}:\n{log_path.read_text()}")
-            try:
-                if httpx.get(f"{base}/api/health", timeout=1.0).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                pytest.fail(f"myohand serve not healthy in time:\n{log_path.read_text()}")
-            time.sleep(0.2)
-        yield base
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Browser]:
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"Chromium not found at {CHROMIUM} (set MYOHAND_CHROMIUM or `make chromium`)")
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        try:
-            yield b
-        finally:
-            b.close()
-
-
-class ConsoleLog:
-    """Console errors and uncaught page errors of a page (and its frames)."""
-
-    def __init__(self, page: Page) -> None:
-        self.errors: list[str] = []
-        page.on("console", self._on_console)
-        page.on("pageerror", lambda exc: self.errors.append(f"pageerror: {exc}"))
-
-    def _on_console(self, msg: ConsoleMessage) -> None:
-        if msg.type == "error":
-            self.errors.append(f"console.error: {msg.text} ({msg.location.get('url', '')})")
-
-    def take_expected(self, fragment: str) -> list[str]:
-        """Remove and return the errors containing ``fragment`` (provoked on purpose)."""
-        taken = [e for e in self.errors if fragment in e]
-        self.errors = [e for e in self.errors if fragment not in e]
-        return taken
-
-
-def _number(page: Page, selector: str) -> float:
-    text = page.locator(selector).inner_text().strip()
-    return float(text) if text not in ("", "–") else float("nan")
-
-
-def _wait_number(page: Page, selector: str, predicate: str, timeout_ms: float = 10_000) -> None:
-    """Wait until ``predicate`` (JS, with ``v`` the element's number) holds."""
-    page.wait_for_function(
-        f"""() => {{
-            const t = document.querySelector({selector!r}).textContent.trim();
-            const v = Number(t);
-            return t !== '' && t !== '–' && Number.isFinite(v) && ({predicate});
-        }}""",
-        timeout=timeout_ms,
-    )
 
 
 def _state(base: str) -> dict[str, Any]:

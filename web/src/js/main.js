@@ -66,7 +66,7 @@ class Console {
     this.controller = new ControllerPanel();
     this.sim = new SimHandPanel();
     this.trials = new TrialsPanel(this);
-    this.emgPanel = new EmgPanel((settable) => this.setSliderEnabled(settable));
+    this.emgPanel = new EmgPanel((settable, level) => this.setSliderEnabled(settable, level));
 
     this.paused = false;
     this.replaying = false;
@@ -245,7 +245,9 @@ class Console {
     }
     if (typeof doc.released === "boolean") this.showReleased(doc.released);
     if (typeof doc.emg_settable === "boolean") this.setSliderEnabled(doc.emg_settable);
-    if (doc.emg && typeof doc.emg.settable === "boolean") this.setSliderEnabled(doc.emg.settable);
+    if (doc.emg && typeof doc.emg.settable === "boolean") {
+      this.setSliderEnabled(doc.emg.settable, doc.emg.kind === "slider" ? doc.emg.level : undefined);
+    }
     const hand = doc.hand;
     if (hand && typeof hand.kind === "string") {
       $("hand-kind").textContent = hand.kind;
@@ -341,12 +343,18 @@ class Console {
     $("viser-link").href = url;
   }
 
-  /** The slider drives E only with the slider source; otherwise it shows E read-only. */
-  setSliderEnabled(enabled) {
+  /**
+   * The slider drives E only with the slider source; otherwise it shows E read-only.
+   * @param {boolean} enabled
+   * @param {number} [level] the slider source's own level: shown when the slider takes over
+   *   again, so the handle starts where the server's slider is, not at the device's last E
+   */
+  setSliderEnabled(enabled, level) {
     if (this.sliderEnabled === enabled) return;
     this.sliderEnabled = enabled;
     $("emg-slider").disabled = !enabled;
     $("emg-source-note").hidden = enabled;
+    if (enabled && Number.isFinite(level)) this.setSliderDisplay(level);
   }
 
   showReleased(released) {
@@ -467,19 +475,24 @@ class Console {
 
   // ---- replay (used by the trials panel) ---------------------------------------------------
 
-  /** Show a recorded trial in the charts; `columns` has the sample columns as arrays. */
-  enterReplay(columns) {
+  /**
+   * Show a recorded trial in the charts.
+   * @param {object} columns the trial's sample columns as arrays (full rate: the cursor's steps)
+   * @param {object} chartColumns the same columns decimated for drawing (may be `columns`)
+   */
+  enterReplay(columns, chartColumns = columns) {
     this.replaying = true;
-    const n = columns.t_s.length;
+    const c = chartColumns;
+    const n = c.t_s.length;
     const neg = (a) => (a ? a.map((v) => (v === null ? null : -v)) : new Array(n).fill(null));
     const data = {
-      t_s: columns.t_s,
-      target_grip_nmm: neg(columns.alpha_nmm),
-      est_grip_nmm: neg(columns.xi_hat_nmm),
-      true_grip_nmm: neg(columns.xi_true_nmm),
-      theta_rad: columns.theta_rad,
-      torque_nmm: columns.torque_nmm,
-      emg: columns.emg,
+      t_s: c.t_s,
+      target_grip_nmm: neg(c.alpha_nmm),
+      est_grip_nmm: neg(c.xi_hat_nmm),
+      true_grip_nmm: neg(c.xi_true_nmm),
+      theta_rad: c.theta_rad,
+      torque_nmm: c.torque_nmm,
+      emg: c.emg,
     };
     this.charts.setTrueGripAvailable(data.true_grip_nmm.some((v) => v !== null));
     // The vibrotactile steps the loop produced, replayed through the same quantiser.
