@@ -1,4 +1,4 @@
-"""Loop timing under load, and EMG command to telemetry latency (issue 3's benchmark).
+"""Loop timing under load, and EMG command to telemetry latency (issues 3 and 6).
 
 In one run, at 1 kHz:
 
@@ -8,12 +8,20 @@ In one run, at 1 kHz:
    clients;
 3. ``clients20``: the same with 20 telemetry websocket clients and one viser client, all in a
    separate process (as browsers would be); one of the clients also sends an EMG level every
-   150 ms and times the first ``samples`` frame showing the new target ``alpha``.
+   150 ms and times the first ``samples`` frame showing the new target ``alpha``;
+4. ``clients50``: the same with 50 clients (issue 6's load).
 
-Each phase lasts ``PHASE_S``; lateness percentiles are over the phase's ticks. Where the OS
-allows SCHED_FIFO (root or CAP_SYS_NICE), all three run again with the loop thread (and the
-bare pacer) at real-time priority (``MYOHAND_LOOP_RT_PRIORITY``); those figures are ``rt_*``.
-Goals (issue 3): ``clients20_lateness_p99_ms <= 1.5 x bare``; ``emg_to_frame_p95_ms <= 40``.
+Phases 2-4 run twice: with the control loop as a thread of the server (no prefix: the
+``thread`` mode) and in its own process (``process_`` prefix,
+``controller.runtime.process.build_process_console``), where the server's GIL no longer
+reaches the loop. Each phase lasts ``PHASE_S``; lateness percentiles are over the phase's
+ticks. Where the OS allows SCHED_FIFO (root or CAP_SYS_NICE), everything runs again with the
+loop thread (and the bare pacer) at real-time priority (``MYOHAND_LOOP_RT_PRIORITY``); those
+figures are ``rt_*``. Goals: ``clients20_lateness_p99_ms <= 1.5 x bare`` (issue 3),
+``emg_to_frame_p95_ms <= 40``, ``clients50_overruns`` no more than the bare loop's (issue 6).
+
+``MYOHAND_BENCH_LOOP_MODES`` (``thread,process``) and ``MYOHAND_BENCH_LOOP_RT`` (``1``; ``0``
+skips the real-time runs, ``only`` runs just them) select what runs.
 
 ``python -m bench.loop --clients N --port P --viser-port V --seconds S`` is the client process.
 """
@@ -32,12 +40,19 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
 PHASE_S = 5.0
-N_CLIENTS = 20
+N_CLIENTS = (20, 50)
+MODES = tuple(
+    m.strip()
+    for m in os.environ.get("MYOHAND_BENCH_LOOP_MODES", "thread,process").split(",")
+    if m.strip()
+)
+RUN_RT = os.environ.get("MYOHAND_BENCH_LOOP_RT", "1")
+"""``1``: normal and real-time runs (where allowed); ``0``: normal only; ``only``: RT only."""
 RATE_HZ = 1000.0
 # The same switch interval as the server (Settings.gil_switch_interval_s, env overrides both).
 SWITCH_INTERVAL_S = float(os.environ.get("MYOHAND_GIL_SWITCH_INTERVAL_S", "5e-5"))
@@ -98,10 +113,14 @@ def _rt_allowed() -> bool:
     return True
 
 
-def _server_phases(prefix: str, rt_priority: int, bare_p99_ms: float) -> list[tuple[str, object]]:
+def _server_phases(
+    prefix: str, rt_priority: int, bare_p99_ms: float, mode: str = "thread"
+) -> list[tuple[str, object]]:
+    """Idle and loaded phases of one server; ``mode`` is ``thread`` or ``process``."""
     import uvicorn
 
-    from server.app import create_app
+    from controller.runtime.process import build_process_console
+    from server.app import build_console, create_app
     from server.commands.serve import WS_MAX_SIZE_BYTES
     from server.settings import Settings
 
@@ -115,7 +134,10 @@ def _server_phases(prefix: str, rt_priority: int, bare_p99_ms: float) -> list[tu
             rate_hz=RATE_HZ,
             loop_rt_priority=rt_priority,
         )
-        app = create_app(settings)
+        factory = build_process_console if mode == "process" else build_console
+        app = create_app(settings, console_factory=cast(Any, factory))
+        if mode == "process":
+            prefix = f"{prefix}process_"
         server = uvicorn.Server(
             uvicorn.Config(
                 app,
@@ -128,80 +150,99 @@ def _server_phases(prefix: str, rt_priority: int, bare_p99_ms: float) -> list[tu
         thread = threading.Thread(target=server.run, name="bench-uvicorn", daemon=True)
         thread.start()
         while not server.started:
+            if not thread.is_alive():
+                raise RuntimeError(f"the {mode} server did not start: {app.state.startup_error}")
             time.sleep(0.05)
         try:
-            loop = app.state.ctx.console.loop
+            console = app.state.ctx.console
+            loop = console.loop
             time.sleep(1.0)  # warm-up
             late, overruns = _phase(loop, PHASE_S)
             out += [
                 (f"{prefix}idle_lateness_p99_ms", _p(late, 99) * 1e3),
                 (f"{prefix}idle_overruns", overruns),
             ]
-            client = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "bench.loop",
-                    "--clients",
-                    str(N_CLIENTS),
-                    "--port",
-                    str(port),
-                    "--viser-port",
-                    str(viser_port),
-                    "--seconds",
-                    str(PHASE_S + 3.0),
-                ],
-                stdout=subprocess.PIPE,
-                text=True,
-            )
-            time.sleep(2.0)  # clients connected and streaming
-            cpu0 = time.process_time()
-            late, overruns = _phase(loop, PHASE_S)
-            server_cpu = (time.process_time() - cpu0) / PHASE_S
-            children0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            stdout, _ = client.communicate(timeout=60)
-            children1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            client_cpu = (
-                children1.ru_utime + children1.ru_stime - children0.ru_utime - children0.ru_stime
-            ) / (PHASE_S + 3.0)
-            report = json.loads(stdout.strip().splitlines()[-1])
-            p99 = _p(late, 99) * 1e3
-            latency = np.array(report["latency_ms"])
-            ratio = p99 / bare_p99_ms if bare_p99_ms > 0 else float("nan")
-            out += [
-                (f"{prefix}clients20_lateness_p50_ms", _p(late, 50) * 1e3),
-                (f"{prefix}clients20_lateness_p99_ms", p99),
-                (f"{prefix}clients20_lateness_max_ms", float(late.max()) * 1e3),
-                (f"{prefix}clients20_overruns", overruns),
-                (f"{prefix}clients20_p99_over_bare", ratio),
-                (f"{prefix}clients20_samples_per_client_per_s", report["samples_per_client_per_s"]),
-                (f"{prefix}clients20_gaps", report["gaps"]),
-                (f"{prefix}clients20_server_cpu_cores", server_cpu),
-                (f"{prefix}clients20_client_process_cpu_cores", client_cpu),
-                (f"{prefix}clients20_dropped", report["dropped"]),
-                (f"{prefix}viser_client_messages", report["viser_messages"]),
-                (f"{prefix}emg_to_frame_p50_ms", _p(latency, 50)),
-                (f"{prefix}emg_to_frame_p95_ms", _p(latency, 95)),
-                (f"{prefix}emg_to_frame_probes", int(latency.size)),
-            ]
+            for n_clients in N_CLIENTS:
+                name = f"{prefix}clients{n_clients}_"
+                out += _loaded_phase(console, name, n_clients, port, viser_port, bare_p99_ms)
         finally:
             server.should_exit = True
             thread.join(15)
     return out
 
 
+def _loaded_phase(
+    console: Any, name: str, n_clients: int, port: int, viser_port: int, bare_p99_ms: float
+) -> list[tuple[str, object]]:
+    """``n_clients`` websocket clients and a viser client in another process, one phase."""
+    loop = console.loop
+    client = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "bench.loop",
+            "--clients",
+            str(n_clients),
+            "--port",
+            str(port),
+            "--viser-port",
+            str(viser_port),
+            "--seconds",
+            str(PHASE_S + 3.0),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(2.0)  # clients connected and streaming
+    cpu0 = time.process_time()
+    trips0 = console.safety().get("watchdog_trips", 0)
+    late, overruns = _phase(loop, PHASE_S)
+    watchdog_trips = console.safety().get("watchdog_trips", 0) - trips0
+    server_cpu = (time.process_time() - cpu0) / PHASE_S
+    children0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    stdout, _ = client.communicate(timeout=60)
+    children1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    client_cpu = (
+        children1.ru_utime + children1.ru_stime - children0.ru_utime - children0.ru_stime
+    ) / (PHASE_S + 3.0)
+    report = json.loads(stdout.strip().splitlines()[-1])
+    p99 = _p(late, 99) * 1e3
+    latency = np.array(report["latency_ms"])
+    ratio = p99 / bare_p99_ms if bare_p99_ms > 0 else float("nan")
+    return [
+        (f"{name}lateness_p50_ms", _p(late, 50) * 1e3),
+        (f"{name}lateness_p99_ms", p99),
+        (f"{name}lateness_max_ms", float(late.max()) * 1e3),
+        (f"{name}overruns", overruns),
+        (f"{name}watchdog_trips", watchdog_trips),
+        (f"{name}p99_over_bare", ratio),
+        (f"{name}samples_per_client_per_s", report["samples_per_client_per_s"]),
+        (f"{name}gaps", report["gaps"]),
+        (f"{name}server_cpu_cores", server_cpu),
+        (f"{name}client_process_cpu_cores", client_cpu),
+        (f"{name}dropped", report["dropped"]),
+        (f"{name}viser_messages", report["viser_messages"]),
+        (f"{name}emg_to_frame_p50_ms", _p(latency, 50)),
+        (f"{name}emg_to_frame_p95_ms", _p(latency, 95)),
+        (f"{name}emg_to_frame_probes", int(latency.size)),
+    ]
+
+
 def run() -> list[tuple[str, object]]:
     out: list[tuple[str, object]] = []
-    modes = [("", 0)] + ([("rt_", RT_PRIORITY)] if _rt_allowed() else [])
-    for prefix, priority in modes:
+    rt = [("rt_", RT_PRIORITY)] if RUN_RT != "0" and _rt_allowed() else []
+    priorities = rt if RUN_RT == "only" else [("", 0), *rt]
+    for prefix, priority in priorities:
         late, overruns = bare_loop(PHASE_S, priority)
         bare_p99 = _p(late, 99) * 1e3
         out += [
             (f"{prefix}bare_lateness_p50_ms", _p(late, 50) * 1e3),
             (f"{prefix}bare_lateness_p99_ms", bare_p99),
+            (f"{prefix}bare_lateness_max_ms", float(late.max()) * 1e3),
             (f"{prefix}bare_overruns", overruns),
         ]
-        out += _server_phases(prefix, priority, bare_p99)
+        for mode in MODES:
+            out += _server_phases(prefix, priority, bare_p99, mode)
     return out
 
 
