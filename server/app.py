@@ -1,7 +1,7 @@
 """The FastAPI application factory: ``create_app(settings)`` assembles, the lifespan runs.
 
 The app is a list of :class:`Component` s — a router and/or a service with a lifecycle.
-The lifespan builds the :class:`~controller.runtime.console.Console` (hand, EMG source,
+The lifespan builds the :class:`~controller.runtime.console.Console` (hand, the EMG manager,
 control loop), starts each service in order, then opens the devices and starts the loop;
 shutdown stops the services in reverse, then the loop and the devices.
 Adding a feature is one line in :data:`COMPONENTS` (or the ``components`` argument)::
@@ -11,6 +11,12 @@ Adding a feature is one line in :data:`COMPONENTS` (or the ``components`` argume
 A service factory takes the :class:`~server.deps.AppContext` and returns an object with
 ``start()`` and ``stop()`` (plain or ``async``; optionally ``stats()`` for ``/api/health``), or
 ``None`` to stay out; routes reach it with ``server.deps.get_service(ctx, name)``.
+
+Every app gets, whatever its components, ``/metrics`` (:func:`server.metrics.install_metrics`)
+and the one access gate (:func:`server.security.install_security`: token, operator lease,
+Origin, body-size and rate limits, the ``/api/operator`` routes); CORS only when
+``allowed_origins`` is set; the operator page last, at ``/`` (a mount there would shadow any
+route included after it).
 """
 
 from __future__ import annotations
@@ -32,26 +38,27 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from controller.core.feedback import FeedbackParams
 from controller.core.setpoint import SetpointParams
+from controller.devices.emg.manager import EmgManager
 from controller.plant.contact import ContactParams
 from controller.plant.true_plant import TruePlantParams
 from controller.runtime.console import Console, ConsoleConfig
-from controller.runtime.factory import make_emg, make_hand
+from controller.runtime.factory import make_hand
 from controller.runtime.supervisor import SafetyLimits
 from server import ws
 from server.deps import AppContext, jsonable
-from server.routes import commands, controller, health, state
+from server.metrics import install_metrics
+from server.routes import commands, controller, emg, health, state, trials
+from server.security import LEASE_HEADER, install_security
 from server.settings import Settings
 
 logger = logging.getLogger(__name__)
 
 WEB_DIST = Path(__file__).resolve().parent.parent / "web" / "dist"
-MAX_BODY_BYTES = 64 * 1024
-"""Largest HTTP request body, bytes (413 beyond)."""
 
+ConsoleFactory = Callable[[Settings], Console]
 ServiceFactory = Callable[[AppContext], Any]
 
 
@@ -106,7 +113,19 @@ class _SceneService:
         self.scene.stop()
 
     def stats(self) -> dict[str, object]:
-        return dict(self.feeder.stats())
+        return {"running": self.scene.running, **self.feeder.stats()}
+
+
+def make_lsl_outlet(ctx: AppContext) -> Any:
+    """The LSL outlet of grip, target, angle and feedback (``settings.lsl_outlet``), or
+    ``None`` when it is off. It reads the telemetry ring on its own thread."""
+    if not ctx.settings.lsl_outlet:
+        return None
+    from controller.devices.lsl_outlet import LslOutlet
+
+    return LslOutlet(
+        ctx.console.ring, rate_hz=ctx.settings.rate_hz, name=ctx.settings.lsl_outlet_name
+    )
 
 
 COMPONENTS: tuple[Component, ...] = (
@@ -114,7 +133,10 @@ COMPONENTS: tuple[Component, ...] = (
     Component("state", state.router),
     Component("commands", commands.router),
     Component("controller", controller.router),
+    Component("emg", emg.router),
     Component("telemetry", ws.router, service=ws.make_hub),
+    Component("trials", trials.router, service=trials.make_service),
+    Component("lsl_outlet", service=make_lsl_outlet),
     Component("scene", service=make_scene),
 )
 
@@ -162,8 +184,31 @@ def build_console(settings: Settings) -> Console:
         ),
     )
     hand = make_hand(settings.hand, plant=plant, seed=settings.seed, dt_s=settings.dt_s)
-    emg = make_emg(settings.emg)
-    return Console(hand, emg, console_config(settings), plant=plant)
+    # The manager is the loop's EMG source and switches the device behind it at run time
+    # (PUT /api/emg/source); its slider is what PUT /api/emg sets.
+    emg_source = EmgManager(url=settings.emg)
+    return Console(hand, emg_source, console_config(settings), plant=plant)
+
+
+def select_console_factory(settings: Settings) -> ConsoleFactory:
+    """:func:`build_console`, or the loop-in-its-own-process console when
+    ``settings.loop_process`` (imported only then).
+
+    Raises
+    ------
+    ValueError
+        ``loop_process`` is set but ``controller.runtime.process`` is not available.
+    """
+    if not settings.loop_process:
+        return build_console
+    try:
+        process = importlib.import_module("controller.runtime.process")
+    except ModuleNotFoundError as exc:
+        raise ValueError(
+            f"loop_process needs controller.runtime.process, which cannot be imported ({exc})"
+        ) from exc
+    factory: ConsoleFactory = process.build_process_console
+    return factory
 
 
 async def _maybe_await(result: Any) -> None:
@@ -175,7 +220,7 @@ def create_app(
     settings: Settings,
     *,
     components: Sequence[Component] = COMPONENTS,
-    console_factory: Callable[[Settings], Console] = build_console,
+    console_factory: ConsoleFactory | None = None,
 ) -> FastAPI:
     """The console's FastAPI app. Nothing starts until the lifespan runs.
 
@@ -185,14 +230,23 @@ def create_app(
         Server settings.
     components : sequence of Component
         Routers and services, in start order.
-    console_factory : callable
-        Builds the console at start-up (tests inject fakes).
+    console_factory : callable, optional
+        Builds the console at start-up (tests inject fakes); default
+        :func:`select_console_factory` ``(settings)``.
+
+    Raises
+    ------
+    ValueError
+        The settings ask for a console that cannot be built here (``loop_process``).
     """
+    make_console = (
+        console_factory if console_factory is not None else select_console_factory(settings)
+    )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         try:
-            console = console_factory(settings)
+            console = make_console(settings)
         except Exception as exc:
             app.state.startup_error = str(exc)
             raise
@@ -200,7 +254,15 @@ def create_app(
         # The loop thread needs the GIL every tick: a short switch interval bounds how long
         # the event loop can hold it (CPython's default is 5 ms, five ticks).
         sys.setswitchinterval(settings.gil_switch_interval_s)
-        ctx = AppContext(settings=settings, console=console)
+        ctx = AppContext(settings=settings, console=console, security=app.state.security)
+        # A console whose loop runs elsewhere (loop_process) may have no manager here: the
+        # EMG routes then answer 503.
+        emg_source = getattr(console, "emg", None)
+        manager = emg_source if isinstance(emg_source, EmgManager) else None
+        events = getattr(console, "events", None)
+        if events is not None:
+            # Count every safety trip from the start, not from the first scrape of /metrics.
+            app.state.metrics_collector.trips.attach(events)
         started: list[tuple[str, Any]] = []
         try:
             # Services first, then the devices and the loop together: starting a service
@@ -226,6 +288,7 @@ def create_app(
             except Exception as exc:
                 app.state.startup_error = str(exc)  # e.g. a serial hand that does not answer
                 raise
+            app.state.emg_manager = manager
             app.state.ctx = ctx
             logger.info(
                 "console on http://%s:%d (hand %s, emg %s)",
@@ -237,12 +300,14 @@ def create_app(
             yield
         finally:
             app.state.ctx = None
+            app.state.emg_manager = None
             for name, service in reversed(started):
                 try:
                     await _maybe_await(service.stop())
                 except Exception:
                     logger.exception("stopping %s failed", name)
             console.stop()
+            app.state.metrics_collector.trips.detach()
             gc.unfreeze()
             sys.setswitchinterval(previous_switch)
 
@@ -253,20 +318,26 @@ def create_app(
         lifespan=lifespan,
     )
     app.state.ctx = None
+    app.state.emg_manager = None
     app.state.settings = settings
     app.state.startup_error = None
     for component in components:
         if component.router is not None:
             app.include_router(component.router)
+    install_metrics(app)
+    # The one gate for every state change (REST and websocket commands) and every body.
+    install_security(app, settings)
     if settings.allowed_origins:
+        # Added after the gate, so outermost: preflights and refusals carry CORS headers.
         app.add_middleware(
             CORSMiddleware,
             allow_origins=list(settings.allowed_origins),
-            allow_methods=["GET", "PUT", "POST"],
-            allow_headers=["Authorization", "Content-Type"],
+            allow_methods=["GET", "PUT", "POST", "DELETE"],
+            allow_headers=["Authorization", "Content-Type", LEASE_HEADER],
         )
-    app.add_middleware(BodySizeLimit, max_bytes=MAX_BODY_BYTES)
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(TimeoutError, _command_timeout)
+    # Last: the page's mount at "/" would shadow every route included after it.
     _mount_web(app, settings.web_dir or WEB_DIST)
     return app
 
@@ -275,6 +346,11 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     """422 with FastAPI's usual body, made JSON-safe (a NaN input is echoed as null)."""
     errors = exc.errors() if isinstance(exc, RequestValidationError) else [str(exc)]
     return JSONResponse({"detail": jsonable(jsonable_encoder(errors))}, status_code=422)
+
+
+async def _command_timeout(request: Request, exc: Exception) -> JSONResponse:
+    """503 when the control loop did not apply a command in time (it is stalled or stopping)."""
+    return JSONResponse({"detail": str(exc) or "the control loop did not answer"}, status_code=503)
 
 
 def _mount_web(app: FastAPI, web_dir: Path) -> None:
@@ -293,54 +369,3 @@ def _mount_web(app: FastAPI, web_dir: Path) -> None:
             "</body></html>",
             status_code=503,
         )
-
-
-class BodySizeLimit:
-    """Refuse HTTP request bodies above ``max_bytes`` with 413 (declared or streamed)."""
-
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
-        self.app = app
-        self.max_bytes = max_bytes
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        for key, value in scope.get("headers", ()):
-            if key == b"content-length" and value.isdigit() and int(value) > self.max_bytes:
-                await _reject_413(send, self.max_bytes)
-                return
-        seen = 0
-
-        async def limited() -> Message:
-            nonlocal seen
-            message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
-                if seen > self.max_bytes:
-                    raise _TooLarge()
-            return message
-
-        try:
-            await self.app(scope, limited, send)
-        except _TooLarge:
-            await _reject_413(send, self.max_bytes)
-
-
-class _TooLarge(Exception):
-    pass
-
-
-async def _reject_413(send: Send, max_bytes: int) -> None:
-    body = f'{{"detail":"request body larger than {max_bytes} bytes"}}'.encode()
-    await send(
-        {
-            "type": "http.response.start",
-            "status": 413,
-            "headers": [
-                (b"content-type", b"application/json"),
-                (b"content-length", b"%d" % len(body)),
-            ],
-        }
-    )
-    await send({"type": "http.response.body", "body": body})

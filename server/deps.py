@@ -1,12 +1,18 @@
-"""FastAPI dependencies: the running console, settings, services, and the operator token.
+"""FastAPI dependencies: the running console, settings and services; the error bodies.
 
 Routes get everything through these (``Depends(get_console)``), never from globals, so a test
-can build an app around any console.
+can build an app around any console. Who may change state is decided in one place, the gate
+of :mod:`server.security` (``install_security`` in ``create_app``): no route checks a token
+or a lease itself.
+
+Error bodies have two shapes, each declared in the OpenAPI document: :class:`Problem`
+(``{"detail": "the reason"}``, every 4xx but 422) and FastAPI's validation shape for 422
+(``{"detail": [{"loc", "msg", "type"}]}``, also for a request refused after validation,
+via :func:`unprocessable`).
 """
 
 from __future__ import annotations
 
-import hmac
 import math
 from dataclasses import dataclass, field
 from typing import Annotated, Any
@@ -20,11 +26,13 @@ from server.settings import Settings
 
 @dataclass
 class AppContext:
-    """What the lifespan built: settings, the console, and the started services by name."""
+    """What the lifespan built: settings, the console, the started services by name, and the
+    app's gate (``server.security.Security``, ``None`` in an app assembled without it)."""
 
     settings: Settings
     console: Console
     services: dict[str, Any] = field(default_factory=dict)
+    security: Any = None
 
 
 def get_context(request: Request) -> AppContext:
@@ -57,55 +65,54 @@ def get_service(ctx: AppContext, name: str) -> Any:
         ) from None
 
 
-def token_ok(settings: Settings, presented: str | None) -> bool:
-    """Whether ``presented`` (a bearer token, or None) authorises a state change."""
-    if not settings.token:
-        return True
-    return presented is not None and hmac.compare_digest(presented, settings.token)
-
-
-def bearer(value: str | None) -> str | None:
-    """The token of an ``Authorization: Bearer TOKEN`` header value."""
-    if value is None:
-        return None
-    scheme, _, token = value.partition(" ")
-    return token.strip() if scheme.lower() == "bearer" and token.strip() else None
-
-
-def require_operator(request: Request, ctx: Annotated[AppContext, Depends(get_context)]) -> None:
-    """Refuse a state change without the configured token (401); open when no token is set."""
-    if not token_ok(ctx.settings, bearer(request.headers.get("authorization"))):
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            "this request changes state: send 'Authorization: Bearer <token>'",
-            headers={"WWW-Authenticate": "Bearer"},
-        )
-
-
 class Problem(BaseModel):
-    """An error answer: ``{"detail": "the reason"}``."""
+    """An error answer: ``{"detail": "the reason"}`` (the gate adds a short ``code``)."""
 
     detail: str
+    code: str | None = None
+
+
+class FieldError(BaseModel):
+    """One entry of a 422: where (``loc``, e.g. ``["body", "level"]``), why, and its kind."""
+
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class Unprocessable(BaseModel):
+    """A 422 answer, FastAPI's validation shape: ``{"detail": [FieldError, ...]}``."""
+
+    detail: list[FieldError]
 
 
 _PROBLEMS: dict[int, str] = {
-    401: "a state change without the operator token",
-    409: "the request does not apply to this console (e.g. a simulated-hand change on hardware)",
-    413: "request body too large",
-    503: "the console is not running",
+    404: "no such resource",
+    409: "the request does not apply to this console now (e.g. a simulated-hand change on "
+    "hardware, a device EMG source, a running trial)",
+    422: "invalid or refused request; the entries name the field",
+    503: "the console (or this service) is not running",
 }
 
 
 def problem_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
-    """OpenAPI ``responses`` documenting the given error statuses (a :class:`Problem` body)."""
-    return {code: {"model": Problem, "description": _PROBLEMS[code]} for code in codes}
+    """OpenAPI ``responses`` documenting the given error statuses with their body models.
+
+    422 is :class:`Unprocessable`, every other code :class:`Problem`. The gate's refusals
+    (401, 403, 409, 413, 429) are added to every state-changing operation by
+    ``server.security.document_security_responses``.
+    """
+    return {
+        code: {"model": Unprocessable if code == 422 else Problem, "description": _PROBLEMS[code]}
+        for code in codes
+    }
 
 
 def unprocessable(message: str, field: str | None = None) -> HTTPException:
     """A 422 in FastAPI's own validation shape, so every 422 body looks the same."""
     loc: list[str] = ["body", field] if field else ["body"]
     return HTTPException(
-        status.HTTP_422_UNPROCESSABLE_ENTITY,
+        422,
         detail=[{"loc": loc, "msg": message, "type": "value_error"}],
     )
 
@@ -125,4 +132,3 @@ def jsonable(value: Any) -> Any:
 
 ConsoleDep = Annotated[Console, Depends(get_console)]
 ContextDep = Annotated[AppContext, Depends(get_context)]
-OperatorDep = Depends(require_operator)

@@ -1,19 +1,21 @@
 """Server settings (pydantic-settings, environment prefix ``MYOHAND_``).
 
 Built by ``myohand serve`` (or a test) and passed to :func:`server.app.create_app`; nothing
-creates settings at import time. Every field can be set from the environment, e.g.
+creates settings at import time. Access control (token, lease, limits) is enforced by
+:mod:`server.security` from these fields. Every field can be set from the environment, e.g.
 ``MYOHAND_PORT=9000`` or ``MYOHAND_HAND=serial:///dev/ttyACM0``.
 """
 
 from __future__ import annotations
 
-import ipaddress
 import math
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from server.security import is_loopback_host
 
 
 class Settings(BaseSettings):
@@ -30,14 +32,36 @@ class Settings(BaseSettings):
     viser_port: int = Field(default=8080, ge=0, le=65535, description="0 disables the 3D view")
     token: str | None = Field(default=None, description="bearer token for state-changing requests")
     allowed_origins: tuple[str, ...] = Field(
-        default=(), description="extra Origins allowed on /ws (same-origin is always allowed)"
+        default=(),
+        description="extra browser Origins allowed (same-origin is always allowed); opens CORS",
     )
+
+    # access (server.security): the operator lease, command rate, body sizes
+    lease_mode: Literal["remote", "always", "never"] = Field(
+        default="remote",
+        description="who needs the operator lease while nobody holds it: 'remote' (a "
+        "loopback client acts as the operator implicitly), 'always', 'never'",
+    )
+    lease_ttl_s: float = Field(default=15.0, gt=0, le=3600, description="lease lifetime, s")
+    commands_per_s: float = Field(
+        default=100.0, gt=0, le=1e6, description="sustained state changes per client, 1/s"
+    )
+    commands_burst: int = Field(default=200, ge=1, le=1_000_000, description="burst of them")
+    max_body_bytes: int = Field(default=64 * 1024, ge=1024, le=1 << 24)
+    max_trial_body_bytes: int = Field(
+        default=1 << 20, ge=1024, le=1 << 26, description="POST /api/trials body limit"
+    )
+    log_format: Literal["text", "json"] = "text"
 
     # devices
     hand: str = Field(default="sim", description="'sim' or 'serial://DEVICE'")
     emg: str = Field(default="slider", description="'slider' or a source URL for the EMG factory")
     data_dir: Path = Path("./data")
     web_dir: Path | None = Field(default=None, description="built page (default: web/dist)")
+    lsl_outlet: bool = Field(
+        default=False, description="publish grip, target, angle and feedback as an LSL stream"
+    )
+    lsl_outlet_name: str = Field(default="myohand", min_length=1, max_length=64)
 
     # loop
     rate_hz: float = Field(default=1000.0, gt=0, le=20000)
@@ -49,6 +73,11 @@ class Settings(BaseSettings):
         default=0, ge=0, le=99, description="SCHED_FIFO priority of the loop, 0 = off"
     )
     seed: int = 0
+    loop_process: bool = Field(
+        default=False,
+        description="run the control loop in its own process "
+        "(controller.runtime.process.build_process_console)",
+    )
 
     # simulated object and plant
     object_kind: Literal["none", "sponge", "rigid"] = "sponge"
@@ -98,24 +127,14 @@ class Settings(BaseSettings):
             raise ValueError("hand 'serial://' needs a device, e.g. serial:///dev/ttyACM0")
         return value
 
-    @model_validator(mode="after")
-    def _token_beyond_loopback(self) -> Settings:
-        if not self.is_loopback and not self.token:
-            raise ValueError(
-                f"host {self.host!r} is not a loopback address: set a token (MYOHAND_TOKEN) "
-                "before listening beyond this machine"
-            )
-        return self
-
     @property
     def is_loopback(self) -> bool:
-        """Whether :attr:`host` only accepts connections from this machine."""
-        if self.host == "localhost":
-            return True
-        try:
-            return ipaddress.ip_address(self.host).is_loopback
-        except ValueError:
-            return False
+        """Whether :attr:`host` only accepts connections from this machine.
+
+        Listening beyond it needs a token: ``myohand serve`` checks that with
+        :func:`server.security.check_bind_allowed` (the one place that refuses).
+        """
+        return is_loopback_host(self.host)
 
     @property
     def dt_s(self) -> float:

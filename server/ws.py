@@ -21,13 +21,21 @@ Client messages (JSON text, at most ``ws_max_message_bytes``, 4 KiB)::
 
     {"type": "emg", "level": float}     {"type": "release"}    {"type": "grasp"}
     {"type": "estop"}                   {"type": "reset"}      {"type": "subscribe", "decimate": k}
+    {"type": "lease", "lease_id": str}
 
 Malformed JSON, wrong types, unknown types, binary or oversized messages (4 KiB .. 64 KiB) get an
 ``error`` frame and the socket stays open; uvicorn closes a socket with code 1009 for a
 message beyond its ``ws_max_size`` (64 KiB, set by ``myohand serve``). ``?decimate=k`` in the
-URL sets the decimation at connect. When a token is configured, commands need it
-(``?token=...`` or ``Authorization: Bearer``); without it a client may only watch.
-Browser connections must come from the same origin or an allowed one (else close 1008).
+URL sets the decimation at connect.
+
+Commands (everything but ``subscribe`` and ``lease``) pass the app's one gate,
+``server.security.Security.ws_command_error``, exactly as REST state changes do: the token
+when one is configured (``?token=...`` or ``Authorization: Bearer``), the operator lease
+(``?lease=...``, the ``X-Myohand-Lease`` header, or a ``lease`` message; a loopback client
+acts as the operator while nobody holds it, by default), and the per-client command rate.
+A refused command gets an ``error`` frame; watching needs nothing. Browser connections must
+come from the same origin or an allowed one: the gate's middleware refuses the others before
+the handshake (close 1008).
 """
 
 from __future__ import annotations
@@ -40,7 +48,6 @@ import time
 from collections import deque
 from collections.abc import Callable
 from typing import Annotated, Any, Literal
-from urllib.parse import urlsplit
 
 import numpy as np
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
@@ -49,7 +56,7 @@ from starlette.websockets import WebSocketState
 
 from controller.devices.emg.slider import MAX_LEVEL
 from controller.runtime.console import Console, NotSupported
-from server.deps import AppContext, bearer, jsonable, token_ok, websocket_context
+from server.deps import AppContext, jsonable, websocket_context
 
 logger = logging.getLogger(__name__)
 
@@ -71,9 +78,8 @@ DECIMALS = {
 }
 """Rounding per column in frames (well below each signal's resolution); others get 6."""
 
-COMMANDS_PER_S = 100.0
-"""Sustained command rate per client; a burst of as many is allowed, beyond that ``error``."""
-
+MAX_LEASE_ID_CHARS = 128
+"""Longest lease id a ``lease`` message may carry (the gate's ids are 24 characters)."""
 
 # ---------------------------------------------------------------------- client messages
 Level = Annotated[float, Strict(), Field(ge=0.0, le=MAX_LEVEL, allow_inf_nan=False)]
@@ -97,9 +103,16 @@ class SubscribeMsg(_Msg):
     decimate: Annotated[int, Strict(), Field(ge=1, le=MAX_DECIMATE)] = 1
 
 
-ClientMessage = Annotated[EmgMsg | SimpleMsg | SubscribeMsg, Field(discriminator="type")]
+class LeaseMsg(_Msg):
+    """Present the operator lease (``lease_id`` of ``POST /api/operator/lease``)."""
+
+    type: Literal["lease"]
+    lease_id: Annotated[str, Strict(), Field(min_length=1, max_length=MAX_LEASE_ID_CHARS)]
+
+
+ClientMessage = Annotated[EmgMsg | SimpleMsg | SubscribeMsg | LeaseMsg, Field(discriminator="type")]
 _MESSAGE = TypeAdapter(ClientMessage)
-MESSAGE_TYPES = ("emg", "release", "grasp", "estop", "reset", "subscribe")
+MESSAGE_TYPES = ("emg", "release", "grasp", "estop", "reset", "subscribe", "lease")
 
 
 def _multiples_between(a: int, b: int, k: int) -> int:
@@ -134,10 +147,12 @@ def encode_body(seq0: int, columns: dict[str, np.ndarray], decimate: int) -> tup
 class _Client:
     """One websocket: its queues and its sender task (runs on the event loop)."""
 
-    def __init__(self, ws: WebSocket, decimate: int, max_frames: int, may_command: bool) -> None:
+    def __init__(
+        self, ws: WebSocket, decimate: int, max_frames: int, lease_id: str | None = None
+    ) -> None:
         self.ws = ws
         self.decimate = decimate
-        self.may_command = may_command
+        self.lease_id = lease_id
         self.samples: deque[tuple[str, int, int]] = deque()  # (body, n, dropped before it)
         self.control: deque[str] = deque(maxlen=max_frames)
         self.max_frames = max_frames
@@ -145,8 +160,6 @@ class _Client:
         self.dropped_total = 0
         self.frames_sent = 0
         self.wake = asyncio.Event()
-        self.tokens = COMMANDS_PER_S
-        self.tokens_at = time.monotonic()
 
     def push_samples(self, body: str, n: int, dropped: int) -> None:
         if len(self.samples) >= self.max_frames:
@@ -159,15 +172,6 @@ class _Client:
     def push_control(self, text: str) -> None:
         self.control.append(text)
         self.wake.set()
-
-    def allow_command(self) -> bool:
-        now = time.monotonic()
-        self.tokens = min(COMMANDS_PER_S, self.tokens + (now - self.tokens_at) * COMMANDS_PER_S)
-        self.tokens_at = now
-        if self.tokens < 1.0:
-            return False
-        self.tokens -= 1.0
-        return True
 
     async def run_sender(self) -> None:
         while True:
@@ -196,12 +200,22 @@ class TelemetryHub:
         Rates of samples and status frames, Hz.
     queue_frames : int
         Per-client queue length in frames (drop-oldest beyond it).
+    security : server.security.Security, optional
+        The app's gate for commands; ``None`` (an app assembled without one) lets every
+        command through, as its REST routes would.
     """
 
     def __init__(
-        self, console: Console, *, frame_hz: float, status_hz: float, queue_frames: int
+        self,
+        console: Console,
+        *,
+        frame_hz: float,
+        status_hz: float,
+        queue_frames: int,
+        security: Any = None,
     ) -> None:
         self.console = console
+        self.security = security
         self.frame_period_s = 1.0 / frame_hz
         self.status_period_s = 1.0 / status_hz
         self.queue_frames = queue_frames
@@ -341,17 +355,14 @@ class TelemetryHub:
     async def serve(self, ws: WebSocket, ctx: AppContext) -> None:
         """Run one client connection until it closes."""
         settings = ctx.settings
-        if not _origin_allowed(ws, settings.allowed_origins):
-            await ws.close(code=1008, reason="origin not allowed")
-            return
         decimate = _int_param(ws.query_params.get("decimate"), 1)
         if decimate is None or not 1 <= decimate <= MAX_DECIMATE:
             await ws.accept()
             await ws.close(code=1008, reason=f"decimate must be an integer in 1..{MAX_DECIMATE}")
             return
-        presented = ws.query_params.get("token") or bearer(ws.headers.get("authorization"))
+        lease_id = ws.query_params.get("lease") or ws.headers.get("x-myohand-lease") or None
         await ws.accept()
-        client = _Client(ws, decimate, self.queue_frames, token_ok(settings, presented))
+        client = _Client(ws, decimate, self.queue_frames, lease_id)
         self.clients.add(client)
         self.connections_total += 1
         client.push_control(self.status_frame())
@@ -413,10 +424,14 @@ class TelemetryHub:
         if isinstance(msg, SubscribeMsg):
             client.decimate = msg.decimate
             return None
-        if not client.may_command:
-            return _error(f"{kind} needs the operator token")
-        if not client.allow_command():
-            return _error(f"too many commands (more than {COMMANDS_PER_S:.0f}/s)")
+        if isinstance(msg, LeaseMsg):
+            client.lease_id = msg.lease_id
+            return None
+        if self.security is not None:
+            security = self.security
+            refused: str | None = security.ws_command_error(client.ws, msg.type, client.lease_id)
+            if refused is not None:
+                return _error(refused)
         console = self.console
         try:
             if isinstance(msg, EmgMsg):
@@ -447,17 +462,6 @@ def _int_param(value: str | None, default: int) -> int | None:
         return None
 
 
-def _origin_allowed(ws: WebSocket, allowed: tuple[str, ...]) -> bool:
-    """Non-browser clients send no Origin; a browser's must match the Host or be allowed."""
-    origin = ws.headers.get("origin")
-    if origin is None:
-        return True
-    if origin in allowed or "*" in allowed:
-        return True
-    host = ws.headers.get("host", "")
-    return urlsplit(origin).netloc.lower() == host.lower()
-
-
 @router.websocket("/ws/telemetry")
 async def telemetry(websocket: WebSocket) -> None:
     """Live samples, status and events; operator commands (see the module docstring)."""
@@ -480,4 +484,5 @@ def make_hub(ctx: AppContext) -> TelemetryHub:
         frame_hz=s.ws_frame_hz,
         status_hz=s.ws_status_hz,
         queue_frames=s.ws_queue_frames,
+        security=ctx.security,
     )

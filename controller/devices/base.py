@@ -60,6 +60,10 @@ class Hand(Protocol):
         """Torque zero and driver off: the safe state (hot path, idempotent)."""
         ...
 
+    def enable(self) -> None:
+        """Leave the safe state: later writes apply torque again (after an explicit reset)."""
+        ...
+
     def advance(self, dt_s: float) -> None:
         """Advance simulated physics by one tick; a no-op on hardware (hot path)."""
         ...
@@ -87,9 +91,14 @@ class EmgReading:
 
 @runtime_checkable
 class EmgSource(Protocol):
-    """A source of the EMG level. ``poll`` never blocks (hot path)."""
+    """A source of the EMG level. ``poll`` never blocks (hot path).
 
-    kind: str
+    ``kind`` names the source (``slider``, ``lsl``, ...); read-only, so a source that switches
+    devices behind it (``EmgManager``) may report the active one.
+    """
+
+    @property
+    def kind(self) -> str: ...
 
     def open(self) -> None: ...
 

@@ -1,6 +1,8 @@
 """``myohand serve``: the operator console (FastAPI + the control loop + the viser view).
 
-Options override the ``MYOHAND_*`` environment (see ``server.settings.Settings``).
+Options override the ``MYOHAND_*`` environment (see ``server.settings.Settings``). Bad
+options, and a non-loopback ``--host`` without a token
+(:func:`server.security.check_bind_allowed`), are usage errors: exit code 2 with the reason.
 """
 
 from __future__ import annotations
@@ -31,29 +33,57 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--port", type=int, help="HTTP port (default 8000)")
     p.add_argument("--viser-port", type=int, help="viser 3D view port (default 8080; 0 = off)")
     p.add_argument("--hand", help="'sim' (default) or 'serial://DEVICE'")
-    p.add_argument("--emg", help="EMG source: 'slider' (default), 'lsl:NAME', 'brainflow:...'")
+    p.add_argument(
+        "--emg",
+        help="EMG source: 'slider' (default), 'lsl:NAME', 'lsl-type:TYPE', 'brainflow:BOARD' "
+        "(e.g. brainflow:synthetic), 'serial://DEVICE', 'script:FILE.json'",
+    )
     p.add_argument("--data-dir", help="where trials are stored (default ./data)")
     p.add_argument("--rate-hz", type=float, help="control loop rate, Hz (default 1000)")
     p.add_argument("--token", help="token for state changes (required beyond loopback)")
+    p.add_argument(
+        "--lsl-outlet",
+        action="store_true",
+        default=None,
+        help="publish grip, target, angle and feedback level as an LSL stream 'myohand'",
+    )
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.add_argument(
+        "--log-format", choices=["text", "json"], help="log lines as text (default) or JSON"
+    )
     p.set_defaults(run=run)
 
 
 def settings_from_args(args: argparse.Namespace) -> Any:
     """``Settings`` from the environment with the given options on top (``UsageError`` if bad)."""
+    from server.security import BindRefused, check_bind_allowed
     from server.settings import Settings
 
-    overrides = {
-        key: getattr(args, key, None)
-        for key in ("host", "port", "viser_port", "hand", "emg", "data_dir", "rate_hz", "token")
-    }
+    keys = (
+        "host",
+        "port",
+        "viser_port",
+        "hand",
+        "emg",
+        "data_dir",
+        "rate_hz",
+        "token",
+        "lsl_outlet",
+        "log_format",
+    )
+    overrides = {key: getattr(args, key, None) for key in keys}
     try:
-        return Settings(**{k: v for k, v in overrides.items() if v is not None})
+        settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
     except ValidationError as exc:
         problems = "; ".join(
             f"{'.'.join(str(p) for p in e['loc']) or 'settings'}: {e['msg']}" for e in exc.errors()
         )
         raise UsageError(problems) from None
+    try:
+        check_bind_allowed(settings.host, settings.token)
+    except BindRefused as exc:
+        raise UsageError(str(exc)) from None
+    return settings
 
 
 def run(args: argparse.Namespace) -> int:
@@ -62,15 +92,14 @@ def run(args: argparse.Namespace) -> int:
 
     from controller.runtime.factory import make_emg
     from server.app import create_app
+    from server.logging_setup import configure_logging, uvicorn_log_config
 
     settings = settings_from_args(args)
     try:
         make_emg(settings.emg)  # refuse a bad EMG URL before anything starts
     except ValueError as exc:
         raise UsageError(f"--emg: {exc}") from None
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
+    configure_logging(args.log_level, settings.log_format)
     try:
         app = create_app(settings)
     except ValueError as exc:
@@ -80,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
         host=settings.host,
         port=settings.port,
         log_level=args.log_level,
+        log_config=uvicorn_log_config(settings.log_format),
         ws_max_size=WS_MAX_SIZE_BYTES,
         lifespan="on",
     )

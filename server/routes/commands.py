@@ -3,7 +3,7 @@
 Every body is a pydantic model with ``extra="forbid"`` and finite, bounded numbers, so a bad
 request gets a 422 naming the field and never reaches the control loop. A request that does
 not apply to this console (a plant change on a serial hand, a level for a device EMG source)
-gets a 409 with the reason.
+gets a 409 with the reason. Who may send them is the gate's business (``server.security``).
 """
 
 from __future__ import annotations
@@ -16,13 +16,9 @@ from pydantic import BaseModel, ConfigDict, Field, Strict
 from controller.devices.emg.slider import MAX_LEVEL
 from controller.plant.contact import ContactParams
 from controller.runtime.console import NotSupported
-from server.deps import ConsoleDep, OperatorDep, jsonable, problem_responses, unprocessable
+from server.deps import ConsoleDep, jsonable, problem_responses, unprocessable
 
-router = APIRouter(
-    tags=["commands"],
-    dependencies=[OperatorDep],
-    responses=problem_responses(401, 409, 413, 503),
-)
+router = APIRouter(tags=["commands"], responses=problem_responses(409, 422, 503))
 
 Number = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 
@@ -46,11 +42,17 @@ class ObjectBody(_Body):
     damping_nmms_per_rad: Annotated[Number, Field(ge=0.0, le=1e4)] = 0.2
 
 
+PLANT_SCALE_MIN = 0.2
+PLANT_SCALE_MAX = 5.0
+"""Mismatch range of the simulated hand (the true spring / damping over the model's): from a
+fifth to five times, wider than any hand the controller is meant for."""
+
+
 class PlantBody(_Body):
     """True spring and damping of the simulated hand relative to the model (mismatch)."""
 
-    k_scale: Annotated[Number, Field(gt=0.0, le=100.0)] = 1.0
-    c_scale: Annotated[Number, Field(gt=0.0, le=100.0)] = 1.0
+    k_scale: Annotated[Number, Field(ge=PLANT_SCALE_MIN, le=PLANT_SCALE_MAX)] = 1.0
+    c_scale: Annotated[Number, Field(ge=PLANT_SCALE_MIN, le=PLANT_SCALE_MAX)] = 1.0
 
 
 def _conflict(exc: Exception) -> HTTPException:

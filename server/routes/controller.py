@@ -8,7 +8,7 @@ from fastapi import APIRouter
 from pydantic import BaseModel, ConfigDict, Field, Strict
 
 from controller.design.types import DesignError
-from server.deps import ConsoleDep, OperatorDep, jsonable, problem_responses, unprocessable
+from server.deps import ConsoleDep, jsonable, problem_responses, unprocessable
 
 router = APIRouter(tags=["controller"], responses=problem_responses(503))
 
@@ -33,8 +33,7 @@ def get_design(console: ConsoleDep) -> dict[str, Any]:
 @router.put(
     "/api/controller",
     summary="Re-design and swap the controller",
-    dependencies=[OperatorDep],
-    responses=problem_responses(401, 413),
+    responses=problem_responses(422),
 )
 def put_controller(body: ControllerBody, console: ConsoleDep) -> dict[str, Any]:
     """Design, check stability, then swap bumplessly; 422 with the reason if refused.
@@ -45,6 +44,8 @@ def put_controller(body: ControllerBody, console: ConsoleDep) -> dict[str, Any]:
         report = console.redesign(body.epsilon, body.rho)
     except DesignError as exc:
         message = str(exc)
-        field = message.split(":", 1)[0].strip()
-        raise unprocessable(message, field if field in ("epsilon", "rho") else None) from exc
+        # DesignError messages start with the parameter they refuse ("rho must be ...").
+        first = message.replace(":", " ").split(maxsplit=1)
+        field = first[0] if first and first[0] in ("epsilon", "rho") else None
+        raise unprocessable(message, field) from exc
     return jsonable(report)

@@ -17,7 +17,9 @@ their ``/api/emg`` prefix).
   ``max <= rest``); ``POST /api/emg/calibration/cancel``.
 
 Handlers are plain ``def`` (FastAPI runs them in its thread pool): opening a device may block
-for its resolve timeout, and must not block the event loop.
+for its resolve timeout, and must not block the event loop. The state changes (``PUT``,
+``POST``) pass the app's one gate (``server.security``: token, lease, Origin, rate) like every
+other; a 422 has FastAPI's validation shape, every other error ``{"detail": "..."}``.
 """
 
 from __future__ import annotations
@@ -33,8 +35,10 @@ from controller.devices.emg.manager import (
     EmgConflictError,
     EmgManager,
 )
+from server.deps import jsonable, problem_responses, unprocessable
 
-router = APIRouter(prefix="/api/emg", tags=["emg"])
+router = APIRouter(prefix="/api/emg", tags=["emg"], responses=problem_responses(503))
+_CHANGE = problem_responses(409, 422)
 
 
 class SourceRequest(BaseModel):
@@ -62,47 +66,52 @@ def get_manager(request: Request) -> EmgManager:
     return manager
 
 
-def _call(fn: Any, *args: Any) -> dict[str, Any]:
+def _call(fn: Any, *args: Any, field: str | None = None) -> dict[str, Any]:
     try:
         result: dict[str, Any] = fn(*args)
     except EmgConflictError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     except ValueError as exc:
-        raise HTTPException(422, str(exc)) from exc
-    return result
+        raise unprocessable(str(exc), field) from exc
+    return dict(jsonable(result))
 
 
-@router.get("/sources")
+@router.get("/sources", summary="EMG source kinds and the active source")
 def list_sources(request: Request) -> dict[str, Any]:
     """Available source kinds (with URL syntax) and the active source."""
-    return get_manager(request).sources()
+    return dict(jsonable(get_manager(request).sources()))
 
 
-@router.put("/source")
+@router.put("/source", summary="Switch the EMG source", responses=_CHANGE)
 def set_source(body: SourceRequest, request: Request) -> dict[str, Any]:
     """Switch the EMG source; the loop keeps running on the old one if this fails."""
-    return _call(get_manager(request).set_source, body.url)
+    return _call(get_manager(request).set_source, body.url, field="url")
 
 
-@router.get("/calibration")
+@router.get("/calibration", summary="State of the EMG calibration")
 def calibration_status(request: Request) -> dict[str, Any]:
     """The calibration flow's state, progress and results."""
-    return get_manager(request).calibration_status()
+    return dict(jsonable(get_manager(request).calibration_status()))
 
 
-@router.post("/calibration/start", status_code=status.HTTP_202_ACCEPTED)
+@router.post(
+    "/calibration/start",
+    status_code=status.HTTP_202_ACCEPTED,
+    summary="Record a calibration phase",
+    responses=_CHANGE,
+)
 def start_calibration(body: CalibrationStart, request: Request) -> dict[str, Any]:
     """Start recording the envelope for a phase ("rest": relax; "max": squeeze)."""
     return _call(get_manager(request).start_calibration, body.phase, body.duration_s)
 
 
-@router.post("/calibration/apply")
+@router.post("/calibration/apply", summary="Apply the recorded calibration", responses=_CHANGE)
 def apply_calibration(request: Request) -> dict[str, Any]:
     """Use the recorded rest and maximum levels for ``E``."""
     return _call(get_manager(request).apply_calibration)
 
 
-@router.post("/calibration/cancel")
+@router.post("/calibration/cancel", summary="Cancel a calibration recording", responses=_CHANGE)
 def cancel_calibration(request: Request) -> dict[str, Any]:
     """Stop a running recording."""
     return _call(get_manager(request).cancel_calibration)

@@ -1,4 +1,5 @@
-"""``GET /api/health``: loop timing, devices, clients, safety (the container's health check)."""
+"""``GET /api/health``: loop timing, devices, clients, safety, services and access (the
+container's health check)."""
 
 from __future__ import annotations
 
@@ -7,20 +8,46 @@ from typing import Any
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
-from server.deps import ContextDep, jsonable
+from server.deps import AppContext, ContextDep, jsonable
 
 router = APIRouter(
     tags=["health"],
     responses={503: {"description": "the control loop is not running (status 'stopped')"}},
 )
 
+ABSENT: dict[str, dict[str, Any]] = {
+    "scene": {"running": False, "port": None},
+    "trials": {"running": False},
+}
+"""Sections of services an app may leave out (``--viser-port 0``, no trial store): present
+anyway, so a reader needs no special case (the page shows no 3D view without a port)."""
 
-@router.get("/api/health", summary="Loop, device and client health")
+
+def security_section(ctx: AppContext) -> dict[str, Any]:
+    """Who operates and what the gate requires: ``token_required``, ``lease_mode``,
+    ``lease_holder`` (the holder's ``client_id`` or ``None``), ``lease_expires_s``, refusals
+    by reason."""
+    security = ctx.security
+    if security is None:
+        return {"gate": False, "token_required": bool(ctx.settings.token), "lease_holder": None}
+    lease = security.leases.state()
+    return {
+        "gate": True,
+        **security.stats(),
+        "lease_holder": lease["client_id"],
+        "lease_expires_s": lease["expires_s"],
+        "lease_ttl_s": lease["ttl_s"],
+    }
+
+
+@router.get("/api/health", summary="Loop, device, service and access health")
 def health(ctx: ContextDep) -> JSONResponse:
-    """``{"status": "ok", "loop": {...}, "hand": {...}, "emg": {...}, "clients": N, ...}``.
+    """``{"status": "ok", "loop", "hand", "emg", "clients", "safety", "security", "trials",
+    "scene", ...}`` (one section per running service, by name).
 
     ``status`` is ``"ok"`` while the control loop runs (HTTP 200), else ``"stopped"`` (503).
     A latched safety trip does not make the server unhealthy; it shows under ``safety``.
+    ``scene`` has the viser ``port`` (``None`` when the 3D view is off).
     """
     console = ctx.console
     loop = console.loop.stats()
@@ -36,6 +63,9 @@ def health(ctx: ContextDep) -> JSONResponse:
         stats = getattr(service, "stats", None)
         if callable(stats):
             body[name] = stats()
+    for name, absent in ABSENT.items():
+        body.setdefault(name, dict(absent))
+    body["security"] = security_section(ctx)
     hub = ctx.services.get("telemetry")
     if hub is not None:
         body["clients"] = hub.client_count

@@ -28,7 +28,9 @@ Endpoints (JSON unless said otherwise):
   (409 while running).
 
 Handlers are plain ``def``: FastAPI runs them in its thread pool, so SQLite never blocks the
-event loop. State changes need the operator token when the server has one.
+event loop. State changes pass the app's one gate (``server.security``: token, operator
+lease, Origin, rate; trial documents may be up to ``max_trial_body_bytes``). Errors: 422 in
+FastAPI's validation shape (plus a one-line ``message``), every other ``{"detail": "..."}``.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from controller.trials.service import (
     TrialService,
 )
 from controller.trials.store import STATUSES, TrialRecord, TrialStore
+from server.deps import problem_responses, unprocessable
 
 logger = logging.getLogger(__name__)
 
@@ -110,25 +113,11 @@ def get_trials(request: Request) -> TrialService:
     return service
 
 
-def require_operator(request: Request) -> None:
-    """401 without the operator token when the app's settings have one (``server.deps``)."""
-    ctx = getattr(request.app.state, "ctx", None)
-    settings = getattr(ctx, "settings", None)
-    if settings is None or not getattr(settings, "token", None):
-        return
-    from server.deps import bearer, token_ok
-
-    if not token_ok(settings, bearer(request.headers.get("authorization"))):
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            "this request changes state: send 'Authorization: Bearer <token>'",
-            headers={"WWW-Authenticate": "Bearer"},
-        )
-
-
 Trials = Annotated[TrialService, Depends(get_trials)]
-router = APIRouter(prefix="/api/trials", tags=["trials"])
-_operator = [Depends(require_operator)]
+router = APIRouter(prefix="/api/trials", tags=["trials"], responses=problem_responses(503))
+_ONE = problem_responses(404)
+"""Answers of a route that names a trial."""
+_CHANGE = problem_responses(404, 409, 422)
 
 
 class MarkerRequest(BaseModel):
@@ -178,11 +167,9 @@ def _request_error(exc: TrialRequestError) -> JSONResponse:
 @router.post(
     "",
     status_code=status.HTTP_201_CREATED,
-    dependencies=_operator,
     responses={
         201: {"description": "created; Location names the trial"},
-        409: {"description": "a live trial is running, or there is no live session"},
-        422: {"description": "invalid document; the errors name the field"},
+        **problem_responses(409, 422),
     },
 )
 def create_trial(
@@ -216,7 +203,7 @@ def create_trial(
     return record.as_dict()
 
 
-@router.get("")
+@router.get("", responses=problem_responses(422))
 def list_trials(
     service: Trials,
     name: Annotated[str | None, Query(max_length=200, description="substring of the name")] = None,
@@ -234,7 +221,7 @@ def list_trials(
     return {"trials": [_summary(r) for r in records]}
 
 
-@router.get("/{trial_id}")
+@router.get("/{trial_id}", responses=_ONE)
 def get_trial(trial_id: str, service: Trials) -> dict[str, Any]:
     """Status, progress, protocol, snapshot of every parameter, metrics, markers, events."""
     try:
@@ -245,7 +232,7 @@ def get_trial(trial_id: str, service: Trials) -> dict[str, Any]:
 
 @router.get(
     "/{trial_id}/samples",
-    responses={200: {"content": {"text/csv": {}, "application/json": {}}}},
+    responses={200: {"content": {"text/csv": {}, "application/json": {}}}, **_ONE},
 )
 def get_samples(
     trial_id: str,
@@ -283,32 +270,32 @@ def _change(trial_id: str, fn: Any, *args: Any) -> Any:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
 
 
-@router.post("/{trial_id}/abort", dependencies=_operator)
+@router.post("/{trial_id}/abort", responses=_CHANGE)
 def abort_trial(trial_id: str, service: Trials) -> dict[str, Any]:
     """Abort a queued or running trial (its samples so far are kept); 409 if it has ended."""
     record: TrialRecord = _change(trial_id, service.abort)
     return record.as_dict()
 
 
-@router.post("/{trial_id}/stop", dependencies=_operator)
+@router.post("/{trial_id}/stop", responses=_CHANGE)
 def stop_recording(trial_id: str, service: Trials) -> dict[str, Any]:
     """End a recording of the live session (status ``done``, with metrics)."""
     record: TrialRecord = _change(trial_id, service.stop_recording)
     return record.as_dict()
 
 
-@router.post("/{trial_id}/markers", status_code=status.HTTP_201_CREATED, dependencies=_operator)
+@router.post("/{trial_id}/markers", status_code=status.HTTP_201_CREATED, responses=_CHANGE)
 def add_marker(trial_id: str, body: MarkerRequest, service: Trials) -> Any:
     """Mark the current time of a running live trial (or ``t_s`` of any trial)."""
     if body.t_s is not None and not math.isfinite(body.t_s):
-        raise HTTPException(422, "t_s must be finite")
+        raise unprocessable("t_s must be finite", "t_s")
     try:
         return _change(trial_id, service.add_marker, body.label, body.t_s)
     except TrialRequestError as exc:
         return _request_error(exc)
 
 
-@router.delete("/{trial_id}", status_code=status.HTTP_204_NO_CONTENT, dependencies=_operator)
+@router.delete("/{trial_id}", status_code=status.HTTP_204_NO_CONTENT, responses=_CHANGE)
 def delete_trial(trial_id: str, service: Trials) -> Response:
     """Delete a finished trial and its samples; 409 while it is queued or running."""
     _change(trial_id, service.delete)

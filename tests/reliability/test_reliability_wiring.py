@@ -21,8 +21,12 @@ REMOTE = ("10.9.8.7", 40002)
 def test_contract_flow_lease_and_metrics_on_the_console(
     tmp_path: Path, build_console_app: Callable[..., Any]
 ) -> None:
-    app = build_console_app(tmp_path)
-    with TestClient(app, client=LOCAL) as local, TestClient(app, client=REMOTE) as remote:
+    # A shared, loaded machine can stall any thread for 50 ms: a watchdog trip latched first
+    # would hide the e-stop's (first cause wins); the watchdog is tested in
+    # tests/controller/runtime. One lifespan: the remote client shares the running app.
+    app = build_console_app(tmp_path, watchdog_s=2.0)
+    with TestClient(app, client=LOCAL) as local:
+        remote = TestClient(app, client=REMOTE)  # not entered: no second lifespan
         # The contract checks: loopback, no token, no lease.
         assert local.put("/api/emg", json={"level": 1.0}).status_code == 204
         # A remote client watches but may not command until it holds the lease.
@@ -47,6 +51,7 @@ def test_contract_flow_lease_and_metrics_on_the_console(
             raise AssertionError("no lease take-over event on the console's bus")
         time.sleep(0.2)
         text = local.get("/metrics").text
+        remote.close()
     got = {
         (s.name, tuple(sorted(s.labels.items()))): s.value
         for f in text_string_to_metric_families(text)

@@ -76,7 +76,7 @@ def test_bad_emg_levels_are_422_and_change_nothing(fresh: LiveServer, content: s
     )
     assert r.status_code == 422, r.text
     assert "detail" in r.json()
-    assert fresh.console.emg.level == 0.4
+    assert fresh.console.emg.slider.level == 0.4
     assert _wait_for(lambda: fresh.ticks() > ticks + 20)
 
 
@@ -205,6 +205,8 @@ def test_a_serial_like_hand_refuses_simulation_changes(server: Any, settings_for
         def write(self, torque_nmm: float, feedback_level: int) -> None: ...
 
         def disable(self) -> None: ...
+
+        def enable(self) -> None: ...
 
         def advance(self, dt_s: float) -> None: ...
 

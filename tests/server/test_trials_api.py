@@ -217,18 +217,29 @@ def test_no_service_is_503() -> None:
         assert client.get("/api/trials").status_code == 503
 
 
-def test_state_changes_need_the_token_when_one_is_set(app: _App) -> None:
+def test_state_changes_pass_the_gate_and_documents_may_be_large(app: _App) -> None:
     from types import SimpleNamespace
 
-    client = app.client
-    assert client is not None
-    client.app.state.ctx = SimpleNamespace(settings=SimpleNamespace(token="s3cret"))  # type: ignore[attr-defined]
+    from server.security import install_security
+
+    gated = FastAPI()
+    gated.state.trials = app.service
+    gated.include_router(trials_routes.router)
+    install_security(gated, SimpleNamespace(token="s3cret"))
     doc = {"duration_s": 0.1, "pace": "fast"}
-    assert client.post("/api/trials", json=doc).status_code == 401
-    assert client.get("/api/trials").status_code == 200  # reading stays open
-    ok = client.post("/api/trials", json=doc, headers={"Authorization": "Bearer s3cret"})
-    assert ok.status_code == 201
-    assert client.delete(f"/api/trials/{ok.json()['id']}").status_code == 401
+    auth = {"Authorization": "Bearer s3cret"}
+    with TestClient(gated, client=("127.0.0.1", 50000)) as client:
+        assert client.post("/api/trials", json=doc).status_code == 401
+        assert client.get("/api/trials").status_code == 200  # reading stays open
+        ok = client.post("/api/trials", json=doc, headers=auth)
+        assert ok.status_code == 201
+        assert client.delete(f"/api/trials/{ok.json()['id']}").status_code == 401
+        # A trial document may be up to 1 MiB (other bodies 64 KiB): 200 kB passes the gate.
+        big = client.post("/api/trials", json={**doc, "name": "n" * 200_000}, headers=auth)
+        assert big.status_code == 201, big.text[:200]
+        assert big.json()["name"] == "n" * 200_000
+        huge = client.post("/api/trials", json={**doc, "name": "n" * (1 << 20)}, headers=auth)
+        assert huge.status_code == 413
 
 
 def test_cli_runs_a_realtime_trial_on_a_server(

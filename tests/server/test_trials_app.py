@@ -7,19 +7,20 @@ from pathlib import Path
 
 from fastapi.testclient import TestClient
 
-from server.app import COMPONENTS, Component, create_app
+from server.app import COMPONENTS, create_app
 from server.routes import trials as trials_routes
 from server.settings import Settings
 
 
 def test_realtime_trial_records_every_sample_while_the_page_streams(tmp_path: Path) -> None:
     settings = Settings(viser_port=0, data_dir=tmp_path / "data")
-    components = (
-        *(c for c in COMPONENTS if c.name != "trials"),
-        Component("trials", trials_routes.router, service=trials_routes.make_service),
-    )
-    app = create_app(settings, components=components)
-    with TestClient(app) as client:
+    # The console's own component list carries the trials service (one line).
+    (trials,) = (c for c in COMPONENTS if c.name == "trials")
+    assert trials.router is trials_routes.router and trials.service is trials_routes.make_service
+    app = create_app(settings)
+    # A loopback client: the operator while nobody holds the lease (TestClient's default
+    # address, "testclient", is a remote observer to the gate).
+    with TestClient(app, client=("127.0.0.1", 50000)) as client:
         doc = {"duration_s": 1.0, "pace": "realtime", "name": "with-page",
                "emg": {"kind": "steps", "steps": [[0, 0.4], [0.5, 0.9]]}}  # fmt: skip
         with client.websocket_connect("/ws/telemetry") as ws:

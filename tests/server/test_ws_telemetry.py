@@ -97,7 +97,7 @@ async def test_emg_command_changes_alpha_in_the_following_frames(fresh: LiveServ
         assert -150.0 in seen
         after = (await _next_frame(ws, "samples"))["alpha_nmm"]
         assert after == [-150.0] * len(after)
-        assert fresh.console.emg.level == 1.0
+        assert fresh.console.emg.slider.level == 1.0
 
 
 @pytest.mark.parametrize(
@@ -133,9 +133,9 @@ async def test_bad_messages_get_an_error_frame_and_the_socket_stays_open(
         await _next_frame(ws, "samples")
         await ws.send(json.dumps({"type": "emg", "level": 0.3}))
         deadline = time.monotonic() + 3.0
-        while fresh.console.emg.level != 0.3 and time.monotonic() < deadline:
+        while fresh.console.emg.slider.level != 0.3 and time.monotonic() < deadline:
             await asyncio.sleep(0.01)
-        assert fresh.console.emg.level == 0.3
+        assert fresh.console.emg.slider.level == 0.3
         while fresh.console.loop.ticks <= ticks and time.monotonic() < deadline:
             await asyncio.sleep(0.01)
         assert fresh.console.loop.ticks > ticks
@@ -212,13 +212,15 @@ async def test_commands_need_the_token_when_one_is_set(server: Any, settings_for
         async with connect(srv.ws_url + "?token=tok") as ws:
             await ws.send(json.dumps({"type": "emg", "level": 1.0}))
             deadline = time.monotonic() + 3.0
-            while srv.console.emg.level != 1.0 and time.monotonic() < deadline:
+            while srv.console.emg.slider.level != 1.0 and time.monotonic() < deadline:
                 await asyncio.sleep(0.01)
-            assert srv.console.emg.level == 1.0
+            assert srv.console.emg.slider.level == 1.0
 
 
 async def test_command_flood_is_rate_limited(live: LiveServer) -> None:
-    async with connect(live.ws_url) as ws:
+    # The flood leaves ~200 unread error frames: the close handshake would wait out the
+    # client's full close_timeout (10 s) behind them; the assertions are about the frames.
+    async with connect(live.ws_url, close_timeout=0.5) as ws:
         for _ in range(400):
             await ws.send('{"type": "grasp"}')
         error = await _next_frame(ws, "error")
@@ -228,7 +230,7 @@ async def test_command_flood_is_rate_limited(live: LiveServer) -> None:
 
 # ---------------------------------------------------------------- pure parts of the hub
 def test_a_full_client_queue_drops_the_oldest_and_counts_it() -> None:
-    client = _Client(ws=None, decimate=1, max_frames=3, may_command=True)  # type: ignore[arg-type]
+    client = _Client(ws=None, decimate=1, max_frames=3)  # type: ignore[arg-type]
     for i in range(5):
         client.push_samples(f'{{"seq0":{i * 10},"n":10}}', 10, 0)
     # Frames 0 and 1 were dropped: 20 samples owed to the next frame sent.

@@ -69,8 +69,10 @@ def lsl_rig() -> Iterator[Rig]:
     source = LslEmg(name=name, calibration=CALIBRATION, resolve_timeout_s=5.0)
 
     def silence() -> None:
+        # The stream goes quiet; the outlet is destroyed only after the source has closed its
+        # inlet (liblsl can crash tearing down an outlet while this process still pulls from
+        # it). A stream that disappears with its process: test_emg_lsl's killed sender.
         feeder.stop()
-        holder["outlet"] = None  # deleting the outlet ends the stream
 
     rig = Rig(
         source,

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -87,13 +90,28 @@ def test_gaps_are_counted_as_dropouts(lsl_rig) -> None:
     assert wait_until(lambda: poll(src).dropouts >= 1, timeout_s=3.0)
 
 
-def test_outlet_deleted_then_age_grows_past_the_watchdog_timeout(lsl_rig) -> None:
-    src = lsl_rig.source
-    src.open()
-    assert wait_until(lambda: poll(src).age_s < 0.1)
-    lsl_rig.silence()
-    t0 = time.perf_counter()
-    assert wait_until(lambda: poll(src).age_s > 0.5, timeout_s=5.0)
-    # age is measured from the last sample, not from when we started looking
-    assert poll(src).age_s >= time.perf_counter() - t0 - 0.1
-    assert src.stats()["errors"] == 0  # the inlet waits for recovery quietly
+def test_sender_killed_then_age_grows_past_the_watchdog_timeout() -> None:
+    # The stream disappears as it does in a lab: the sending process dies (SIGKILL).
+    name = unique("h7-killed")
+    sender = subprocess.Popen(
+        [sys.executable, str(Path(__file__).with_name("lsl_sender.py")), name],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    src = LslEmg(name=name, resolve_timeout_s=5.0)
+    try:
+        assert sender.stdout is not None and sender.stdout.readline().strip() == "ready"
+        src.open()
+        assert wait_until(lambda: poll(src).age_s < 0.1, timeout_s=5.0)
+        sender.kill()
+        sender.wait(timeout=5.0)
+        t0 = time.perf_counter()
+        assert wait_until(lambda: poll(src).age_s > 0.5, timeout_s=5.0)
+        # age is measured from the last sample, not from when we started looking
+        assert poll(src).age_s >= time.perf_counter() - t0 - 0.1
+        assert src.stats()["errors"] == 0  # the inlet waits for recovery quietly
+    finally:
+        src.close()
+        if sender.poll() is None:
+            sender.kill()
+            sender.wait(timeout=5.0)

@@ -157,7 +157,9 @@ def test_routes(client) -> None:
     assert body["active"]["kind"] == "slider"
 
     assert c.put("/api/emg/source", json={"url": "bogus"}).status_code == 422
-    assert "unknown EMG source" in c.put("/api/emg/source", json={"url": "bogus"}).json()["detail"]
+    detail = c.put("/api/emg/source", json={"url": "bogus"}).json()["detail"]
+    # 422 answers have FastAPI's shape: a list of errors, each naming its field.
+    assert detail[0]["loc"] == ["body", "url"] and "unknown EMG source" in detail[0]["msg"]
     assert c.put("/api/emg/source", json={"url": ""}).status_code == 422
     assert c.put("/api/emg/source", json={"url": "slider", "x": 1}).status_code == 422
     r = c.post("/api/emg/calibration/start", json={"phase": "rest", "duration_s": 2})
