@@ -107,7 +107,9 @@ class Settings(BaseSettings):
     theta_max_rad: float = 1.6
     joint_margin_rad: float = Field(default=0.05, ge=0)
     alpha_slew_nmm_per_s: float = Field(default=5000.0, gt=0)
-    watchdog_s: float = Field(default=0.05, gt=0)
+    # 0.1 s: the serial hand's own firmware watchdog, and above the 50-90 ms stalls a shared
+    # 2-core machine shows (controller.runtime.supervisor.SafetyLimits explains).
+    watchdog_s: float = Field(default=0.1, gt=0)
     emg_timeout_s: float = Field(default=0.25, gt=0)
     emg_stale_action: Literal["hold", "release"] = "hold"
 
