@@ -51,6 +51,7 @@ from server import ws
 from server.deps import AppContext, jsonable
 from server.metrics import install_metrics
 from server.routes import commands, controller, emg, health, state, trials
+from server.routes import scene as scene_routes
 from server.security import LEASE_HEADER, install_security
 from server.settings import Settings
 
@@ -86,7 +87,8 @@ def make_scene(ctx: AppContext) -> Any:
 
 
 class _SceneService:
-    """``HandScene`` plus its ``SceneFeeder`` as one service."""
+    """``HandScene`` plus its ``SceneFeeder`` as one service; the feeder reads the app's
+    ``SceneSource`` (live ring or replayed trial, ``server.routes.scene``)."""
 
     def __init__(self, scene_mod: Any, ctx: AppContext) -> None:
         console = ctx.console
@@ -96,13 +98,13 @@ class _SceneService:
             full_scale_grip_nmm=console.config.feedback.full_scale_nmm,
         )
 
-        def object_info() -> tuple[str, float]:
-            contact = console.plant.contact
-            if not console.simulated:
-                return "none", contact.contact_rad
-            return contact.kind, contact.contact_rad
-
-        self.feeder = scene_mod.SceneFeeder(self.scene, console.ring.latest, object_info)
+        # The one switch between the live hand and a replayed trial (PUT /api/scene/replay);
+        # an app assembled without the scene_source component shows the live hand only.
+        source = ctx.services.get("scene_source")
+        if not isinstance(source, scene_routes.SceneSource):
+            source = scene_routes.SceneSource.for_console(console)
+        self.source = source
+        self.feeder = scene_mod.SceneFeeder(self.scene, source.latest, source.object_info)
 
     def start(self) -> None:
         self.scene.start()
@@ -137,6 +139,7 @@ COMPONENTS: tuple[Component, ...] = (
     Component("telemetry", ws.router, service=ws.make_hub),
     Component("trials", trials.router, service=trials.make_service),
     Component("lsl_outlet", service=make_lsl_outlet),
+    Component("scene_source", scene_routes.router, service=scene_routes.make_source),
     Component("scene", service=make_scene),
 )
 

@@ -27,6 +27,21 @@ export function describeDetail(body, fallback) {
 }
 
 const TOKEN_KEY = "myohand.token";
+const CLIENT_ID_KEY = "myohand.client_id";
+export const LEASE_HEADER = "X-Myohand-Lease";
+// Server refusals (server.security) that mean "you are not the operator" (body `code`).
+const LEASE_REFUSAL_CODES = new Set(["observer", "lease_held", "lease_lost"]);
+
+let leaseId = "";
+
+/** The operator lease this page holds ("" for none); sent on every request (see request()). */
+export function getLease() {
+  return leaseId;
+}
+
+export function setLease(id) {
+  leaseId = id || "";
+}
 
 /** The operator token (a server started with MYOHAND_TOKEN wants it on every state change). */
 export function getToken() {
@@ -44,6 +59,9 @@ async function request(method, path, body, { timeoutMs = 5000 } = {}) {
   const headers = body === undefined ? {} : { "Content-Type": "application/json" };
   const token = getToken();
   if (token) headers.Authorization = `Bearer ${token}`;
+  // The one place the lease is attached: every state change needs it, and GET /api/operator
+  // answers "you" from it (reads ignore it otherwise, so sending it on every call is harmless).
+  if (leaseId) headers[LEASE_HEADER] = leaseId;
   let resp;
   try {
     resp = await fetch(path, {
@@ -69,6 +87,11 @@ async function request(method, path, body, { timeoutMs = 5000 } = {}) {
     }
   }
   if (resp.status === 401) document.dispatchEvent(new CustomEvent("myohand:unauthorized"));
+  if ((resp.status === 403 || resp.status === 409) && LEASE_REFUSAL_CODES.has(parsed?.code)) {
+    // The gate refused a state change for want of the lease: the page drops to observer.
+    const reason = describeDetail(parsed, `HTTP ${resp.status}`);
+    document.dispatchEvent(new CustomEvent("myohand:lease-refused", { detail: { status: resp.status, reason } }));
+  }
   if (!resp.ok) {
     throw new ApiError(resp.status, describeDetail(parsed, `${method} ${path}: HTTP ${resp.status}`), parsed);
   }
@@ -87,5 +110,117 @@ export async function getOptional(path) {
   } catch (err) {
     if (err instanceof ApiError && (err.status === 404 || err.status === 405)) return null;
     throw err;
+  }
+}
+
+/** This page's operator name (stable across reloads of the tab, so a reload keeps the lease). */
+export function clientId() {
+  let id = sessionStorage.getItem(CLIENT_ID_KEY);
+  if (!id) {
+    const rand = Math.random().toString(36).slice(2, 8);
+    id = `page-${rand}`;
+    sessionStorage.setItem(CLIENT_ID_KEY, id);
+  }
+  return id;
+}
+
+/**
+ * The operator lease (server.security; docs/RELIABILITY.md §1): take, take over, renew every
+ * ttl/3, release. Emits "change" (detail: the state) on every change of who operates.
+ *
+ * state: { role: "operator" | "observer", holder: client id or null, leaseMode, message }
+ */
+export class OperatorLease extends EventTarget {
+  constructor(id = clientId()) {
+    super();
+    this.clientId = id;
+    this.state = { role: "observer", holder: null, leaseMode: null, message: "" };
+    this.renewTimer = null;
+  }
+
+  get isOperator() {
+    return this.state.role === "operator";
+  }
+
+  update(patch) {
+    this.state = { ...this.state, ...patch };
+    this.dispatchEvent(new CustomEvent("change", { detail: this.state }));
+  }
+
+  /** Take the free lease (force: take it over from its holder). Answers the lease reply. */
+  async take({ force = false } = {}) {
+    const path = force ? "/api/operator/takeover" : "/api/operator/lease";
+    const reply = await postJson(path, { client_id: this.clientId });
+    this.granted(reply);
+    return reply;
+  }
+
+  granted(reply) {
+    setLease(reply.lease_id);
+    const ttlS = Number(reply.ttl_s) || Number(reply.expires_s) || 15;
+    clearInterval(this.renewTimer);
+    // A third of the lifetime: two renewals may be lost before the lease expires.
+    this.renewTimer = setInterval(() => this.renew(), Math.max(250, (ttlS * 1000) / 3));
+    const from = reply.previous_client_id ? ` (taken over from ${reply.previous_client_id})` : "";
+    this.update({ role: "operator", holder: reply.client_id, message: `You are the operator${from}.` });
+  }
+
+  async renew() {
+    if (!getLease()) return;
+    try {
+      await putJson("/api/operator/lease", {});
+    } catch (err) {
+      // Unreachable: keep the lease id (the server may still hold it); refused: it is gone.
+      if (err instanceof ApiError && err.status !== 0) this.drop(err.message);
+    }
+  }
+
+  /** Give the lease back (the page becomes an observer). */
+  async release() {
+    if (!getLease()) return;
+    try {
+      await deleteJson("/api/operator/lease");
+    } finally {
+      this.drop("You released the operator lease.");
+    }
+  }
+
+  /** Forget the lease (lost, refused or taken over) and show why. */
+  drop(message) {
+    clearInterval(this.renewTimer);
+    this.renewTimer = null;
+    setLease("");
+    const holder = this.state.holder === this.clientId ? null : this.state.holder;
+    this.update({ role: "observer", holder, message });
+    this.refresh();
+  }
+
+  /** Re-read who operates (GET /api/operator); a lease the server no longer has is dropped. */
+  async refresh() {
+    let doc;
+    try {
+      doc = await getJson("/api/operator", { timeoutMs: 1500 });
+    } catch {
+      return; // unreachable: the link badge says so
+    }
+    if (!doc || typeof doc !== "object") return;
+    const holder = doc.held ? doc.client_id : null;
+    if (this.isOperator && doc.you !== "operator") {
+      this.drop(holder ? `The operator lease is now held by ${holder}.` : "The operator lease expired.");
+      return;
+    }
+    if (holder !== this.state.holder || doc.lease_mode !== this.state.leaseMode) {
+      this.update({ holder, leaseMode: doc.lease_mode ?? null });
+    }
+  }
+
+  /** A `lease` event from the websocket: someone else holding it now means this page lost it. */
+  onEvent(ev) {
+    const holder = ev.client_id ?? null;
+    if (this.isOperator && holder !== this.clientId) {
+      this.drop(ev.message || `The operator lease is now held by ${holder}.`);
+      return;
+    }
+    if (!this.isOperator && holder !== this.state.holder) this.update({ holder });
   }
 }

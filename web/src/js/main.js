@@ -1,7 +1,7 @@
 // The operator console: wires the telemetry socket, the charts, the gauge, the operator's
 // controls and the panels to the server's API (DESIGN.md §7).
 
-import { getJson, postJson, putJson, setToken } from "./api.js";
+import { ApiError, OperatorLease, getJson, postJson, putJson, setToken } from "./api.js";
 import { CHART_COLUMNS, TelemetryCharts } from "./charts.js";
 import { ControllerPanel } from "./design.js";
 import { FeedbackGauge, FeedbackTone, StepQuantiser } from "./gauge.js";
@@ -17,6 +17,15 @@ const CHART_DECIMATE = 5;
 const HEALTH_PERIOD_MS = 2000;
 
 const $ = (id) => document.getElementById(id);
+
+// A websocket `error` frame that is the lease gate's refusal (server.security's reasons).
+const LEASE_REFUSAL_RE = /operator lease|observers cannot change state/;
+
+/** Whether this page is served from this machine (lease_mode "remote" lets it act unleased). */
+function servedFromLoopback() {
+  const h = location.hostname;
+  return h === "localhost" || h === "[::1]" || h === "::1" || /^127\./.test(h);
+}
 
 /** One telemetry sample as the page shows it (grip = −xi_hat, target = −alpha). */
 function sampleAt(frame, i) {
@@ -83,6 +92,9 @@ class Console {
     this.simShown = false;
     this.released = false;
 
+    this.operator = new OperatorLease();
+    this.operator.addEventListener("change", (ev) => this.showOperator(ev.detail));
+
     this.socket = new TelemetryClient({
       onFrame: (type, frame) => this.onFrame(type, frame),
       onState: (state, retryS) => this.onSocketState(state, retryS),
@@ -92,6 +104,7 @@ class Console {
 
   async start() {
     this.socket.start();
+    this.showOperator(this.operator.state);
     await this.pollHealth();
     setInterval(() => this.pollHealth(), HEALTH_PERIOD_MS);
     setInterval(() => this.updateRate(), 1000);
@@ -119,11 +132,15 @@ class Console {
         this.onStatus(frame);
         break;
       case "event":
+        if (frame.cause === "lease") this.operator.onEvent(frame);
         this.addEvent(frame);
         break;
-      case "error":
-        this.showCommandError(`Server: ${frame.detail ?? frame.message ?? JSON.stringify(frame)}`);
+      case "error": {
+        const text = String(frame.detail ?? frame.message ?? JSON.stringify(frame));
+        this.showCommandError(`Server: ${text}`);
+        if (LEASE_REFUSAL_RE.test(text)) this.onLeaseRefused(text);
         break;
+      }
       default:
         break;
     }
@@ -213,6 +230,7 @@ class Console {
       ]);
       this.onStatus(health);
       this.configureFrom(state);
+      await this.operator.refresh();
     } catch {
       // The socket's state already tells the operator the server is unreachable.
     }
@@ -305,6 +323,80 @@ class Console {
     list.prepend(li);
     while (list.children.length > 100) list.lastElementChild.remove();
     $("events-empty").hidden = true;
+  }
+
+  // ---- operator lease ----------------------------------------------------------------------
+
+  /** The header's Operator control: who operates, and the button to take or give up control. */
+  showOperator(state) {
+    const el = $("operator-state");
+    const btn = $("operator-take");
+    const me = this.operator.clientId;
+    const other = state.holder && state.holder !== me ? state.holder : null;
+    let text = "observer";
+    let kind = "badge-warn";
+    if (state.role === "operator") {
+      text = "operator (you)";
+      kind = "badge-ok";
+    } else if (other) {
+      text = `held by ${other}`;
+      kind = "badge-bad";
+    } else if (state.leaseMode === "never" || (state.leaseMode === "remote" && servedFromLoopback())) {
+      // Nobody holds the lease and the server lets this page act without one.
+      text = "free (no lease needed here)";
+      kind = "badge-ok";
+    }
+    el.textContent = text;
+    el.className = `badge ${kind}`;
+    el.title = `this page is ${me}`;
+    btn.textContent = state.role === "operator" ? "Release control" : "Take control";
+    btn.title =
+      state.role === "operator"
+        ? "Give the operator lease back (E-STOP keeps working)"
+        : other
+          ? `Take the operator lease over from ${other}`
+          : "Take the operator lease";
+    const msg = $("operator-msg");
+    msg.textContent = state.message || "";
+    msg.hidden = !state.message;
+    document.body.dataset.operator = state.role;
+  }
+
+  /** The gate refused a command for want of the lease: the page is (now) an observer. */
+  onLeaseRefused(reason) {
+    if (this.operator.isOperator) this.operator.drop(reason);
+    else this.operator.update({ message: reason });
+    // The handle goes back to the level the server has: an observer's drag changed nothing.
+    if (this.latest && Number.isFinite(this.latest.emg)) this.setSliderDisplay(this.latest.emg);
+  }
+
+  async takeControl() {
+    const op = this.operator;
+    if (op.isOperator) {
+      await op.release().catch(() => {});
+      return;
+    }
+    await op.refresh();
+    const holder = op.state.holder && op.state.holder !== op.clientId ? op.state.holder : null;
+    try {
+      if (holder) {
+        if (!window.confirm(`The operator lease is held by ${holder}. Take control from them?`)) return;
+        await op.take({ force: true });
+      } else {
+        try {
+          await op.take();
+        } catch (err) {
+          // Someone took it between the read and the request: offer the take-over.
+          if (!(err instanceof ApiError && err.status === 409)) throw err;
+          if (!window.confirm(`${err.message}\n\nTake control from them?`)) return;
+          await op.take({ force: true });
+        }
+      }
+      this.socket.presentLease(); // the socket's commands now carry the lease too
+      this.showCommandError("");
+    } catch (err) {
+      op.update({ message: `Take control: ${err.message}` });
+    }
   }
 
   showCommandError(text) {
@@ -428,6 +520,9 @@ class Console {
         this.estop();
       }
     });
+
+    $("operator-take").addEventListener("click", () => this.takeControl());
+    document.addEventListener("myohand:lease-refused", (ev) => this.onLeaseRefused(ev.detail.reason));
 
     document.addEventListener("myohand:unauthorized", () => {
       $("token-form").hidden = false;

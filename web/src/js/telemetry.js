@@ -1,4 +1,4 @@
-import { getToken } from "./api.js";
+import { getLease, getToken } from "./api.js";
 
 // The /ws/telemetry client: connects, reconnects with exponential back-off, dispatches
 // frames by type and sends commands. Commands sent while disconnected are not queued:
@@ -65,6 +65,9 @@ export class TelemetryClient {
     ws.onopen = () => {
       this.backoffMs = BACKOFF_MIN_MS;
       if (this.decimate !== 1) this.send({ type: "subscribe", decimate: this.decimate });
+      // The lease goes in a message, not the URL (URLs end up in logs); commands that follow
+      // on this socket are then the operator's.
+      this.presentLease();
       this.handlers.onState("open");
     };
     ws.onmessage = (ev) => {
@@ -94,6 +97,12 @@ export class TelemetryClient {
 
   get isOpen() {
     return this.ws !== null && this.ws.readyState === WebSocket.OPEN;
+  }
+
+  /** Tell the server which operator lease this socket's commands carry (after taking it). */
+  presentLease() {
+    const leaseId = getLease();
+    if (leaseId) this.send({ type: "lease", lease_id: leaseId });
   }
 
   /** Send a command; answers false when the socket is not open (the caller uses REST). */

@@ -5,16 +5,21 @@
 //
 // The panel appears only when the server's OpenAPI document has the trial routes.
 //
-// Replay is a page-side view: the charts and readouts show the recorded samples. The viser
-// 3D view is drawn by the server from the live loop, so it keeps showing the live hand.
+// Replay: the charts and readouts show the recorded samples, and the viser 3D view (drawn by
+// the server) shows the stored sample at the cursor: PUT /api/scene/replay {"trial_id", "t_s"}
+// as the cursor moves (at most every SCENE_THROTTLE_MS, the latest position wins), DELETE
+// /api/scene/replay when the replay is closed or the page is left (server/routes/scene.py).
 
-import { deleteJson, getJson, postJson } from "./api.js";
+import { deleteJson, getJson, getToken, postJson, putJson } from "./api.js";
 
 const POLL_MS = 2000;
 const ACTIVE = new Set(["queued", "running"]);
 /** Most points a replayed trial puts in each chart (uPlot stays smooth); the cursor's readout
  * always reads the full-rate samples. */
 export const REPLAY_MAX_POINTS = 4000;
+/** Shortest interval between two cursor updates sent to the 3D view, ms. */
+export const SCENE_THROTTLE_MS = 100;
+const SCENE_REPLAY_URL = "/api/scene/replay";
 
 const $ = (id) => document.getElementById(id);
 
@@ -65,6 +70,12 @@ export class TrialsPanel {
     this.timer = null;
     this.enabled = false;
     this.refreshing = false;
+    // The 3D view's replay (only when the server has /api/scene/replay).
+    this.sceneReplay = false;
+    this.scenePending = null; // {trial_id, t_s} not sent yet
+    this.sceneTimer = null;
+    this.sceneBusy = false;
+    this.sceneWarned = false;
   }
 
   /** @param {object} paths the server's OpenAPI paths */
@@ -78,6 +89,11 @@ export class TrialsPanel {
       if (ev.key === "Enter" && this.recordingId) this.mark();
     });
     $("trials-refresh").addEventListener("click", () => this.refresh());
+    this.sceneReplay = Boolean(paths[SCENE_REPLAY_URL]);
+    // Leaving the page mid-replay hands the 3D view back to the live hand.
+    window.addEventListener("pagehide", () => {
+      if (this.replay) this.sceneLive({ keepalive: true });
+    });
     $("replay-exit").addEventListener("click", () => this.exitReplay());
     $("replay-cursor").addEventListener("input", (ev) => this.moveCursor(Number(ev.target.value)));
     $("replay-markers").addEventListener("click", (ev) => {
@@ -357,6 +373,61 @@ export class TrialsPanel {
     $("replay-torque").textContent = fixed(at("torque_nmm"), 1);
     $("replay-bar").dataset.index = String(i);
     this.app.showReplaySample(cols, i);
+    this.sceneCursor(this.replay.id, at("t_s"));
+  }
+
+  /** Ask the 3D view for the sample at `tS` (s): throttled, the latest position wins. */
+  sceneCursor(id, tS) {
+    if (!this.sceneReplay || !Number.isFinite(tS)) return;
+    this.scenePending = { trial_id: id, t_s: tS };
+    if (!this.sceneBusy && this.sceneTimer === null) this.sceneFlush();
+  }
+
+  async sceneFlush() {
+    const body = this.scenePending;
+    if (body === null) return;
+    this.scenePending = null;
+    this.sceneBusy = true;
+    try {
+      await putJson(SCENE_REPLAY_URL, body);
+    } catch (err) {
+      // An observer (no lease) or a trial deleted meanwhile: the charts still replay; say it once.
+      if (!this.sceneWarned) {
+        this.sceneWarned = true;
+        this.setMessage(`The 3D view stays live: ${err.message}`, "error");
+      }
+    } finally {
+      this.sceneBusy = false;
+    }
+    // The replay was closed while the request was out: make sure the view is live again.
+    if (!this.replay) {
+      this.scenePending = null;
+      this.sceneLive();
+      return;
+    }
+    this.sceneTimer = setTimeout(() => {
+      this.sceneTimer = null;
+      if (this.scenePending !== null) this.sceneFlush();
+    }, SCENE_THROTTLE_MS);
+  }
+
+  /** Hand the 3D view back to the live hand. */
+  sceneLive({ keepalive = false } = {}) {
+    if (!this.sceneReplay) return;
+    this.scenePending = null;
+    if (this.sceneTimer !== null) {
+      clearTimeout(this.sceneTimer);
+      this.sceneTimer = null;
+    }
+    if (this.sceneBusy && !keepalive) return; // sceneFlush sends it when its PUT is answered
+    if (keepalive) {
+      // The page is going away: a plain fetch that outlives it.
+      const token = getToken();
+      const headers = token ? { Authorization: `Bearer ${token}` } : {};
+      fetch(SCENE_REPLAY_URL, { method: "DELETE", headers, keepalive: true }).catch(() => {});
+      return;
+    }
+    deleteJson(SCENE_REPLAY_URL).catch(() => {});
   }
 
   exitReplay() {
@@ -364,6 +435,8 @@ export class TrialsPanel {
     $("replay-bar").hidden = true;
     for (const tr of this.body.rows) tr.removeAttribute("aria-current");
     this.app.exitReplay();
+    this.sceneLive();
+    this.sceneWarned = false;
     this.setMessage("");
   }
 }
