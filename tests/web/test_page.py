@@ -6,10 +6,12 @@ operator's path: the page connects and the charts fill at the loop rate, the sli
 level and the target and gauge follow, E-STOP takes the torque to zero (on the page and in
 ``GET /api/state``), Reset recovers, the controller panel re-designs and reports a refusal
 inline. No console or page errors are allowed. A screenshot goes to ``artifacts/console.png``
-and ``docs/console.png`` (README).
+(and to ``docs/console.png``, the README's, with ``MYOHAND_UPDATE_SCREENSHOT=1``).
 """
 
 from __future__ import annotations
+
+import os
 
 import time
 from typing import Any
@@ -147,7 +149,12 @@ def test_operator_page(server: str, browser: Browser) -> None:
         _wait_number(page, "#est-grip", "v > 140", timeout_ms=15_000)
         page.wait_for_timeout(2000)
         shot = page.screenshot(full_page=True)
-        for path in (ROOT / "artifacts" / "console.png", ROOT / "docs" / "console.png"):
+        # The artifact every run; the README's copy only on request, so a test run leaves the
+        # tracked tree untouched: MYOHAND_UPDATE_SCREENSHOT=1 make pytest.
+        paths = [ROOT / "artifacts" / "console.png"]
+        if os.environ.get("MYOHAND_UPDATE_SCREENSHOT"):
+            paths.append(ROOT / "docs" / "console.png")
+        for path in paths:
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_bytes(shot)
 
