@@ -12,7 +12,6 @@ inline. No console or page errors are allowed. A screenshot goes to ``artifacts/
 from __future__ import annotations
 
 import os
-
 import time
 from typing import Any
 
