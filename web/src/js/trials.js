@@ -10,7 +10,7 @@
 // as the cursor moves (at most every SCENE_THROTTLE_MS, the latest position wins), DELETE
 // /api/scene/replay when the replay is closed or the page is left (server/routes/scene.py).
 
-import { deleteJson, getJson, getToken, postJson, putJson } from "./api.js";
+import { LEASE_HEADER, deleteJson, getJson, getLease, getToken, postJson, putJson } from "./api.js";
 
 const POLL_MS = 2000;
 const ACTIVE = new Set(["queued", "running"]);
@@ -424,6 +424,7 @@ export class TrialsPanel {
       // The page is going away: a plain fetch that outlives it.
       const token = getToken();
       const headers = token ? { Authorization: `Bearer ${token}` } : {};
+      if (getLease()) headers[LEASE_HEADER] = getLease();
       fetch(SCENE_REPLAY_URL, { method: "DELETE", headers, keepalive: true }).catch(() => {});
       return;
     }
