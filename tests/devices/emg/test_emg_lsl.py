@@ -115,3 +115,45 @@ def test_sender_killed_then_age_grows_past_the_watchdog_timeout() -> None:
         if sender.poll() is None:
             sender.kill()
             sender.wait(timeout=5.0)
+
+
+def test_a_vanished_lsl_stream_trips_the_supervisors_emg_watchdog() -> None:
+    # End to end: the sender process dies, the source's age grows, and the safety supervisor
+    # (as the control loop calls it every tick) holds the last good level and raises the event.
+    from controller.runtime.events import EventBus
+    from controller.runtime.supervisor import SafetyLimits, SafetySupervisor
+
+    bus = EventBus()
+    seen: list[dict[str, Any]] = []
+    bus.subscribe(seen.append)
+    supervisor = SafetySupervisor(SafetyLimits(emg_timeout_s=0.25, emg_stale_action="hold"), bus)
+    name = unique("h7-watchdog")
+    sender = subprocess.Popen(
+        [sys.executable, str(Path(__file__).with_name("lsl_sender.py")), name],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    src = LslEmg(name=name, resolve_timeout_s=5.0)
+    try:
+        assert sender.stdout is not None and sender.stdout.readline().strip() == "ready"
+        src.open()
+        assert wait_until(lambda: poll(src).age_s < 0.1, timeout_s=5.0)
+        reading = poll(src)
+        good = supervisor.filter_emg(reading.level, reading.age_s)
+        assert good == reading.level and not supervisor.state().get("emg_stale", False)
+        sender.kill()
+        sender.wait(timeout=5.0)
+
+        def tripped() -> bool:
+            r = poll(src)
+            return supervisor.filter_emg(r.level, r.age_s) == good and r.age_s > 0.25
+
+        assert wait_until(tripped, timeout_s=5.0)
+        bus.flush()
+        kinds = [(e.get("kind"), e.get("cause")) for e in seen]
+        assert ("warning", "emg_stale") in kinds, kinds
+    finally:
+        src.close()
+        if sender.poll() is None:
+            sender.kill()
+            sender.wait(timeout=5.0)
