@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -200,8 +201,14 @@ def test_the_lsl_outlet_is_a_service_off_by_default(
             data, _ = inlet.pull_chunk(timeout=0.2)
             rows.extend(data)
         assert len(rows) >= 100
-        # Slider at rest: alpha = -100 N.mm, so the target channel reads +100.
-        assert all(abs(row[1] - 100.0) < 1e-3 for row in rows)
+        # Slider at rest: alpha = -100 N.mm, so the target channel reads +100 once the
+        # supervisor's slew limit (5000 N.mm/s: 5 N.mm a tick) has ramped it up from 0 at
+        # start-up; the outlet sends every sample from the loop's first tick.
+        targets = np.array([row[1] for row in rows])
+        assert np.all(np.diff(targets) >= -1e-6) and np.all(np.diff(targets) <= 5.0 + 1e-6)
+        settled = targets[np.argmax(targets >= 100.0 - 1e-3) :]
+        assert targets[-1] == pytest.approx(100.0, abs=1e-3)
+        assert np.all(np.abs(settled - 100.0) < 1e-3)
         outlet = httpx.get(srv.base + "/api/health").json()["lsl_outlet"]
         assert outlet["running"] is True and outlet["samples_sent"] >= 100
     assert srv.app.state.ctx is None

@@ -125,7 +125,9 @@ def test_estop_zeroes_the_torque_and_reset_recovers(console: ProcessConsole) -> 
         console.estop("test")
         safety = console.safety()
         assert safety["tripped"] is True and safety["cause"] == "estop"
-        assert "test" in safety["message"]
+        # The shared flag may latch it a tick before the RPC brings the operator's cause; the
+        # first cause wins, and either names who stopped it (ProcessConsole.estop's docstring).
+        assert "test" in safety["message"] or "shared flag" in safety["message"]
         start = _advance(console, 30)
         _, cols, _ = console.ring.read_since(start)
         np.testing.assert_array_equal(cols["torque_nmm"], 0.0)
