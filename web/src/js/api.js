@@ -53,15 +53,22 @@ export function setToken(token) {
   else sessionStorage.removeItem(TOKEN_KEY);
 }
 
-async function request(method, path, body, { timeoutMs = 5000 } = {}) {
-  const ctrl = new AbortController();
-  const timer = setTimeout(() => ctrl.abort(), timeoutMs);
-  const headers = body === undefined ? {} : { "Content-Type": "application/json" };
+/** The token and lease headers every request carries (also for fetches made elsewhere). */
+export function authHeaders() {
+  const headers = {};
   const token = getToken();
   if (token) headers.Authorization = `Bearer ${token}`;
   // The one place the lease is attached: every state change needs it, and GET /api/operator
   // answers "you" from it (reads ignore it otherwise, so sending it on every call is harmless).
   if (leaseId) headers[LEASE_HEADER] = leaseId;
+  return headers;
+}
+
+async function request(method, path, body, { timeoutMs = 5000 } = {}) {
+  const ctrl = new AbortController();
+  const timer = setTimeout(() => ctrl.abort(), timeoutMs);
+  const headers = authHeaders();
+  if (body !== undefined) headers["Content-Type"] = "application/json";
   let resp;
   try {
     resp = await fetch(path, {

@@ -10,7 +10,7 @@
 // as the cursor moves (at most every SCENE_THROTTLE_MS, the latest position wins), DELETE
 // /api/scene/replay when the replay is closed or the page is left (server/routes/scene.py).
 
-import { LEASE_HEADER, deleteJson, getJson, getLease, getToken, postJson, putJson } from "./api.js";
+import { authHeaders, deleteJson, getJson, postJson, putJson } from "./api.js";
 
 const POLL_MS = 2000;
 const ACTIVE = new Set(["queued", "running"]);
@@ -422,10 +422,9 @@ export class TrialsPanel {
     if (this.sceneBusy && !keepalive) return; // sceneFlush sends it when its PUT is answered
     if (keepalive) {
       // The page is going away: a plain fetch that outlives it.
-      const token = getToken();
-      const headers = token ? { Authorization: `Bearer ${token}` } : {};
-      if (getLease()) headers[LEASE_HEADER] = getLease();
-      fetch(SCENE_REPLAY_URL, { method: "DELETE", headers, keepalive: true }).catch(() => {});
+      fetch(SCENE_REPLAY_URL, { method: "DELETE", headers: authHeaders(), keepalive: true }).catch(
+        () => {},
+      );
       return;
     }
     deleteJson(SCENE_REPLAY_URL).catch(() => {});
