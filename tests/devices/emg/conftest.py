@@ -104,7 +104,11 @@ def serial_rig() -> Iterator[Rig]:
         feeder.stop()
 
     def close_fds() -> None:
-        for fd in (master, slave):
+        # Close each descriptor once: a test that closes the master early pops it from ``fds``;
+        # closing its number again would close whatever file has reused it since.
+        for fd in (fds.pop("fd", None), slave):
+            if fd is None:
+                continue
             try:
                 os.close(fd)
             except OSError:
