@@ -8,13 +8,21 @@ Figures:
 - ``writer_rows_per_s``: samples per second through :class:`SampleWriter` in 50-sample
   batches (what a 1 kHz recording sends at 20 Hz), submit to committed;
 - ``writer_rows_per_busy_s``: the same per second of the writer thread's busy time;
-- ``fast_trial_latency_s``: ``TrialService.create`` of a ten-second fast trial to ``done``
-  (worker process already warm), samples and metrics stored;
+- ``service_start_stop_cpu_s``: CPU time (this process and its reaped children) of
+  ``TrialService`` start and stop in process mode without a trial: no worker is spawned;
+- ``fast_worker_warm_up_cpu_s``: CPU time of spawning and warming the worker
+  (``FastRunner.warm`` to done, then stop): what each server start paid before the worker
+  became lazy, and what the first fast trial (or ``warm_fast_worker=True``) pays now;
+- ``fast_trial_cold_s``: ``TrialService.create`` of the first ten-second fast trial to
+  ``done``, the worker's spawn, imports and numba cache load included;
+- ``fast_trial_latency_s``: the same for the next trial (worker process already warm),
+  samples and metrics stored;
 - ``csv_export_rows_per_s``: streaming a stored trial as CSV.
 """
 
 from __future__ import annotations
 
+import resource
 import tempfile
 import time
 from collections.abc import Iterator
@@ -66,14 +74,43 @@ def _writer(data_dir: Path) -> Iterator[tuple[str, float]]:
         yield "writer_commits", int(stats["commits"])
 
 
+def _cpu_s() -> float:
+    """CPU seconds (user + system) of this process and of its children that have ended."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+def _worker_start(data_dir: Path) -> Iterator[tuple[str, float]]:
+    from controller.trials.runner import FastRunner
+    from controller.trials.service import TrialService
+    from controller.trials.store import TrialStore
+
+    with TrialStore(data_dir) as store:
+        cpu0 = _cpu_s()
+        with TrialService(store, None, fast_mode="process"):
+            pass
+        yield "service_start_stop_cpu_s", _cpu_s() - cpu0
+        runner = FastRunner(store, mode="process")
+        runner.start()
+        cpu0 = _cpu_s()
+        runner.warm().result(timeout=120)
+        runner.stop()  # joins the worker, so its CPU time is in RUSAGE_CHILDREN
+        yield "fast_worker_warm_up_cpu_s", _cpu_s() - cpu0
+
+
 def _service(data_dir: Path) -> Iterator[tuple[str, float]]:
     from controller.sim import PRESETS
     from controller.trials.service import TrialService
     from controller.trials.store import TrialStore
 
     with TrialStore(data_dir) as store, TrialService(store, None) as service:
-        warm = service.create({**PRESETS["paper-grasp"], "duration_s": 0.1})
-        service.wait(warm.id, timeout_s=120)
+        t0 = time.perf_counter()
+        cold = service.create({**PRESETS["paper-grasp"], "seed": 2})
+        cold_done = service.wait(cold.id, timeout_s=120)
+        yield "fast_trial_cold_s", time.perf_counter() - t0
+        if cold_done.status != "done":
+            raise RuntimeError(f"fast trial ended {cold_done.status}: {cold_done.error}")
         t0 = time.perf_counter()
         record = service.create({**PRESETS["paper-grasp"], "seed": 1})
         done = service.wait(record.id, timeout_s=120)
@@ -91,6 +128,7 @@ def run() -> Iterator[tuple[str, float]]:
     yield from _sweep()
     with tempfile.TemporaryDirectory() as tmp:
         yield from _writer(Path(tmp) / "w")
+        yield from _worker_start(Path(tmp) / "p")
         yield from _service(Path(tmp) / "s")
 
 

@@ -3,9 +3,9 @@
 **Fast** (``pace: "fast"``): :func:`execute_fast_trial` runs ``controller.sim.simulate`` and
 writes the samples and metrics straight into the store. The simulator's numba kernel holds
 the GIL for the whole run, so inside the console it runs in a separate *process*
-(:class:`FastRunner` with one spawned worker): the live loop's thread never waits for it.
-The worker opens the store without crash recovery and finishes the trial itself, so the
-server process only handles errors.
+(:class:`FastRunner` with one spawned worker, started by the first fast trial and reused
+after): the live loop's thread never waits for it. The worker opens the store without crash
+recovery and finishes the trial itself, so the server process only handles errors.
 
 **Live** (``pace: "realtime"`` scripted trials, and recordings of the live session):
 :class:`LiveRun` is a thread that reads the loop's telemetry ring with ``read_since`` and
@@ -25,6 +25,8 @@ import dataclasses
 import functools
 import logging
 import multiprocessing
+import multiprocessing.connection as mp_connection
+import signal
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -156,8 +158,55 @@ def warm_up_worker() -> None:
     warm_up()
 
 
+RETRIES_AFTER_WORKER_DEATH = 1
+"""How often a trial that was still queued when its worker died is resubmitted to a new one
+(a worker that dies at every start must not loop forever)."""
+
+
+class FastRunnerStopped(RuntimeError):
+    """A trial was submitted to a :class:`FastRunner` before :meth:`~FastRunner.start` or
+    after :meth:`~FastRunner.stop`."""
+
+
+@dataclasses.dataclass(eq=False)
+class _Pool:
+    """One executor and what the runner knows about it (guarded by ``FastRunner._lock``)."""
+
+    executor: cf.Executor
+    processes: list[Any] = dataclasses.field(default_factory=list)
+    """The worker processes (``multiprocessing.Process``), empty in thread mode."""
+    stopping: bool = False
+    """Set by :meth:`FastRunner.stop`: failures of its futures are interruptions."""
+    death: str | None = None
+    """How the worker died (``"pid 123, killed by SIGKILL"``), once it did."""
+
+
+def _describe_exit(proc: Any) -> str:
+    """``"pid 123, killed by SIGKILL"`` for a worker process that has exited."""
+    code = proc.exitcode
+    if code is None:
+        # Another thread may be reaping it right now; its status is kept once reaped.
+        proc.join(1.0)
+        code = proc.exitcode
+    if code is None:
+        return f"pid {proc.pid}, exit status unknown"
+    if code < 0:
+        try:
+            return f"pid {proc.pid}, killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"pid {proc.pid}, killed by signal {-code}"
+    return f"pid {proc.pid}, exit code {code}"
+
+
 class FastRunner:
     """Runs fast trials one at a time off the server's threads.
+
+    The worker starts lazily: :meth:`start` spawns nothing, the first :meth:`submit` starts
+    the worker (which then imports and compiles the simulator while running that trial) and
+    later trials reuse it. :meth:`warm` starts it ahead of time, in the background. A worker
+    that died (killed, crashed) is replaced at the next submit; the trial it was running
+    ends ``failed`` with the reason, and trials still queued behind it are resubmitted to
+    the new worker (once).
 
     Parameters
     ----------
@@ -173,76 +222,208 @@ class FastRunner:
             raise ValueError(f"mode must be 'process' or 'thread', got {mode!r}")
         self.store = store
         self.mode = mode
-        self._executor: cf.Executor | None = None
+        self._pool: _Pool | None = None
         self._futures: dict[str, cf.Future[int]] = {}
         self._lock = threading.Lock()
-        self._stopping = False
+        self._running = False
+
+    # -- lifecycle ---------------------------------------------------------------------------
 
     def start(self) -> None:
+        """Accept trials from now on; starts no process or thread (idempotent)."""
         with self._lock:
-            if self._executor is not None:
-                return
-            self._stopping = False
-            if self.mode == "process":
-                # spawn, not fork: forking a process that runs threads (the loop, uvicorn)
-                # can copy held locks into the child.
-                self._executor = cf.ProcessPoolExecutor(
-                    max_workers=1, mp_context=multiprocessing.get_context("spawn")
-                )
-                self._executor.submit(warm_up_worker)
-            else:
-                self._executor = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="fast")
+            self._running = True
 
     def stop(self, timeout_s: float = 10.0) -> None:
-        """Cancel queued trials; give a running one ``timeout_s`` to end, then (process mode)
-        terminate the worker. Trials that did not finish end ``interrupted``."""
+        """Refuse new trials, cancel queued ones, give a running one ``timeout_s`` to end,
+        then (process mode) terminate the worker. Trials that did not finish end
+        ``interrupted``. Idempotent; returns at once when no worker was ever started."""
         with self._lock:
-            executor, self._executor = self._executor, None
-            self._stopping = True
-        if executor is None:
+            pool, self._pool = self._pool, None
+            self._running = False
+            if pool is not None:
+                pool.stopping = True
+        if pool is None:
             return
         # The executor has no public way to stop a running task: a long fast trial would
         # hold up the server's shutdown, so the worker process is terminated after a grace.
         if self.mode == "thread":
-            executor.shutdown(wait=True, cancel_futures=True)
+            pool.executor.shutdown(wait=True, cancel_futures=True)
             return
         unfinished = self.pending()
-        processes = list(getattr(executor, "_processes", {}).values())
-        executor.shutdown(wait=False, cancel_futures=True)
+        pool.executor.shutdown(wait=False, cancel_futures=True)
         deadline = time.monotonic() + timeout_s
-        for proc in processes:
-            proc.join(max(0.0, deadline - time.monotonic()))
-            if proc.is_alive():
+        for proc in pool.processes:
+            # Wait on the sentinel (readable once the worker has exited) rather than with
+            # join()/is_alive(): those reap the process, and the executor's own thread reaps
+            # it too; the loser of that race would see a dead worker as alive.
+            if not mp_connection.wait([proc.sentinel], max(0.0, deadline - time.monotonic())):
                 log.warning("terminating the fast-trial worker (pid %s)", proc.pid)
                 proc.terminate()
-                proc.join(5.0)
+                mp_connection.wait([proc.sentinel], 5.0)
+            proc.join(1.0)  # reap it now (it has exited; harmless if the executor did)
         # Done callbacks run on the executor's thread, later; the first final status wins.
         for tid in unfinished:
             self._finish_safely(tid, "interrupted", "the server stopped during the trial")
 
-    def submit(self, trial_id: str, document: Mapping[str, Any]) -> cf.Future[int]:
+    def warm(self) -> cf.Future[None]:
+        """Start the worker now and compile the simulator in it, in the background, so that
+        the first trial does not wait for it (optional). Returns at once; the future is done
+        when the worker is warm. Raises :class:`FastRunnerStopped` when not started."""
         with self._lock:
-            if self._executor is None:
-                raise RuntimeError("fast trial runner is not started")
-            fut = self._executor.submit(
-                execute_fast_trial, str(self.store.data_dir), trial_id, dict(document)
-            )
-            self._futures[trial_id] = fut
-        fut.add_done_callback(functools.partial(self._done, trial_id))
+            if not self._running:
+                raise FastRunnerStopped("fast trial runner is not started")
+            pool = self._pool_locked()
+            fut = pool.executor.submit(warm_up_worker)
+            self._note_processes(pool)
+        fut.add_done_callback(self._warmed)
         return fut
 
-    def _done(self, trial_id: str, fut: cf.Future[int]) -> None:
+    @staticmethod
+    def _warmed(fut: cf.Future[None]) -> None:
+        exc = None if fut.cancelled() else fut.exception()
+        if exc is not None:
+            log.warning("warming the fast-trial worker failed: %s: %s", type(exc).__name__, exc)
+
+    @property
+    def worker_pid(self) -> int | None:
+        """The process id of the live worker; ``None`` before the first trial, after
+        :meth:`stop` and in thread mode."""
         with self._lock:
-            self._futures.pop(trial_id, None)
+            pool = self._pool
+            if pool is None or not self._usable(pool):
+                return None
+            return next((int(p.pid) for p in pool.processes), None)
+
+    # -- trials ------------------------------------------------------------------------------
+
+    def submit(self, trial_id: str, document: Mapping[str, Any]) -> cf.Future[int]:
+        """Queue a trial (already created, ``queued``) for the worker; starts the worker
+        when there is none (or the last one died). Thread-safe: concurrent first submits
+        start one worker. Raises :class:`FastRunnerStopped` before :meth:`start` and after
+        :meth:`stop`."""
+        return self._submit(trial_id, dict(document), 0)
+
+    def _submit(self, trial_id: str, document: dict[str, Any], attempt: int) -> cf.Future[int]:
+        data_dir = str(self.store.data_dir)
+        with self._lock:
+            if not self._running:
+                raise FastRunnerStopped("fast trial runner is not started")
+            pool = self._pool_locked()
+            try:
+                fut = pool.executor.submit(execute_fast_trial, data_dir, trial_id, document)
+            except cf.BrokenExecutor:
+                # The worker died after the liveness check; one fresh pool, no loop.
+                pool = self._pool_locked(force_new=True)
+                fut = pool.executor.submit(execute_fast_trial, data_dir, trial_id, document)
+            self._note_processes(pool)
+            self._futures[trial_id] = fut
+        fut.add_done_callback(functools.partial(self._done, trial_id, document, attempt, pool))
+        return fut
+
+    def _pool_locked(self, *, force_new: bool = False) -> _Pool:
+        """The current pool, a new one when there is none or its worker died (holds the lock)."""
+        pool = self._pool
+        if pool is not None and (force_new or not self._usable(pool)):
+            self._note_death(pool)
+            log.warning("replacing the fast-trial worker that died (%s)", pool.death)
+            self._pool = None
+            try:
+                pool.executor.shutdown(wait=False)  # it is broken: nothing left to wait for
+            except Exception:
+                log.exception("could not shut down the dead fast-trial worker's executor")
+        if self._pool is None:
+            executor: cf.Executor
+            if self.mode == "process":
+                # spawn, not fork: forking a process that runs threads (the loop, uvicorn)
+                # can copy held locks into the child.
+                executor = cf.ProcessPoolExecutor(
+                    max_workers=1, mp_context=multiprocessing.get_context("spawn")
+                )
+            else:
+                executor = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="fast")
+            self._pool = _Pool(executor)
+        return self._pool
+
+    def _note_processes(self, pool: _Pool) -> None:
+        """Keep the worker processes of a pool (holds the lock; after a submit)."""
+        if self.mode == "process" and not pool.processes:
+            # The executor spawns its worker inside its first submit.
+            pool.processes = list((getattr(pool.executor, "_processes", None) or {}).values())
+            pids = ", ".join(str(p.pid) for p in pool.processes)
+            log.info("started the fast-trial worker (pid %s)", pids)
+
+    @staticmethod
+    def _usable(pool: _Pool) -> bool:
+        """Whether the pool can take work: not marked broken and no worker has exited."""
+        if getattr(pool.executor, "_broken", False):
+            return False
+        # The process's sentinel becomes readable when it exits; unlike is_alive() this
+        # does not reap it, which the executor's own thread does.
+        sentinels = [p.sentinel for p in pool.processes]
+        return not (sentinels and mp_connection.wait(sentinels, timeout=0))
+
+    @staticmethod
+    def _note_death(pool: _Pool) -> None:
+        if pool.death is None:
+            dead = [p for p in pool.processes if p.exitcode is not None] or pool.processes
+            pool.death = "; ".join(_describe_exit(p) for p in dead) or "no worker process"
+
+    def _done(
+        self,
+        trial_id: str,
+        document: dict[str, Any],
+        attempt: int,
+        pool: _Pool,
+        fut: cf.Future[int],
+    ) -> None:
+        with self._lock:
+            if self._futures.get(trial_id) is fut:
+                del self._futures[trial_id]
         if fut.cancelled():
             self._finish_safely(trial_id, "interrupted", "the server stopped before it ran")
             return
         exc = fut.exception()
-        if exc is not None and self._stopping:
+        if exc is None:
+            return
+        if pool.stopping:
             self._finish_safely(trial_id, "interrupted", "the server stopped during the trial")
-        elif exc is not None:
+        elif isinstance(exc, cf.process.BrokenProcessPool):
+            self._worker_died(trial_id, document, attempt, pool)
+        else:
             log.error("fast trial %s failed: %s", trial_id, exc)
             self._finish_safely(trial_id, "failed", f"{type(exc).__name__}: {exc}")
+
+    def _worker_died(
+        self, trial_id: str, document: dict[str, Any], attempt: int, pool: _Pool
+    ) -> None:
+        """The trial's worker died: fail it if it had started, else run it on a new worker."""
+        with self._lock:
+            self._note_death(pool)
+        try:
+            status = self.store.get_trial(trial_id).status
+        except Exception:
+            log.exception("could not read fast trial %s after its worker died", trial_id)
+            status = "running"
+        if status == "queued" and attempt < RETRIES_AFTER_WORKER_DEATH:
+            log.warning("fast-trial worker died (%s) before trial %s ran; resubmitting it",
+                        pool.death, trial_id)  # fmt: skip
+            try:
+                self._submit(trial_id, document, attempt + 1)
+                return
+            except FastRunnerStopped:
+                self._finish_safely(trial_id, "interrupted", "the server stopped before it ran")
+                return
+            except Exception as exc:
+                log.exception("could not resubmit fast trial %s", trial_id)
+                reason = f"its worker died ({pool.death}) and a new one failed: {exc}"
+                self._finish_safely(trial_id, "failed", reason)
+                return
+        if status in ("queued", "running"):
+            log.error("fast trial %s failed: its worker process died (%s)", trial_id, pool.death)
+            when = "during" if status == "running" else "before"
+            reason = f"the fast-trial worker process died {when} the trial ({pool.death})"
+            self._finish_safely(trial_id, "failed", reason)
 
     def _finish_safely(self, trial_id: str, status: str, error: str) -> None:
         try:
@@ -251,6 +432,7 @@ class FastRunner:
             log.exception("could not mark fast trial %s %s", trial_id, status)
 
     def pending(self) -> list[str]:
+        """Ids of the trials submitted and not yet ended (queued or running)."""
         with self._lock:
             return list(self._futures)
 

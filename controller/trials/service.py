@@ -1,9 +1,10 @@
 """The trial service behind ``/api/trials`` and ``myohand trial``: create, list, read, export,
 abort, stop, markers, delete.
 
-Lifecycle: ``TrialService(store, loop)`` then :meth:`start` (the writer thread and the fast
-worker) and :meth:`stop` (ends live trials as ``interrupted``, writes what is queued, stops the
-worker); both idempotent. ``loop`` is the console's running ``ControlLoop``, or ``None``
+Lifecycle: ``TrialService(store, loop)`` then :meth:`start` (the writer thread; the fast
+worker process starts with the first fast trial, or at once with ``warm_fast_worker``) and
+:meth:`stop` (ends live trials as ``interrupted``, writes what is queued, stops the worker if
+one started); both idempotent. ``loop`` is the console's running ``ControlLoop``, or ``None``
 (no live session: realtime trials and recordings are refused).
 
 Errors: :class:`TrialNotFound` (HTTP 404), :class:`TrialConflict` (409: a second live trial,
@@ -27,6 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from controller.sim.samples import samples_to_csv_text
 from controller.trials.runner import (
     FastRunner,
+    FastRunnerStopped,
     LiveLink,
     LiveRun,
     execute_fast_trial,
@@ -90,6 +92,10 @@ class TrialService:
         How fast trials run (see :class:`~controller.trials.runner.FastRunner`).
     flush_interval_s : float
         The writer's longest wait before a commit, s.
+    warm_fast_worker : bool
+        Start the fast worker in the background at :meth:`start` (compiling the simulator),
+        so the first fast trial does not wait for it. Off by default: the worker then
+        starts with the first fast trial, and a console that runs none never pays for it.
     """
 
     def __init__(
@@ -99,11 +105,13 @@ class TrialService:
         *,
         fast_mode: str = "process",
         flush_interval_s: float = 0.25,
+        warm_fast_worker: bool = False,
     ) -> None:
         self.store = store
         self.loop = loop
         self.writer = SampleWriter(store, flush_interval_s=flush_interval_s)
         self.fast = FastRunner(store, mode=fast_mode)
+        self.warm_fast_worker = warm_fast_worker
         self._live: dict[str, LiveRun] = {}
         self._lock = threading.Lock()
         self._started = False
@@ -115,6 +123,11 @@ class TrialService:
             return
         self.writer.start()
         self.fast.start()
+        if self.warm_fast_worker:
+            try:
+                self.fast.warm()
+            except Exception:  # optional: the first fast trial starts the worker instead
+                log.exception("could not start the fast-trial worker ahead of time")
         self._started = True
 
     def stop(self, timeout_s: float = 10.0) -> None:
@@ -167,7 +180,7 @@ class TrialService:
         if scenario.pace == "fast":
             snapshot = scenario_snapshot(scenario)
             tid = self.store.create_trial(protocol, pace="fast", name=name, snapshot=snapshot)
-            self.fast.submit(tid, protocol)
+            self._submit_fast(tid, protocol)
             return self.store.get_trial(tid)
         return self._start_live(
             protocol,
@@ -176,6 +189,20 @@ class TrialService:
             steps=[(float(t), float(e)) for t, e in scenario.emg.steps],
             duration_s=scenario.duration_s,
         )
+
+    def _submit_fast(self, trial_id: str, protocol: dict[str, Any]) -> None:
+        """Hand a created trial to the fast runner; a trial it cannot take does not stay
+        ``queued``: it ends ``interrupted`` (the service stopped meanwhile, 409) or ``failed``
+        (the worker could not be started; the reason is on the trial)."""
+        try:
+            self.fast.submit(trial_id, protocol)
+        except FastRunnerStopped as exc:
+            self.store.finish_trial(trial_id, "interrupted", error="the trial service stopped")
+            raise TrialConflict("the trial service is not running") from exc
+        except Exception as exc:
+            log.exception("could not start fast trial %s", trial_id)
+            reason = f"could not start the fast-trial worker: {type(exc).__name__}: {exc}"
+            self.store.finish_trial(trial_id, "failed", error=reason)
 
     def _create_recording(self, request: RecordingRequest) -> TrialRecord:
         protocol = request.model_dump(mode="json")

@@ -167,7 +167,9 @@ def test_realtime_trial_records_every_loop_sample(store: TrialStore, console: Co
         markers = store.markers(record.id)
         assert markers == [{"t_s": marker["t_s"], "seq": marker["seq"], "label": "mid"}]
         assert 0 <= marker["seq"] < 1500
-        assert console.emg.level == pytest.approx(0.3)  # the operator's level is restored
+        slider = console.emg
+        assert isinstance(slider, SliderEmg)
+        assert slider.level == pytest.approx(0.3)  # the operator's level is restored
     console.set_emg_level(0.0)
 
 
