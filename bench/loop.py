@@ -3,7 +3,8 @@
 In one run, at 1 kHz:
 
 1. ``bare``: the loop's own pacer (same hybrid sleep, same GIL switch interval) with no work,
-   on a thread of this process — the baseline;
+   on a thread of this process pinned to the CPU the loop process gets by default
+   (``Settings.loop_cpu="auto"``: the highest one) — the baseline;
 2. ``idle``: the console server (uvicorn on a thread, the control loop, the viser view), no
    clients;
 3. ``clients20``: the same with 20 telemetry websocket clients and one viser client, all in a
@@ -11,17 +12,23 @@ In one run, at 1 kHz:
    150 ms and times the first ``samples`` frame showing the new target ``alpha``;
 4. ``clients50``: the same with 50 clients (issue 6's load).
 
-Phases 2-4 run twice: with the control loop as a thread of the server (no prefix: the
-``thread`` mode) and in its own process (``process_`` prefix,
-``controller.runtime.process.build_process_console``), where the server's GIL no longer
-reaches the loop. Each phase lasts ``PHASE_S``; lateness percentiles are over the phase's
-ticks. Where the OS allows SCHED_FIFO (root or CAP_SYS_NICE), everything runs again with the
-loop thread (and the bare pacer) at real-time priority (``MYOHAND_LOOP_RT_PRIORITY``); those
-figures are ``rt_*``. Goals: ``clients20_lateness_p99_ms <= 1.5 x bare`` (issue 3),
-``emg_to_frame_p95_ms <= 40``, ``clients50_overruns`` no more than the bare loop's (issue 6).
+Phases 2-4 run for each mode of ``MYOHAND_BENCH_LOOP_MODES`` (default all three):
 
-``MYOHAND_BENCH_LOOP_MODES`` (``thread,process``) and ``MYOHAND_BENCH_LOOP_RT`` (``1``; ``0``
-skips the real-time runs, ``only`` runs just them) select what runs.
+- ``process`` (prefix ``process_``): the default console, the loop in its own process on a
+  CPU of its own; the server's threads — and so the client process it starts, as browsers
+  on the other cores of a lab PC — run on the other CPUs;
+- ``process-os`` (prefix ``process_os_``): the loop in its own process, placed by the OS
+  (``loop_cpu="off"``);
+- ``thread`` (no prefix): the loop as a thread of the server (``loop_process=False``).
+
+Each phase lasts ``PHASE_S``; lateness percentiles are over the phase's ticks. Where the OS
+allows SCHED_FIFO (root or CAP_SYS_NICE), everything runs again with the loop thread (and
+the bare pacer) at real-time priority (``MYOHAND_LOOP_RT_PRIORITY``); those figures are
+``rt_*``. Goals: ``process_clients20_lateness_p99_ms <= 1.5 x bare`` (issue 3),
+``emg_to_frame_p95_ms <= 40``, ``process_clients50_overruns`` no more than the bare loop's
+(issue 6).
+
+``MYOHAND_BENCH_LOOP_RT`` (``1``; ``0`` skips the real-time runs, ``only`` runs just them).
 
 ``python -m bench.loop --clients N --port P --viser-port V --seconds S`` is the client process.
 """
@@ -40,7 +47,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
@@ -48,9 +55,15 @@ PHASE_S = 5.0
 N_CLIENTS = (20, 50)
 MODES = tuple(
     m.strip()
-    for m in os.environ.get("MYOHAND_BENCH_LOOP_MODES", "thread,process").split(",")
+    for m in os.environ.get("MYOHAND_BENCH_LOOP_MODES", "process,process-os,thread").split(",")
     if m.strip()
 )
+_MODE_SETTINGS: dict[str, tuple[str, dict[str, Any]]] = {
+    "process": ("process_", {"loop_process": True, "loop_cpu": "auto"}),
+    "process-os": ("process_os_", {"loop_process": True, "loop_cpu": "off"}),
+    "thread": ("", {"loop_process": False}),
+}
+"""Mode: (figure prefix, the settings that make it)."""
 RUN_RT = os.environ.get("MYOHAND_BENCH_LOOP_RT", "1")
 """``1``: normal and real-time runs (where allowed); ``0``: normal only; ``only``: RT only."""
 RATE_HZ = 1000.0
@@ -71,15 +84,20 @@ def _p(values: np.ndarray, q: float) -> float:
 
 
 def bare_loop(seconds: float, rt_priority: int = 0) -> tuple[np.ndarray, int]:
-    """Lateness (s) of every tick and the overruns of a pacer doing nothing."""
+    """Lateness (s) of every tick and the overruns of a pacer doing nothing, on the CPU the
+    loop process gets by default."""
     from controller.runtime.loop import Pacer
+    from controller.runtime.process import plan_loop_cpu
 
+    cpu, _ = plan_loop_cpu("auto")
     pacer = Pacer(1.0 / RATE_HZ)
     n = int(seconds * RATE_HZ)
     late = np.empty(n)
     result: dict[str, Any] = {}
 
     def body() -> None:
+        if cpu is not None:
+            os.sched_setaffinity(0, {cpu})
         if rt_priority:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
         for i in range(n):
@@ -114,16 +132,19 @@ def _rt_allowed() -> bool:
 
 
 def _server_phases(
-    prefix: str, rt_priority: int, bare_p99_ms: float, mode: str = "thread"
+    prefix: str, rt_priority: int, bare_p99_ms: float, mode: str = "process"
 ) -> list[tuple[str, object]]:
-    """Idle and loaded phases of one server; ``mode`` is ``thread`` or ``process``."""
+    """Idle and loaded phases of one server; ``mode`` is a key of ``_MODE_SETTINGS``."""
     import uvicorn
 
-    from controller.runtime.process import build_process_console
-    from server.app import build_console, create_app
+    from server.app import create_app
     from server.commands.serve import WS_MAX_SIZE_BYTES
     from server.settings import Settings
 
+    if mode not in _MODE_SETTINGS:
+        raise ValueError(f"unknown mode {mode!r}; use one of {sorted(_MODE_SETTINGS)}")
+    mode_prefix, mode_settings = _MODE_SETTINGS[mode]
+    prefix = f"{prefix}{mode_prefix}"
     out: list[tuple[str, object]] = []
     port, viser_port = _free_port(), _free_port()
     with tempfile.TemporaryDirectory() as tmp:
@@ -133,11 +154,9 @@ def _server_phases(
             data_dir=Path(tmp),
             rate_hz=RATE_HZ,
             loop_rt_priority=rt_priority,
+            **mode_settings,
         )
-        factory = build_process_console if mode == "process" else build_console
-        app = create_app(settings, console_factory=cast(Any, factory))
-        if mode == "process":
-            prefix = f"{prefix}process_"
+        app = create_app(settings)
         server = uvicorn.Server(
             uvicorn.Config(
                 app,

@@ -46,6 +46,12 @@ from controller.plant.contact import ContactParams
 from controller.plant.true_plant import TruePlantParams
 from controller.runtime.console import Console, ConsoleConfig
 from controller.runtime.factory import make_hand
+from controller.runtime.process import (
+    LoopProcessError,
+    ProcessConsole,
+    build_process_console,
+    plan_loop_cpu,
+)
 from controller.runtime.supervisor import SafetyLimits
 from server import ws
 from server.deps import AppContext, jsonable
@@ -59,7 +65,7 @@ logger = logging.getLogger(__name__)
 
 WEB_DIST = Path(__file__).resolve().parent.parent / "web" / "dist"
 
-ConsoleFactory = Callable[[Settings], Console]
+ConsoleFactory = Callable[[Settings], Console | ProcessConsole]
 ServiceFactory = Callable[[AppContext], Any]
 
 
@@ -194,24 +200,10 @@ def build_console(settings: Settings) -> Console:
 
 
 def select_console_factory(settings: Settings) -> ConsoleFactory:
-    """:func:`build_console`, or the loop-in-its-own-process console when
-    ``settings.loop_process`` (imported only then).
-
-    Raises
-    ------
-    ValueError
-        ``loop_process`` is set but ``controller.runtime.process`` is not available.
-    """
-    if not settings.loop_process:
-        return build_console
-    try:
-        process = importlib.import_module("controller.runtime.process")
-    except ModuleNotFoundError as exc:
-        raise ValueError(
-            f"loop_process needs controller.runtime.process, which cannot be imported ({exc})"
-        ) from exc
-    factory: ConsoleFactory = process.build_process_console
-    return factory
+    """The console for ``settings``: the loop in its own process (the default,
+    :func:`controller.runtime.process.build_process_console`) or, with
+    ``loop_process=False``, as a thread of the server (:func:`build_console`)."""
+    return build_process_console if settings.loop_process else build_console
 
 
 async def _maybe_await(result: Any) -> None:
@@ -240,11 +232,13 @@ def create_app(
     Raises
     ------
     ValueError
-        The settings ask for a console that cannot be built here (``loop_process``).
+        The settings ask for a CPU placement this process may not use (``loop_cpu``).
     """
     make_console = (
         console_factory if console_factory is not None else select_console_factory(settings)
     )
+    if settings.loop_process and console_factory is None:
+        plan_loop_cpu(settings.loop_cpu)  # a CPU this process may not use: refused now
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -258,10 +252,9 @@ def create_app(
         # the event loop can hold it (CPython's default is 5 ms, five ticks).
         sys.setswitchinterval(settings.gil_switch_interval_s)
         ctx = AppContext(settings=settings, console=console, security=app.state.security)
-        # A console whose loop runs elsewhere (loop_process) may have no manager here: the
-        # EMG routes then answer 503.
-        emg_source = getattr(console, "emg", None)
-        manager = emg_source if isinstance(emg_source, EmgManager) else None
+        # The EMG service: the manager itself, or its proxy when the loop runs in its own
+        # process. A console without one (a test's fake) makes the EMG routes answer 503.
+        manager = getattr(console, "emg_manager", None)
         events = getattr(console, "events", None)
         if events is not None:
             # Count every safety trip from the start, not from the first scrape of /metrics.
@@ -340,6 +333,7 @@ def create_app(
         )
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(TimeoutError, _command_timeout)
+    app.add_exception_handler(LoopProcessError, _command_timeout)
     # Last: the page's mount at "/" would shadow every route included after it.
     _mount_web(app, settings.web_dir or WEB_DIST)
     return app
@@ -352,7 +346,8 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
 
 
 async def _command_timeout(request: Request, exc: Exception) -> JSONResponse:
-    """503 when the control loop did not apply a command in time (it is stalled or stopping)."""
+    """503 when the control loop did not apply a command in time (it is stalled or stopping),
+    or its process is gone."""
     return JSONResponse({"detail": str(exc) or "the control loop did not answer"}, status_code=503)
 
 

@@ -21,6 +21,7 @@ from fastapi import Depends, HTTPException, Request, WebSocket, status
 from pydantic import BaseModel
 
 from controller.runtime.console import Console
+from controller.runtime.process import ProcessConsole
 from server.settings import Settings
 
 
@@ -30,7 +31,8 @@ class AppContext:
     app's gate (``server.security.Security``, ``None`` in an app assembled without it)."""
 
     settings: Settings
-    console: Console
+    console: Console | ProcessConsole
+    """The loop as a thread of the server, or in its own process (the same public surface)."""
     services: dict[str, Any] = field(default_factory=dict)
     security: Any = None
 
@@ -42,7 +44,7 @@ def get_context(request: Request) -> AppContext:
     return ctx
 
 
-def get_console(ctx: Annotated[AppContext, Depends(get_context)]) -> Console:
+def get_console(ctx: Annotated[AppContext, Depends(get_context)]) -> Console | ProcessConsole:
     return ctx.console
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -74,9 +74,15 @@ class Settings(BaseSettings):
     )
     seed: int = 0
     loop_process: bool = Field(
-        default=False,
-        description="run the control loop in its own process "
-        "(controller.runtime.process.build_process_console)",
+        default=True,
+        description="run the control loop in its own process (controller.runtime.process), "
+        "out of reach of the server's GIL; false runs it as a thread of the server",
+    )
+    loop_cpu: Literal["auto", "off"] | Annotated[int, Field(ge=0)] = Field(
+        default="auto",
+        description="CPU of the loop process (loop_process only): 'auto' takes the last "
+        "allowed CPU when there are two or more and keeps the server off it, an int picks it, "
+        "'off' leaves placement to the OS",
     )
 
     # simulated object and plant

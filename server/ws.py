@@ -56,6 +56,7 @@ from starlette.websockets import WebSocketState
 
 from controller.devices.emg.slider import MAX_LEVEL
 from controller.runtime.console import Console, NotSupported
+from controller.runtime.process import ProcessConsole
 from server.deps import AppContext, jsonable, websocket_context
 
 logger = logging.getLogger(__name__)
@@ -194,7 +195,7 @@ class TelemetryHub:
 
     Parameters
     ----------
-    console : Console
+    console : Console or ProcessConsole
         Source of samples, status and events.
     frame_hz, status_hz : float
         Rates of samples and status frames, Hz.
@@ -207,7 +208,7 @@ class TelemetryHub:
 
     def __init__(
         self,
-        console: Console,
+        console: Console | ProcessConsole,
         *,
         frame_hz: float,
         status_hz: float,
@@ -309,13 +310,15 @@ class TelemetryHub:
             self.frames_published += 1
 
     def status_frame(self) -> str:
+        """The ``status`` frame (blocking: one RPC when the loop runs in its own process)."""
         console = self.console
-        loop = console.loop.stats()
-        safety = console.supervisor.state()
+        status = console.status()
+        loop = status.get("loop", {})
+        safety = status.get("safety", {})
         frame = {
             "type": "status",
             "loop": {
-                key: loop[key]
+                key: loop.get(key)
                 for key in (
                     "running",
                     "rate_hz",
@@ -328,20 +331,14 @@ class TelemetryHub:
                 )
             },
             "safety": {
-                "tripped": safety["tripped"],
-                "cause": safety["cause"],
-                "message": safety["message"],
-                "emg_stale": safety["emg_stale"],
-                "active_limits": safety["active_limits"],
+                key: safety.get(key)
+                for key in ("tripped", "cause", "message", "emg_stale", "active_limits")
             },
-            "released": console.loop.setpoint.released,
-            "controller": {
-                "epsilon": console.loop.active.design.epsilon,
-                "rho": console.loop.active.design.rho,
-            },
+            "released": status.get("released"),
+            "controller": status.get("controller"),
             "clients": len(self.clients),
-            "emg_settable": console.emg_settable,
-            "simulated": console.simulated,
+            "emg_settable": status.get("emg_settable"),
+            "simulated": status.get("simulated"),
         }
         return json.dumps(jsonable(frame), separators=(",", ":"))
 
@@ -349,7 +346,8 @@ class TelemetryHub:
         while True:
             await asyncio.sleep(self.status_period_s)
             if self.clients:
-                self._broadcast(self.status_frame())
+                # Off the event loop: with the loop in its own process this is an RPC.
+                self._broadcast(await asyncio.to_thread(self.status_frame))
 
     # -------------------------------------------------------------- one connection
     async def serve(self, ws: WebSocket, ctx: AppContext) -> None:
@@ -365,7 +363,7 @@ class TelemetryHub:
         client = _Client(ws, decimate, self.queue_frames, lease_id)
         self.clients.add(client)
         self.connections_total += 1
-        client.push_control(self.status_frame())
+        client.push_control(await asyncio.to_thread(self.status_frame))
         sender = asyncio.create_task(client.run_sender(), name="telemetry-sender")
         try:
             await self._receive(client, settings.ws_max_message_bytes, sender)
@@ -400,7 +398,9 @@ class TelemetryHub:
             if len(text.encode("utf-8", "surrogatepass")) > max_bytes:
                 client.push_control(_error(f"message larger than {max_bytes} bytes"))
                 continue
-            reply = self._handle(client, text)
+            # Off the event loop (an RPC with the loop in its own process); awaited, so one
+            # client's commands still apply in the order they were sent.
+            reply = await asyncio.to_thread(self._handle, client, text)
             if reply is not None:
                 client.push_control(reply)
 
@@ -446,6 +446,9 @@ class TelemetryHub:
                 console.reset(wait=False)
         except (NotSupported, ValueError, OverflowError) as exc:
             return _error(f"{kind}: {exc}")
+        except (TimeoutError, RuntimeError) as exc:  # the loop stalled, stopping, or gone
+            logger.warning("%s command not applied: %s", kind, exc)
+            return _error(f"{kind}: not applied: {exc}")
         return None
 
 

@@ -26,6 +26,7 @@ from controller.core.setpoint import SetpointMap, SetpointParams
 from controller.design import hand_design
 from controller.design.types import DesignError
 from controller.devices.base import EmgSource, Hand
+from controller.devices.emg.manager import EmgManager
 from controller.plant.contact import ContactParams
 from controller.plant.true_plant import TruePlantParams
 from controller.runtime.events import EventBus
@@ -314,7 +315,29 @@ class Console:
         """The design report of the controller in use."""
         return self._report
 
+    @property
+    def emg_manager(self) -> EmgManager | None:
+        """The EMG service (source switch, calibration) when the source is an
+        :class:`~controller.devices.emg.manager.EmgManager`, else ``None``."""
+        return self.emg if isinstance(self.emg, EmgManager) else None
+
     # ------------------------------------------------------------------ status
+    def status(self) -> dict[str, Any]:
+        """What the page's ``status`` frame shows, in one call (one RPC for a process console).
+
+        Returns ``loop`` (:meth:`ControlLoop.stats`), ``safety`` (:meth:`safety`),
+        ``released``, ``controller`` (``epsilon``, ``rho``), ``emg_settable``, ``simulated``.
+        """
+        design = self.loop.active.design
+        return {
+            "loop": self.loop.stats(),
+            "safety": self.safety(),
+            "released": self.loop.setpoint.released,
+            "controller": {"epsilon": design.epsilon, "rho": design.rho},
+            "emg_settable": self.emg_settable,
+            "simulated": self.simulated,
+        }
+
     def safety(self) -> dict[str, Any]:
         return {**self.supervisor.state(), "watchdog_trips": self.watchdog.trips}
 

@@ -47,6 +47,7 @@ Log records of the child go to its standard error (inherited from the server), t
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import ctypes
 import gc
 import importlib
@@ -86,6 +87,13 @@ logger = logging.getLogger(__name__)
 SERVER_FACTORY = "server.app:build_console"
 """The console factory the server uses in thread mode; the child calls it with the settings."""
 
+SLOW_CALLS = frozenset({"emg.set_source"})
+"""Calls that may block for seconds (opening a device): the child answers them on a lane of
+their own, so commands and status calls are answered meanwhile (in order among themselves)."""
+
+JSON_LOG_FORMATTER = "server.logging_setup:JsonFormatter"
+"""The child's formatter when the server logs JSON lines."""
+
 _C_ESTOP = 0
 """Control word: e-stop requests (written by the server, read by the loop every tick)."""
 _CONTROL_WORDS = 4
@@ -118,6 +126,15 @@ class ProcessOptions:
         GIL while the loop thread waits, s.
     cpu : int, optional
         Pin the child to this CPU (``os.sched_setaffinity``); ``None`` leaves it to the OS.
+    isolate : bool
+        With ``cpu``: while the console runs, keep every thread of *this* process (the
+        server) off that CPU, so the loop has it to itself (restored by :meth:`stop`).
+    slow_rpc_timeout_s : float
+        Longest wait for a call that may open a device (``emg.set_source``), s.
+    log_formatter : str, optional
+        ``"module:Class"`` of the :class:`logging.Formatter` for the child's log lines (the
+        server's JSON formatter with ``log_format=json``; each record gets
+        ``source="loop process"``); ``None``: text lines tagged ``[loop process]``.
     start_method : {"spawn", "forkserver"}
         ``multiprocessing`` start method (never ``fork``: the server has threads).
     """
@@ -129,6 +146,9 @@ class ProcessOptions:
     nice: int = -10
     switch_interval_s: float = 5e-5
     cpu: int | None = None
+    isolate: bool = False
+    slow_rpc_timeout_s: float = 30.0
+    log_formatter: str | None = None
     start_method: Literal["spawn", "forkserver"] = "spawn"
 
     def __post_init__(self) -> None:
@@ -138,6 +158,7 @@ class ProcessOptions:
             "estop_rpc_timeout_s",
             "stop_timeout_s",
             "switch_interval_s",
+            "slow_rpc_timeout_s",
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float):
@@ -154,6 +175,10 @@ class ProcessOptions:
             isinstance(self.cpu, bool) or not isinstance(self.cpu, int) or self.cpu < 0
         ):
             raise ValueError(f"cpu must be an int >= 0 or None, got {self.cpu!r}")
+        if not isinstance(self.isolate, bool):
+            raise ValueError(f"isolate must be a bool, got {self.isolate!r}")
+        if self.isolate and self.cpu is None:
+            raise ValueError("isolate needs cpu: the CPU to keep the server off")
         if self.start_method not in ("spawn", "forkserver"):
             raise ValueError(
                 f"start_method must be 'spawn' or 'forkserver', got {self.start_method!r}"
@@ -193,17 +218,74 @@ def console_from_spec(spec: ConsoleSpec) -> Console:
     return Console(hand, make_emg(spec.emg), spec.config, plant=spec.plant)
 
 
+def plan_loop_cpu(setting: object, allowed: set[int] | None = None) -> tuple[int | None, bool]:
+    """Where the loop process runs: ``(cpu or None, whether the server keeps off it)``.
+
+    Parameters
+    ----------
+    setting : {"auto", "off"} or int
+        ``Settings.loop_cpu``. ``"auto"``: the highest CPU this process may use, isolated,
+        when it may use two or more (one CPU: nothing to gain, the OS decides); an int: that
+        CPU, isolated when another CPU is left for the server; ``"off"``: the OS decides.
+    allowed : set of int, optional
+        The CPUs this process may use (default ``os.sched_getaffinity(0)``; where the OS has
+        no affinity calls, placement is left to it).
+
+    Raises
+    ------
+    ValueError
+        An int that is not one of ``allowed``, or an unknown setting.
+    """
+    if allowed is None:
+        if not hasattr(os, "sched_getaffinity"):
+            return None, False
+        allowed = set(os.sched_getaffinity(0))
+    if setting == "off" or setting is None:
+        return None, False
+    if setting == "auto":
+        if len(allowed) < 2:
+            return None, False
+        return max(allowed), True
+    if isinstance(setting, bool) or not isinstance(setting, int):
+        raise ValueError(f"loop_cpu must be 'auto', 'off' or a CPU number, got {setting!r}")
+    if setting not in allowed:
+        raise ValueError(
+            f"loop_cpu {setting} is not one of the CPUs this process may use: {sorted(allowed)}"
+        )
+    return setting, len(allowed) >= 2
+
+
 def build_process_console(settings: Any) -> ProcessConsole:
     """The server's console with its loop in a child process (``create_app``'s factory).
 
     Same signature and surface as ``server.app.build_console``; the child calls that very
-    function with ``settings``, so both modes build the same console. Raises
-    :class:`LoopProcessError` (with the child's exception as its cause) if it cannot be built.
+    function with ``settings``, so both modes build the same console. ``settings.loop_cpu``
+    places the child (:func:`plan_loop_cpu`). Raises :class:`LoopProcessError` (with the
+    child's exception as its cause) if it cannot be built, ``ValueError`` for a ``loop_cpu``
+    this process may not use.
     """
+    cpu, isolate = plan_loop_cpu(getattr(settings, "loop_cpu", "auto"))
     options = ProcessOptions(
         switch_interval_s=float(getattr(settings, "gil_switch_interval_s", 5e-5)),
+        cpu=cpu,
+        isolate=isolate,
+        log_formatter=JSON_LOG_FORMATTER if getattr(settings, "log_format", "") == "json" else None,
     )
     return ProcessConsole(SERVER_FACTORY, settings, options)
+
+
+def _threads_affinity(cpus: set[int]) -> None:
+    """Set the CPU affinity of every thread of this process (Linux: a mask is per thread, and
+    a new thread inherits its creator's). A thread that ends meanwhile is skipped."""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            os.sched_setaffinity(tid, cpus)
+        except (ProcessLookupError, PermissionError):
+            continue
 
 
 # ============================================================================ wire format
@@ -306,6 +388,7 @@ class _ChildServer:
         self.send_lock = threading.Lock()
         self.console: Console | None = None
         self.guard: _EstopGuard | None = None
+        self._slow: cf.ThreadPoolExecutor | None = None
 
     def send(self, message: tuple[Any, ...]) -> None:
         with self.send_lock:
@@ -357,6 +440,7 @@ class _ChildServer:
             "hand_kind": getattr(console.hand, "kind", None),
             "hand_seed": getattr(console.hand, "seed", None),
             "emg_kind": getattr(console.emg, "kind", None),
+            "emg_manager": console.emg_manager is not None,
             "design_report": console.design_report,
             "plant": console.plant,
         }
@@ -382,7 +466,11 @@ class _ChildServer:
                 except OSError:
                     pass  # the server stopped waiting; the loop is stopped all the same
                 return
-            if op in ("call", "get"):
+            if op == "call" and message[2] in SLOW_CALLS:
+                if self._slow is None:
+                    self._slow = cf.ThreadPoolExecutor(1, thread_name_prefix="myohand-slow-rpc")
+                self._slow.submit(self._answer, message)
+            elif op in ("call", "get"):
                 self._answer(message)
             else:
                 logger.error("control process: unknown request %r", op)
@@ -422,6 +510,8 @@ class _ChildServer:
             logger.exception("control process: stopping the console failed")
 
     def _shutdown(self) -> None:
+        if self._slow is not None:
+            self._slow.shutdown(wait=False, cancel_futures=True)
         self._stop_console()
         if self.console is not None:
             self.console.ring.close()
@@ -447,14 +537,28 @@ def _tune_process(options: ProcessOptions) -> None:
             logger.warning("control process: CPU %d refused (%s)", options.cpu, exc)
 
 
+def _tag_loop_process(record: logging.LogRecord) -> bool:
+    """Log filter of the child: every record says where it comes from (a JSON field)."""
+    record.source = "loop process"
+    return True
+
+
 def _child_main(
     factory: str, arg: Any, options: ProcessOptions, conn: Connection, control: Any, level: int
 ) -> None:
     """Entry point of the control process."""
-    logging.basicConfig(
-        level=level,
-        format="%(asctime)s %(levelname)s %(name)s [loop process]: %(message)s",
-    )
+    if options.log_formatter is None:
+        logging.basicConfig(
+            level=level,
+            format="%(asctime)s %(levelname)s %(name)s [loop process]: %(message)s",
+        )
+    else:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(_resolve_factory(options.log_formatter)())
+        handler.addFilter(_tag_loop_process)
+        root = logging.getLogger()
+        root.addHandler(handler)
+        root.setLevel(level)
     # The server forwards every event and logs it; the child's bus need not log them twice.
     logging.getLogger("controller.runtime.events").setLevel(logging.ERROR)
     # Ctrl-C reaches the whole process group: the server decides when the loop stops.
@@ -480,12 +584,23 @@ class _Pending:
 
 
 class _EmgProxy:
-    """``loop.emg`` of a process console: its kind and level (no ``set_level``: not settable)."""
+    """``loop.emg`` of a process console: the source's kind and level, and ``set_level``
+    while the slider is the source (``None`` otherwise, as :class:`EmgManager` does)."""
 
-    def __init__(self, console: ProcessConsole, kind: str | None) -> None:
+    def __init__(self, console: ProcessConsole) -> None:
         self._console = console
-        self.kind = kind
         self.slider = None
+
+    @property
+    def kind(self) -> str | None:
+        """The active source's kind (as last reported by the control process)."""
+        return self._console._emg_kind
+
+    @property
+    def set_level(self) -> Any:
+        """The console's ``set_emg_level`` while the operator can set the level, else ``None``."""
+        console = self._console
+        return console.set_emg_level if console.emg_settable else None
 
     @property
     def level(self) -> float | None:
@@ -497,11 +612,48 @@ class _EmgProxy:
         return float(value) if isinstance(value, int | float) else None
 
 
-class _SettableEmgProxy(_EmgProxy):
-    """``loop.emg`` when the source is the slider: ``set_level`` as well."""
+class _EmgManagerProxy:
+    """The EMG service of a process console (:class:`~controller.devices.emg.manager.EmgService`):
+    each call runs on the :class:`~controller.devices.emg.manager.EmgManager` in the control
+    process, next to the loop that polls it; its ``ValueError`` and ``EmgConflictError`` come
+    back with their types (HTTP 422 and 409).
 
-    def set_level(self, level: float) -> None:
-        self._console.set_emg_level(level)
+    Opening a device can block for its resolve timeout, so :meth:`set_source` runs on the
+    child's slow lane (other commands are answered meanwhile) with a long timeout.
+    """
+
+    def __init__(self, console: ProcessConsole) -> None:
+        self._console = console
+
+    def sources(self) -> dict[str, Any]:
+        result: dict[str, Any] = self._console.rpc("emg.sources")
+        return result
+
+    def set_source(self, url: str) -> dict[str, Any]:
+        console = self._console
+        try:
+            result: dict[str, Any] = console.rpc(
+                "emg.set_source", url, timeout_s=console.options.slow_rpc_timeout_s
+            )
+        finally:
+            console._refresh_emg()  # the slider's settability follows the active source
+        return result
+
+    def calibration_status(self) -> dict[str, Any]:
+        result: dict[str, Any] = self._console.rpc("emg.calibration_status")
+        return result
+
+    def start_calibration(self, phase: str, duration_s: float) -> dict[str, Any]:
+        result: dict[str, Any] = self._console.rpc("emg.start_calibration", phase, duration_s)
+        return result
+
+    def apply_calibration(self) -> dict[str, Any]:
+        result: dict[str, Any] = self._console.rpc("emg.apply_calibration")
+        return result
+
+    def cancel_calibration(self) -> dict[str, Any]:
+        result: dict[str, Any] = self._console.rpc("emg.cancel_calibration")
+        return result
 
 
 class _HandProxy:
@@ -565,8 +717,7 @@ class _LoopProxy:
         self.feedback = _FeedbackProxy(console)
         self.active = _ActiveProxy(console)
         self.hand = _HandProxy(info.get("hand_kind"), info.get("hand_seed"))
-        emg_cls = _SettableEmgProxy if info.get("emg_settable") else _EmgProxy
-        self.emg: _EmgProxy = emg_cls(console, info.get("emg_kind"))
+        self.emg = _EmgProxy(console)
 
     @property
     def running(self) -> bool:
@@ -662,6 +813,9 @@ class ProcessConsole:
         self._reader: threading.Thread | None = None
         self.rpc_calls = 0
         self.rpc_timeouts = 0
+        self._affinity_before: set[int] | None = None
+        self.server_cpus: list[int] | None = None
+        """The CPUs this process's threads are kept on (``isolate``), else ``None``."""
 
         mp: Any = multiprocessing.get_context(self.options.start_method)
         self._control = mp.RawArray(ctypes.c_int64, _CONTROL_WORDS)
@@ -682,9 +836,11 @@ class ProcessConsole:
             self._abort()
             raise
         self.pid: int = int(info["pid"])
+        self._isolate()
         self.config: ConsoleConfig = info["config"]
         self.simulated: bool = bool(info["simulated"])
-        self.emg_settable: bool = bool(info["emg_settable"])
+        self._emg_settable = bool(info["emg_settable"])
+        self._emg_kind: str | None = info.get("emg_kind")
         self._status_cache["design_report"] = info["design_report"]
         self._status_cache["plant"] = info["plant"]
         assert self._ring is not None
@@ -693,6 +849,9 @@ class ProcessConsole:
         self.supervisor: _SupervisorProxy = _SupervisorProxy(self)
         self.hand: _HandProxy = self.loop.hand
         self.emg: _EmgProxy = self.loop.emg
+        self.emg_manager: _EmgManagerProxy | None = (
+            _EmgManagerProxy(self) if info.get("emg_manager") else None
+        )
         self.events.start()
         self._reader = threading.Thread(
             target=self._read_loop, name="myohand-loop-link", daemon=True
@@ -701,6 +860,31 @@ class ProcessConsole:
         logger.info("control loop process %d ready (%s)", self.pid, self.factory)
 
     # ------------------------------------------------------------------ start-up
+    def _isolate(self) -> None:
+        """Keep this process's threads off the loop's CPU (``options.isolate``)."""
+        cpu = self.options.cpu
+        if not self.options.isolate or cpu is None or not hasattr(os, "sched_setaffinity"):
+            return
+        before = set(os.sched_getaffinity(0))
+        rest = before - {cpu}
+        if not rest:
+            logger.info("the server may only use CPU %d: it shares it with the loop", cpu)
+            return
+        self._affinity_before = before
+        _threads_affinity(rest)
+        self.server_cpus = sorted(rest)
+        logger.info(
+            "control loop on CPU %d; the server's threads on CPU %s",
+            cpu,
+            ",".join(str(c) for c in self.server_cpus),
+        )
+
+    def _unisolate(self) -> None:
+        before, self._affinity_before = self._affinity_before, None
+        if before is not None:
+            _threads_affinity(before)
+            self.server_cpus = None
+
     def _recv_before(self, deadline_s: float, waiting_for: str) -> tuple[Any, ...]:
         while True:
             left = deadline_s - time.monotonic()
@@ -815,6 +999,8 @@ class ProcessConsole:
             "exitcode": self._process.exitcode,
             "rpc_calls": self.rpc_calls,
             "rpc_timeouts": self.rpc_timeouts,
+            "cpu": self.options.cpu,
+            "server_cpus": self.server_cpus,
         }
 
     def _request(self, message: tuple[Any, ...], what: str, timeout_s: float | None) -> Any:
@@ -925,6 +1111,7 @@ class ProcessConsole:
                 self._reader.join(2.0)
             self._free_ring()
             self.events.stop()
+            self._unisolate()
             logger.info("control loop process stopped (exit code %s)", self._process.exitcode)
 
     def _end_process(self) -> None:
@@ -958,6 +1145,19 @@ class ProcessConsole:
         self.stop()
 
     # ------------------------------------------------------------------ commands
+    @property
+    def emg_settable(self) -> bool:
+        """Whether the operator can set the EMG level (the slider is the source)."""
+        return self._emg_settable
+
+    def _refresh_emg(self) -> None:
+        """Re-read the source's kind and settability (after a source switch)."""
+        try:
+            self._emg_settable = bool(self.rpc_get("emg_settable"))
+            self._emg_kind = self.rpc_get("emg.kind")
+        except (LoopProcessError, TimeoutError) as exc:
+            logger.warning("could not refresh the EMG source's state: %s", exc)
+
     def set_emg_level(self, level: float) -> None:
         """Set the slider's level ``E`` (``NotSupported`` for a device source, ``ValueError``)."""
         self.rpc("set_emg_level", level)
@@ -1029,6 +1229,20 @@ class ProcessConsole:
     def safety(self) -> dict[str, Any]:
         state: dict[str, Any] = self._status_call("safety", {})
         return self._dead_safety(state)
+
+    def status(self) -> dict[str, Any]:
+        """The ``status`` frame's facts in one RPC (see ``Console.status``); once the process
+        is gone, the last known ones with ``loop.running`` false and the ``loop_died`` trip."""
+        status: dict[str, Any] = dict(self._status_call("status", {}))
+        loop = dict(status.get("loop", {}))
+        if not self.alive:
+            loop["running"] = False
+        loop["process"] = self.process_info()
+        status["loop"] = loop
+        status["safety"] = self._dead_safety(dict(status.get("safety", {})))
+        status.setdefault("emg_settable", self.emg_settable)
+        status.setdefault("simulated", self.simulated)
+        return status
 
     def controller_info(self) -> dict[str, Any]:
         info: dict[str, Any] = self._status_call("controller_info", {})

@@ -1,10 +1,12 @@
 """EMG source selection and calibration: ``/api/emg/sources``, ``/api/emg/source``,
 ``/api/emg/calibration``.
 
-Needs ``request.app.state.emg_manager``: a
-:class:`controller.devices.emg.manager.EmgManager` (the object the control loop polls as its
-EMG source). Include with ``app.include_router(server.routes.emg.router)`` (the paths carry
-their ``/api/emg`` prefix).
+Needs ``request.app.state.emg_manager``: an
+:class:`controller.devices.emg.manager.EmgService` — the console's ``emg_manager``, the
+:class:`~controller.devices.emg.manager.EmgManager` the control loop polls as its EMG source,
+or, with the loop in its own process, the proxy that forwards each call to it there.
+Include with ``app.include_router(server.routes.emg.router)`` (the paths carry their
+``/api/emg`` prefix).
 
 - ``GET /api/emg/sources``: the kinds with their URL syntax, and the active source;
 - ``PUT /api/emg/source`` ``{"url": "lsl:MyEMG"}``: switch (422 bad URL or cannot open,
@@ -33,7 +35,7 @@ from controller.devices.emg.manager import (
     MAX_DURATION_S,
     MIN_DURATION_S,
     EmgConflictError,
-    EmgManager,
+    EmgService,
 )
 from server.deps import jsonable, problem_responses, unprocessable
 
@@ -58,10 +60,10 @@ class CalibrationStart(BaseModel):
     ] = 3.0
 
 
-def get_manager(request: Request) -> EmgManager:
+def get_manager(request: Request) -> EmgService:
     """The EMG service from ``app.state.emg_manager`` (503 if the app has none)."""
     manager = getattr(request.app.state, "emg_manager", None)
-    if not isinstance(manager, EmgManager):
+    if not isinstance(manager, EmgService):
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "the EMG service is not running")
     return manager
 

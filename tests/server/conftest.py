@@ -80,8 +80,14 @@ def running_server(settings: Settings, **create_kwargs: Any) -> Iterator[LiveSer
 
 
 def make_settings(tmp_path: Path, **overrides: Any) -> Settings:
-    """Settings for a test: free port, no 3D view, data under ``tmp_path``, lax watchdog."""
+    """Settings for a test: free port, no 3D view, data under ``tmp_path``, lax watchdog.
+
+    The loop runs as a thread of the server here (``loop_process=False``), so a test can look
+    at the console's objects directly; tests/server/test_process_mode.py runs the default
+    (the loop in its own process) through the same public surface.
+    """
     values: dict[str, Any] = {
+        "loop_process": False,
         "port": free_port(),
         "viser_port": 0,
         "data_dir": tmp_path / "data",

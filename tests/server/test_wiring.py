@@ -10,7 +10,6 @@ import socket
 import subprocess
 import sys
 import time
-import types
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -23,6 +22,7 @@ from fastapi.testclient import TestClient
 
 from controller.devices.base import Hand
 from controller.devices.emg.manager import EmgManager
+from controller.runtime.process import build_process_console
 from server.app import build_console, create_app, select_console_factory
 from server.cli import build_parser, main
 from server.commands.serve import settings_from_args
@@ -366,16 +366,10 @@ def test_health_has_every_section_the_page_and_operators_read(
 
 
 # ---------------------------------------------------------------------------- console choice
-def test_the_console_factory_follows_loop_process(monkeypatch: pytest.MonkeyPatch) -> None:
-    assert select_console_factory(Settings()) is build_console
-
-    def build_process_console(settings: Settings) -> Any:
-        raise AssertionError("not called here")
-
-    fake = types.ModuleType("controller.runtime.process")
-    fake.build_process_console = build_process_console  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "controller.runtime.process", fake)
-    assert select_console_factory(Settings(loop_process=True)) is build_process_console
-    monkeypatch.setitem(sys.modules, "controller.runtime.process", None)
-    with pytest.raises(ValueError, match="loop_process"):
-        create_app(Settings(loop_process=True))
+def test_the_loop_runs_in_its_own_process_unless_told_otherwise() -> None:
+    assert select_console_factory(Settings()) is build_process_console
+    assert select_console_factory(Settings(loop_process=False)) is build_console
+    cpus = sorted(os.sched_getaffinity(0))
+    with pytest.raises(ValueError, match=r"loop_cpu 4096 is not one of the CPUs"):
+        create_app(Settings(loop_cpu=4096))
+    create_app(Settings(loop_cpu=cpus[0]))  # a CPU it may use is accepted

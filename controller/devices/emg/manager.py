@@ -30,7 +30,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -55,6 +55,25 @@ STALL_MARGIN_S = 2.0
 
 class EmgConflictError(RuntimeError):
     """A request that does not fit the EMG service's current state (HTTP 409)."""
+
+
+@runtime_checkable
+class EmgService(Protocol):
+    """What the ``/api/emg`` routes need: :class:`EmgManager` in the server's process, or the
+    process console's proxy to the manager in the control process
+    (``controller.runtime.process``). Errors as :class:`EmgManager`'s."""
+
+    def sources(self) -> dict[str, Any]: ...
+
+    def set_source(self, url: str) -> dict[str, Any]: ...
+
+    def calibration_status(self) -> dict[str, Any]: ...
+
+    def start_calibration(self, phase: str, duration_s: float) -> dict[str, Any]: ...
+
+    def apply_calibration(self) -> dict[str, Any]: ...
+
+    def cancel_calibration(self) -> dict[str, Any]: ...
 
 
 @dataclass(frozen=True, slots=True)

@@ -224,7 +224,7 @@ def test_a_dead_child_is_noticed(tmp_path: Path) -> None:
     name = c.ring.shared_name
     try:
         c.start()
-        assert not c.emg_settable and not hasattr(c.loop.emg, "set_level")
+        assert not c.emg_settable and c.loop.emg.set_level is None
         with pytest.raises(NotSupported, match="script"):
             c.set_emg_level(0.3)
         _advance(c, 20)
