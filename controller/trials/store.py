@@ -199,6 +199,10 @@ def migrate(conn: sqlite3.Connection, target: int = SCHEMA_VERSION) -> int:
     return schema_version(conn)
 
 
+METADATA_CACHE_KIB = 1024
+"""Page cache of each thread's metadata connection, KiB (SQLite's default is 2000)."""
+
+
 def connect(
     path: Path, *, synchronous: str = "NORMAL", busy_timeout_ms: int = 10_000
 ) -> sqlite3.Connection:
@@ -298,7 +302,9 @@ class TrialStore:
         ``interrupted`` (crash recovery). A worker process opening the store of a live
         server must pass ``False``.
 
-    Methods are thread-safe: each thread uses its own connection.
+    Methods are thread-safe: each thread uses its own connection, closed once that thread
+    has ended (servers run requests on pools whose threads come and go; their connections
+    and page caches must not pile up).
     """
 
     def __init__(self, data_dir: str | Path, *, recover: bool = True) -> None:
@@ -306,7 +312,7 @@ class TrialStore:
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.data_dir / DB_FILENAME
         self._local = threading.local()
-        self._connections: list[sqlite3.Connection] = []
+        self._connections: list[tuple[threading.Thread, sqlite3.Connection]] = []
         self._lock = threading.Lock()
         self._closed = False
         migrate(self._conn())
@@ -321,10 +327,26 @@ class TrialStore:
         conn: sqlite3.Connection | None = getattr(self._local, "conn", None)
         if conn is None:
             conn = connect(self.path, synchronous="FULL")
+            conn.execute(f"PRAGMA cache_size = -{METADATA_CACHE_KIB}")
             self._local.conn = conn
             with self._lock:
-                self._connections.append(conn)
+                ended = [c for thread, c in self._connections if not thread.is_alive()]
+                self._connections = [
+                    (thread, c) for thread, c in self._connections if thread.is_alive()
+                ]
+                self._connections.append((threading.current_thread(), conn))
+            for old in ended:  # their threads are gone: nothing can be using them
+                try:
+                    old.close()
+                except sqlite3.Error:
+                    log.exception("closing an ended thread's trial store connection failed")
         return conn
+
+    @property
+    def open_connections(self) -> int:
+        """Metadata connections open now (one per live thread that used the store)."""
+        with self._lock:
+            return len(self._connections)
 
     def open_sample_connection(self) -> sqlite3.Connection:
         """A new ``synchronous=NORMAL`` connection for bulk sample writes (caller closes it)."""
@@ -333,7 +355,8 @@ class TrialStore:
     def close(self) -> None:
         """Close every connection this store opened (idempotent)."""
         with self._lock:
-            conns, self._connections = self._connections, []
+            conns = [c for _, c in self._connections]
+            self._connections = []
             self._closed = True
         for conn in conns:
             try:

@@ -189,3 +189,33 @@ def test_wal_mode_and_stored_columns_match_the_sample_schema(tmp_path: Path) -> 
         assert conn.execute("PRAGMA synchronous").fetchone()[0] == 1  # NORMAL
         conn.close()
         assert schema_version(store._conn()) == SCHEMA_VERSION
+
+
+def test_connections_of_ended_threads_are_closed_not_piled_up(tmp_path: Path) -> None:
+    """A server's request threads come and go; each used the store once (issue 6: memory)."""
+    import threading
+
+    store = TrialStore(tmp_path)
+    tid = store.create_trial({"duration_s": 1.0}, pace="fast")
+    seen: list[sqlite3.Connection] = []
+
+    def request() -> None:
+        assert store.get_trial(tid).id == tid
+        seen.append(store._conn())
+
+    for _ in range(30):
+        worker = threading.Thread(target=request)
+        worker.start()
+        worker.join()
+        # This thread's connection, and at most the one of the thread that just ended.
+        assert store.open_connections <= 2
+    store.get_trial(tid)  # this thread reuses its own connection
+    assert store.open_connections == 2  # and the last worker's, closed when a thread connects
+    with pytest.raises(sqlite3.ProgrammingError, match="closed"):
+        seen[0].execute("SELECT 1")
+    alive = threading.Thread(target=lambda: store.get_trial(tid))
+    alive.start()
+    alive.join()
+    assert store.open_connections == 2
+    store.close()
+    assert store.open_connections == 0
