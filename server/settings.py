@@ -70,7 +70,11 @@ class Settings(BaseSettings):
         default=5e-5, gt=0, le=0.01, description="sys.setswitchinterval while the loop runs"
     )
     loop_rt_priority: int = Field(
-        default=0, ge=0, le=99, description="SCHED_FIFO priority of the loop, 0 = off"
+        default=50,
+        ge=0,
+        le=99,
+        description="SCHED_FIFO priority of the loop thread, 0 = off; where the OS refuses it "
+        "(no CAP_SYS_NICE or RLIMIT_RTPRIO) the loop logs a warning and runs at normal priority",
     )
     seed: int = 0
     loop_process: bool = Field(

@@ -22,6 +22,7 @@ from controller.runtime.process import (
     LoopProcessError,
     ProcessConsole,
     ProcessOptions,
+    plan_loop_cpu,
 )
 from controller.runtime.telemetry import TelemetryRing
 from controller.trials.runner import LiveLink
@@ -259,8 +260,59 @@ def test_a_failed_build_raises_with_the_childs_exception() -> None:
         ("nice", 40),
         ("cpu", -1),
         ("start_method", "fork"),
+        ("slow_rpc_timeout_s", -1.0),
+        ("isolate", 1),
     ],
 )
 def test_bad_options_are_refused(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):
         ProcessOptions(**{field: value})  # type: ignore[arg-type]
+
+
+def test_isolate_needs_the_cpu_to_keep_off() -> None:
+    with pytest.raises(ValueError, match="isolate needs cpu"):
+        ProcessOptions(isolate=True)
+
+
+@pytest.mark.parametrize(
+    ("setting", "allowed", "plan"),
+    [
+        ("auto", {0, 1}, (1, True)),  # the highest CPU, the server on the rest
+        ("auto", {2, 5, 7}, (7, True)),
+        ("auto", {3}, (None, False)),  # one CPU: nothing to isolate
+        ("off", {0, 1, 2, 3}, (None, False)),
+        (2, {0, 1, 2, 3}, (2, True)),
+        (0, {0}, (0, False)),  # pinned, but the server has nowhere else to go
+    ],
+)
+def test_the_loop_cpu_plan(setting: object, allowed: set[int], plan: tuple[object, bool]) -> None:
+    assert plan_loop_cpu(setting, allowed) == plan
+
+
+@pytest.mark.parametrize("setting", [4, "fastest", 1.5, True])
+def test_a_loop_cpu_this_process_may_not_use_is_refused(setting: object) -> None:
+    with pytest.raises(ValueError, match="loop_cpu"):
+        plan_loop_cpu(setting, {0, 1})
+
+
+def test_a_pinned_isolated_child_runs_alone_on_its_cpu() -> None:
+    """The child on the highest CPU; this process's threads (the server's) on the others,
+    and back on all of them after ``stop``."""
+    allowed = set(os.sched_getaffinity(0))
+    cpu, isolate = plan_loop_cpu("auto", allowed)
+    options = ProcessOptions(nice=0, cpu=cpu, isolate=isolate)
+    c = ProcessConsole(FACTORY, ConsoleSpec(), options)
+    try:
+        c.start()
+        info = c.process_info()
+        threads = [int(t) for t in os.listdir("/proc/self/task")]
+        mine = set().union(*(os.sched_getaffinity(t) for t in threads))
+        if cpu is None:  # a one-CPU machine
+            assert info["server_cpus"] is None and mine == allowed
+        else:
+            assert os.sched_getaffinity(c.pid) == {cpu} and info["cpu"] == cpu
+            assert mine == allowed - {cpu} and info["server_cpus"] == sorted(mine)
+        _advance(c, 50)  # and it ticks
+    finally:
+        c.stop()
+    assert os.sched_getaffinity(0) == allowed
