@@ -131,9 +131,7 @@ def _rt_allowed() -> bool:
     return True
 
 
-def _server_phases(
-    prefix: str, rt_priority: int, bare_p99_ms: float, mode: str = "process"
-) -> list[tuple[str, object]]:
+def _server_phases(prefix: str, rt_priority: int, mode: str) -> list[tuple[str, object]]:
     """Idle and loaded phases of one server; ``mode`` is a key of ``_MODE_SETTINGS``."""
     import uvicorn
 
@@ -183,7 +181,7 @@ def _server_phases(
             ]
             for n_clients in N_CLIENTS:
                 name = f"{prefix}clients{n_clients}_"
-                out += _loaded_phase(console, name, n_clients, port, viser_port, bare_p99_ms)
+                out += _loaded_phase(console, name, n_clients, port, viser_port)
         finally:
             server.should_exit = True
             thread.join(15)
@@ -191,7 +189,7 @@ def _server_phases(
 
 
 def _loaded_phase(
-    console: Any, name: str, n_clients: int, port: int, viser_port: int, bare_p99_ms: float
+    console: Any, name: str, n_clients: int, port: int, viser_port: int
 ) -> list[tuple[str, object]]:
     """``n_clients`` websocket clients and a viser client in another process, one phase."""
     loop = console.loop
@@ -227,14 +225,12 @@ def _loaded_phase(
     report = json.loads(stdout.strip().splitlines()[-1])
     p99 = _p(late, 99) * 1e3
     latency = np.array(report["latency_ms"])
-    ratio = p99 / bare_p99_ms if bare_p99_ms > 0 else float("nan")
     return [
         (f"{name}lateness_p50_ms", _p(late, 50) * 1e3),
         (f"{name}lateness_p99_ms", p99),
         (f"{name}lateness_max_ms", float(late.max()) * 1e3),
         (f"{name}overruns", overruns),
         (f"{name}watchdog_trips", watchdog_trips),
-        (f"{name}p99_over_bare", ratio),
         (f"{name}samples_per_client_per_s", report["samples_per_client_per_s"]),
         (f"{name}gaps", report["gaps"]),
         (f"{name}server_cpu_cores", server_cpu),
@@ -247,21 +243,38 @@ def _loaded_phase(
     ]
 
 
+def _bare_figures(name: str, late: np.ndarray, overruns: int) -> list[tuple[str, object]]:
+    return [
+        (f"{name}_lateness_p50_ms", _p(late, 50) * 1e3),
+        (f"{name}_lateness_p99_ms", _p(late, 99) * 1e3),
+        (f"{name}_lateness_max_ms", float(late.max()) * 1e3),
+        (f"{name}_overruns", overruns),
+    ]
+
+
 def run() -> list[tuple[str, object]]:
+    """Every figure; per priority, the bare loop runs before and after the servers, and the
+    lower of its two p99 latenesses is the baseline of the ratios (a disturbance of the
+    machine during one bare run cannot flatter the console)."""
     out: list[tuple[str, object]] = []
     rt = [("rt_", RT_PRIORITY)] if RUN_RT != "0" and _rt_allowed() else []
     priorities = rt if RUN_RT == "only" else [("", 0), *rt]
     for prefix, priority in priorities:
         late, overruns = bare_loop(PHASE_S, priority)
-        bare_p99 = _p(late, 99) * 1e3
-        out += [
-            (f"{prefix}bare_lateness_p50_ms", _p(late, 50) * 1e3),
-            (f"{prefix}bare_lateness_p99_ms", bare_p99),
-            (f"{prefix}bare_lateness_max_ms", float(late.max()) * 1e3),
-            (f"{prefix}bare_overruns", overruns),
-        ]
+        out += _bare_figures(f"{prefix}bare", late, overruns)
+        block: list[tuple[str, object]] = []
         for mode in MODES:
-            out += _server_phases(prefix, priority, bare_p99, mode)
+            block += _server_phases(prefix, priority, mode)
+        out += block
+        late_after, overruns_after = bare_loop(PHASE_S, priority)
+        out += _bare_figures(f"{prefix}bare_after", late_after, overruns_after)
+        baseline_ms = min(_p(late, 99), _p(late_after, 99)) * 1e3
+        out.append((f"{prefix}bare_baseline_p99_ms", baseline_ms))
+        out += [
+            (name.replace("lateness_p99_ms", "p99_over_bare"), float(value) / baseline_ms)
+            for name, value in block
+            if "clients" in name and name.endswith("lateness_p99_ms") and isinstance(value, float)
+        ]
     return out
 
 

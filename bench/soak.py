@@ -2,22 +2,29 @@
 
 ``python -m bench.soak [--seconds 60] [--clients 50]``:
 
-1. ``bare``: the loop's own pacer doing nothing (``bench.loop.bare_loop``) for ``--bare-s`` s,
-   before anything else runs — the baseline of this machine in this run;
+1. ``bare``: the loop's own pacer doing nothing (``bench.loop.bare_loop``, on the loop's CPU,
+   at the loop's priority) for half of ``--bare-s`` before the server starts and half after
+   it has stopped, pooled — the baseline of this machine in this run;
 2. ``myohand serve`` as a subprocess on free loopback ports with a temporary data directory;
 3. for ``--seconds`` s: ``--clients`` websocket clients reading ``/ws/telemetry`` at full rate,
    one realtime trial (``POST /api/trials``, ``pace: realtime``) lasting most of the run, fast
    trials posted one after another, and ``/api/health`` plus the server's RSS sampled every
    second;
 4. one ``name: value`` line per figure: loop overruns and lateness p99 against the bare
-   baseline, RSS at the start of the load (after ``--warmup-s``) and at the end with the
-   slope of a straight-line fit, how many clients received contiguous samples, samples lost,
-   the realtime trial's rows against the ticks it spanned, fast trials completed.
+   baseline, RSS of the server and of the loop process at the start of the load (after
+   ``--warmup-s``) and at the end with the slope of a straight-line fit, how many clients
+   received contiguous samples, samples lost, the realtime trial's rows against the ticks it
+   spanned, fast trials completed.
 
 Loopback only; bounded in time (every wait has a timeout); the server is always stopped.
 Exit code 0 when the load held (no lost samples for any client, loop overruns per second no
-more than the bare baseline's, no safety trip, the realtime trial done, fast trials completed),
-1 otherwise.
+more than the bare baseline's, no safety trip, the realtime trial done, fast trials completed,
+the RSS of the server and the loop process together growing by no more than
+:data:`RSS_SLOPE_LIMIT` MiB/min over the second half of the load), 1 otherwise.
+
+The server runs with its defaults (the loop in its own process on a CPU of its own); the
+clients run in this process, which nothing confines: they may share the loop's CPU, as a
+browser on the lab PC would.
 
 Not named ``run``: ``python -m bench`` runs every module's ``run()``, and this one is long.
 """
@@ -45,9 +52,18 @@ import httpx
 import numpy as np
 import websockets
 
+from server.settings import Settings
+
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES_HEAD = re.compile(r'^\{"type":"samples","dropped":(\d+),"seq0":(\d+),"n":(\d+)')
 """Start of a ``samples`` frame as ``server.ws`` writes it (parsed without the columns)."""
+
+DEFAULT_RT_PRIORITY = int(Settings.model_fields["loop_rt_priority"].default)
+"""The server's default ``loop_rt_priority``."""
+
+RSS_SLOPE_LIMIT = 1.0
+"""Most memory growth the second half of the load may show (server + loop process), MiB/min:
+"no memory growth", allowing for the allocator's noise."""
 
 REALTIME_STEPS = [[0.0, 0.0], [1.0, 0.6], [4.0, 0.2], [7.0, 0.8], [10.0, 0.0]]
 FAST_TRIAL = {
@@ -78,6 +94,23 @@ def rss_mib(pid: int) -> float:
     return math.nan
 
 
+def _rss_or_nan(pid: object) -> float:
+    if not isinstance(pid, int):
+        return math.nan
+    try:
+        return rss_mib(pid)
+    except (OSError, ValueError):
+        return math.nan
+
+
+def _slope_mib_per_min(t_s: np.ndarray, rss: np.ndarray) -> float:
+    """Slope of a straight-line fit, MiB/min (NaN with fewer than 3 finite points)."""
+    ok = np.isfinite(rss)
+    if ok.sum() < 3:
+        return math.nan
+    return float(np.polyfit(t_s[ok], rss[ok], 1)[0]) * 60.0
+
+
 @dataclass
 class ClientStats:
     """What one telemetry client saw."""
@@ -104,6 +137,8 @@ class Sample:
     lateness_p99_ms: float
     lateness_max_ms: float
     rss_mib: float
+    loop_rss_mib: float
+    """RSS of the loop's own process (NaN when the loop runs as a thread of the server)."""
     trips: int
     trip_cause: str | None
 
@@ -158,6 +193,7 @@ async def sample_health(
             try:
                 body = (await http.get("/api/health")).json()
                 loop, safety = body["loop"], body.get("safety", {})
+                child = (loop.get("process") or {}).get("pid")
                 out.append(
                     Sample(
                         time.monotonic() - t0,
@@ -166,6 +202,7 @@ async def sample_health(
                         float(loop.get("lateness_p99_ms") or math.nan),
                         float(loop.get("lateness_max_ms") or math.nan),
                         rss_mib(pid),
+                        _rss_or_nan(child),
                         int(safety.get("trips", 0)),
                         safety.get("cause"),
                     )
@@ -247,7 +284,7 @@ async def run_load(
     return load
 
 
-def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str, Path]:
+def start_server(data_dir: Path, rt_priority: int) -> tuple[subprocess.Popen[bytes], str, Path]:
     port, viser_port = free_port(), free_port()
     log_path = data_dir / "serve.log"
     cmd = [
@@ -255,8 +292,9 @@ def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str, Path]:
         "--port", str(port), "--viser-port", str(viser_port), "--data-dir", str(data_dir),
         "--log-level", "warning",
     ]  # fmt: skip
+    env = {**os.environ, "MYOHAND_LOOP_RT_PRIORITY": str(rt_priority)}
     with log_path.open("wb") as log:
-        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
     base = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 60.0
     while time.monotonic() < deadline:
@@ -283,23 +321,30 @@ def stop_server(proc: subprocess.Popen[bytes]) -> None:
         proc.wait(5.0)
 
 
-def soak(seconds: float, n_clients: int, bare_s: float, warmup_s: float) -> list[tuple[str, Any]]:
-    """Run the soak; returns ``(name, value)`` figures in print order."""
-    from bench.loop import bare_loop
+def soak(
+    seconds: float, n_clients: int, bare_s: float, warmup_s: float, rt_priority: int = 0
+) -> list[tuple[str, Any]]:
+    """Run the soak; returns ``(name, value)`` figures in print order.
 
-    bare_late_s, bare_overruns = bare_loop(bare_s)
+    ``rt_priority``: SCHED_FIFO priority of the server's loop and of the bare baseline (0 or
+    refused by the OS: both at normal priority).
+    """
+    from bench.loop import _rt_allowed, bare_loop
+
+    if rt_priority and not _rt_allowed():
+        rt_priority = 0  # the server's loop would be refused it too
+    # The bare loop runs half before the load and half after it, and the two are pooled: the
+    # machine's own disturbances come and go, and one quiet stretch is not its baseline.
+    before_s, before_overruns = bare_loop(bare_s / 2.0, rt_priority)
     figures: list[tuple[str, Any]] = [
         ("seconds", seconds),
         ("clients", n_clients),
+        ("rt_priority", rt_priority),
         ("bare_seconds", bare_s),
-        ("bare_overruns", bare_overruns),
-        ("bare_overruns_per_s", bare_overruns / bare_s),
-        ("bare_lateness_p99_ms", float(np.percentile(bare_late_s, 99)) * 1e3),
-        ("bare_lateness_max_ms", float(bare_late_s.max()) * 1e3),
     ]
     trial_s = max(2.0, seconds - 6.0)
     with tempfile.TemporaryDirectory(prefix="myohand-soak-") as tmp:
-        proc, base, log_path = start_server(Path(tmp))
+        proc, base, log_path = start_server(Path(tmp), rt_priority)
         try:
             ws_url = base.replace("http://", "ws://") + "/ws/telemetry"
             load = asyncio.run(run_load(base, ws_url, proc.pid, seconds, n_clients, trial_s))
@@ -307,13 +352,30 @@ def soak(seconds: float, n_clients: int, bare_s: float, warmup_s: float) -> list
         finally:
             stop_server(proc)
         log_tail = log_path.read_text(errors="replace").strip().splitlines()[-3:]
+    after_s, after_overruns = bare_loop(bare_s / 2.0, rt_priority)
+    bare_late_s = np.concatenate([before_s, after_s])
+    bare_overruns = before_overruns + after_overruns
+    figures += [
+        ("bare_overruns_before", before_overruns),
+        ("bare_overruns_after", after_overruns),
+        ("bare_overruns", bare_overruns),
+        ("bare_overruns_per_s", bare_overruns / bare_s),
+        ("bare_lateness_p99_ms", float(np.percentile(bare_late_s, 99)) * 1e3),
+        ("bare_lateness_max_ms", float(bare_late_s.max()) * 1e3),
+    ]
     health = [h for h in load.health if h.t_s >= warmup_s] or load.health
     if len(health) >= 2:
         first, last = health[0], health[-1]
         span_s = last.t_s - first.t_s
         t = np.array([h.t_s for h in health])
         rss = np.array([h.rss_mib for h in health])
-        slope = float(np.polyfit(t, rss, 1)[0]) * 60.0 if np.isfinite(rss).all() else math.nan
+        loop_rss = np.array([h.loop_rss_mib for h in health])
+        total = rss + np.where(np.isfinite(loop_rss), loop_rss, 0.0)
+        slope = _slope_mib_per_min(t, total)
+        # Caches fill at first (SQLite pages, trial metrics); growth that goes on is a leak:
+        # the second half of the run is judged on its own.
+        half = t >= t[0] + (t[-1] - t[0]) / 2.0
+        late_slope = _slope_mib_per_min(t[half], total[half])
         p99 = np.array([h.lateness_p99_ms for h in health])
         figures += [
             ("loop_seconds_measured", span_s),
@@ -333,8 +395,11 @@ def soak(seconds: float, n_clients: int, bare_s: float, warmup_s: float) -> list
             ),
             ("rss_start_mib", first.rss_mib),
             ("rss_end_mib", last.rss_mib),
-            ("rss_growth_mib", last.rss_mib - first.rss_mib),
-            ("rss_slope_mib_per_min", slope),
+            ("loop_rss_start_mib", first.loop_rss_mib),
+            ("loop_rss_end_mib", last.loop_rss_mib),
+            ("rss_total_growth_mib", float(total[-1] - total[0])),
+            ("rss_total_slope_mib_per_min", slope),
+            ("rss_total_second_half_slope_mib_per_min", late_slope),
             ("safety_trips", last.trips - load.health[0].trips),
             ("safety_trip_causes", sorted({h.trip_cause for h in load.health if h.trip_cause})),
         ]
@@ -372,6 +437,7 @@ def held(figures: Sequence[tuple[str, Any]]) -> bool:
         and f["clients_contiguous"] == f"{n}/{n}"
         and f.get("loop_overruns_per_s", math.inf) <= f["bare_overruns_per_s"]
         and f.get("safety_trips", 1) == 0
+        and f.get("rss_total_second_half_slope_mib_per_min", math.inf) <= RSS_SLOPE_LIMIT
         and f["realtime_trial_status"] == "done"
         and f["fast_trials_completed"] > 0
         and f["server_alive_at_end"] is True
@@ -384,13 +450,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--seconds", type=float, default=60.0, help="load duration, s (60)")
     parser.add_argument("--clients", type=int, default=50, help="telemetry clients (50)")
-    parser.add_argument("--bare-s", type=float, default=10.0, help="bare-loop baseline, s (10)")
+    parser.add_argument(
+        "--bare-s", type=float, default=20.0, help="bare-loop baseline, half before and after (20)"
+    )
     parser.add_argument("--warmup-s", type=float, default=5.0, help="ignored at the start, s (5)")
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=int(os.environ.get("MYOHAND_LOOP_RT_PRIORITY", DEFAULT_RT_PRIORITY)),
+        help="SCHED_FIFO priority of the loop and the bare baseline, 0 = normal "
+        f"(default: MYOHAND_LOOP_RT_PRIORITY, else {DEFAULT_RT_PRIORITY}, the server's default)",
+    )
     args = parser.parse_args(argv)
     if not (args.seconds > 0 and args.clients >= 1 and args.bare_s > 0 and args.warmup_s >= 0):
         parser.error("--seconds and --bare-s must be > 0, --clients >= 1, --warmup-s >= 0")
     os.chdir(ROOT)
-    figures = soak(args.seconds, args.clients, args.bare_s, args.warmup_s)
+    figures = soak(args.seconds, args.clients, args.bare_s, args.warmup_s, args.rt_priority)
     for name, value in figures:
         text = f"{value:.6g}" if isinstance(value, float) else str(value)
         print(f"soak.{name}: {text}", flush=True)
