@@ -47,6 +47,11 @@ from controller.trials.writer import SampleWriter
 
 log = logging.getLogger(__name__)
 
+EXPORT_CHUNK_ROWS = 2_000
+"""Rows per chunk of a samples export. Formatting a chunk as CSV takes ~0.9 kB per row at
+its peak, and a server runs each chunk on whichever pool thread is free: small chunks keep
+that transient (and what the allocator keeps of it, per thread) near 2 MiB."""
+
 __all__ = [
     "RecordingRequest",
     "TrialConflict",
@@ -292,7 +297,7 @@ class TrialService:
         out["events"] = self.store.events(trial_id)
         return out
 
-    def samples_csv(self, trial_id: str, *, chunk: int = 10_000) -> Iterator[str]:
+    def samples_csv(self, trial_id: str, *, chunk: int = EXPORT_CHUNK_ROWS) -> Iterator[str]:
         """The trial's samples as CSV text chunks (header first), exactly like
         ``myohand simulate --out`` writes them. Raises ``TrialNotFound`` before yielding."""
         self.store.get_trial(trial_id)
@@ -304,7 +309,7 @@ class TrialService:
             text = samples_to_csv_text(cols, names=STORED_COLUMNS)
             yield text[text.index("\n") + 1 :]
 
-    def samples_json(self, trial_id: str, *, chunk: int = 10_000) -> Iterator[str]:
+    def samples_json(self, trial_id: str, *, chunk: int = EXPORT_CHUNK_ROWS) -> Iterator[str]:
         """The samples as one JSON object streamed in chunks:
         ``{"id", "n", "columns": [...], "seq": [...], "<column>": [...], ...}``, column
         arrays like the telemetry frames (NaN -> null)."""

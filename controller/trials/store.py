@@ -199,6 +199,9 @@ def migrate(conn: sqlite3.Connection, target: int = SCHEMA_VERSION) -> int:
     return schema_version(conn)
 
 
+READ_BLOCK_ROWS = 2048
+"""Rows :meth:`TrialStore.read_samples` converts at a time (bounds its Python objects)."""
+
 METADATA_CACHE_KIB = 1024
 """Page cache of each thread's metadata connection, KiB (SQLite's default is 2000)."""
 
@@ -636,7 +639,10 @@ class TrialStore:
     ) -> tuple[NDArray[np.int64], dict[str, NDArray[np.float64]]]:
         """``(seq, columns)`` of the trial's samples with ``seq >= start_seq``, in order.
 
-        ``columns`` maps each of :data:`STORED_COLUMNS` to a float64 array (NULL -> NaN).
+        ``columns`` maps each of :data:`STORED_COLUMNS` to a float64 array of shape ``(n,)``
+        (NULL -> NaN); the arrays are contiguous views of one buffer. Rows are converted
+        :data:`READ_BLOCK_ROWS` at a time, so the transient memory is the result's twice
+        over, not a Python object per value.
         """
         cols = ", ".join(STORED_COLUMNS)
         sql = f"SELECT seq, {cols} FROM samples WHERE trial_id = ? AND seq >= ? ORDER BY seq"
@@ -644,10 +650,20 @@ class TrialStore:
         if limit is not None:
             sql += " LIMIT ?"
             params = (*params, int(limit))
-        rows = self._conn().execute(sql, params).fetchall()
-        data = np.array(rows, dtype=np.float64).reshape(len(rows), len(STORED_COLUMNS) + 1)
-        seq = data[:, 0].astype(np.int64)
-        return seq, {name: data[:, i + 1].copy() for i, name in enumerate(STORED_COLUMNS)}
+        width = len(STORED_COLUMNS) + 1
+        cursor = self._conn().execute(sql, params)
+        # Block by block: sqlite3 makes a tuple of Python floats per row (~0.5 kB), so a
+        # fetchall of a whole trial holds ~25 MiB per minute at 1 kHz at once, and the
+        # allocator keeps most of that peak resident after it is freed.
+        blocks: list[NDArray[np.float64]] = []
+        while rows := cursor.fetchmany(READ_BLOCK_ROWS):
+            blocks.append(np.array(rows, dtype=np.float64).reshape(len(rows), width))
+        data = np.concatenate(blocks) if blocks else np.empty((0, width))
+        blocks.clear()
+        by_column = np.ascontiguousarray(data.T)  # one buffer; each column a contiguous row
+        del data
+        seq = by_column[0].astype(np.int64)
+        return seq, {name: by_column[i + 1] for i, name in enumerate(STORED_COLUMNS)}
 
     def iter_samples(
         self, trial_id: str, *, chunk: int = 10_000
