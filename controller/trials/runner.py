@@ -261,7 +261,12 @@ class FastRunner:
                 log.warning("terminating the fast-trial worker (pid %s)", proc.pid)
                 proc.terminate()
                 mp_connection.wait([proc.sentinel], 5.0)
-            proc.join(1.0)  # reap it now (it has exited; harmless if the executor did)
+            # Reap it now. The executor's thread may be reaping it at the same moment (then
+            # our waitpid finds nothing and that thread records the exit code): wait for it.
+            reaped_by = time.monotonic() + 2.0
+            proc.join(0.05)
+            while proc.exitcode is None and time.monotonic() < reaped_by:
+                proc.join(0.05)
         # Done callbacks run on the executor's thread, later; the first final status wins.
         for tid in unfinished:
             self._finish_safely(tid, "interrupted", "the server stopped during the trial")
