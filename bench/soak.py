@@ -20,7 +20,8 @@ Loopback only; bounded in time (every wait has a timeout); the server is always 
 Exit code 0 when the load held (no lost samples for any client, loop overruns per second no
 more than the bare baseline's, no safety trip, the realtime trial done, fast trials completed,
 the RSS of the server and the loop process together growing by no more than
-:data:`RSS_SLOPE_LIMIT` MiB/min over the second half of the load), 1 otherwise.
+:data:`RSS_SLOPE_LIMIT` MiB/min under the load, from ``--warmup-s`` until the realtime trial
+ends; the step its end leaves is reported on its own), 1 otherwise.
 
 The server runs with its defaults (the loop in its own process on a CPU of its own); the
 clients run in this process, which nothing confines: they may share the loop's CPU, as a
@@ -62,7 +63,7 @@ DEFAULT_RT_PRIORITY = int(Settings.model_fields["loop_rt_priority"].default)
 """The server's default ``loop_rt_priority``."""
 
 RSS_SLOPE_LIMIT = 1.0
-"""Most memory growth the second half of the load may show (server + loop process), MiB/min:
+"""Most memory growth the load may show (server + loop process, straight-line fit), MiB/min:
 "no memory growth", allowing for the allocator's noise."""
 
 REALTIME_STEPS = [[0.0, 0.0], [1.0, 0.6], [4.0, 0.2], [7.0, 0.8], [10.0, 0.0]]
@@ -150,6 +151,8 @@ class Load:
     realtime: dict[str, Any] = field(default_factory=dict)
     fast_done: int = 0
     fast_refused: dict[int, int] = field(default_factory=dict)
+    t0: float = 0.0
+    """``time.monotonic()`` at the start of the load (health samples' ``t_s`` are from it)."""
 
 
 async def telemetry_client(url: str, stats: ClientStats, stop: asyncio.Event) -> None:
@@ -240,6 +243,7 @@ async def realtime_trial(base: str, duration_s: float, out: dict[str, Any]) -> N
             return
         trial_id = r.json()["id"]
         status = await wait_trial(http, trial_id, duration_s + 30.0)
+        out["ended_at"] = time.monotonic()
         out["status"] = status.get("status")
         samples = await http.get(f"/api/trials/{trial_id}/samples")
         rows = samples.text.strip().splitlines()[1:]
@@ -271,7 +275,7 @@ async def run_load(
 ) -> Load:
     load = Load(clients=[ClientStats() for _ in range(n_clients)])
     stop = asyncio.Event()
-    t0 = time.monotonic()
+    t0 = load.t0 = time.monotonic()
     tasks = [asyncio.create_task(telemetry_client(ws_url, stats, stop)) for stats in load.clients]
     tasks.append(asyncio.create_task(sample_health(base, pid, load.health, stop, t0)))
     await asyncio.sleep(1.0)  # clients connected before the trials start
@@ -372,10 +376,15 @@ def soak(
         loop_rss = np.array([h.loop_rss_mib for h in health])
         total = rss + np.where(np.isfinite(loop_rss), loop_rss, 0.0)
         slope = _slope_mib_per_min(t, total)
-        # Caches fill at first (SQLite pages, trial metrics); growth that goes on is a leak:
-        # the second half of the run is judged on its own.
-        half = t >= t[0] + (t[-1] - t[0]) / 2.0
-        late_slope = _slope_mib_per_min(t[half], total[half])
+        # Under load the memory must stay flat. The realtime trial's end (its metrics, then
+        # the soak downloading all its samples) needs a few MiB for a moment, which the
+        # allocator keeps: a one-time step, reported on its own, not a slope.
+        ended = load.realtime.get("ended_at")
+        end_t = (float(ended) - load.t0 - 1.0) if ended is not None else math.inf
+        steady = t <= end_t
+        steady_slope = _slope_mib_per_min(t[steady], total[steady])
+        after = total[~steady]
+        step = float(after.max() - total[steady][-1]) if after.size and steady.any() else math.nan
         p99 = np.array([h.lateness_p99_ms for h in health])
         figures += [
             ("loop_seconds_measured", span_s),
@@ -399,7 +408,9 @@ def soak(
             ("loop_rss_end_mib", last.loop_rss_mib),
             ("rss_total_growth_mib", float(total[-1] - total[0])),
             ("rss_total_slope_mib_per_min", slope),
-            ("rss_total_second_half_slope_mib_per_min", late_slope),
+            ("rss_under_load_seconds", float(t[steady][-1] - t[0]) if steady.any() else 0.0),
+            ("rss_under_load_slope_mib_per_min", steady_slope),
+            ("rss_step_at_realtime_trial_end_mib", step),
             ("safety_trips", last.trips - load.health[0].trips),
             ("safety_trip_causes", sorted({h.trip_cause for h in load.health if h.trip_cause})),
         ]
@@ -437,7 +448,7 @@ def held(figures: Sequence[tuple[str, Any]]) -> bool:
         and f["clients_contiguous"] == f"{n}/{n}"
         and f.get("loop_overruns_per_s", math.inf) <= f["bare_overruns_per_s"]
         and f.get("safety_trips", 1) == 0
-        and f.get("rss_total_second_half_slope_mib_per_min", math.inf) <= RSS_SLOPE_LIMIT
+        and f.get("rss_under_load_slope_mib_per_min", math.inf) <= RSS_SLOPE_LIMIT
         and f["realtime_trial_status"] == "done"
         and f["fast_trials_completed"] > 0
         and f["server_alive_at_end"] is True

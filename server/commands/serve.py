@@ -8,7 +8,9 @@ options, and a non-loopback ``--host`` without a token
 from __future__ import annotations
 
 import argparse
+import ctypes
 import logging
+import os
 import sys
 from typing import Any
 
@@ -86,8 +88,34 @@ def settings_from_args(args: argparse.Namespace) -> Any:
     return settings
 
 
+MALLOC_ARENAS = 2
+"""glibc malloc arenas for the server and the processes it starts (glibc's default is 8 per
+core). Request threads come and go, and each arena keeps its own high-water mark: with the
+default, the server's memory crept up by 4-6 MiB per minute of soak load; with 2 it levels
+off (docs/RELIABILITY.md, load)."""
+
+_M_ARENA_MAX = -8
+"""``mallopt`` parameter number of ``M_ARENA_MAX`` (glibc ``malloc.h``)."""
+
+
+def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
+    """Cap glibc's malloc arenas at ``n`` for this process (``mallopt``) and, through
+    ``MALLOC_ARENA_MAX``, for the processes it starts (the loop process, the fast-trial
+    worker). A ``MALLOC_ARENA_MAX`` already set is the user's choice and is left alone.
+    Returns whether this process's cap was applied (``False`` off glibc)."""
+    if os.environ.get("MALLOC_ARENA_MAX"):
+        return False
+    os.environ["MALLOC_ARENA_MAX"] = str(n)
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.mallopt(_M_ARENA_MAX, n))
+    except (OSError, AttributeError):
+        return False
+
+
 def run(args: argparse.Namespace) -> int:
     """Serve until interrupted; exit code 1 if the console cannot start."""
+    limit_malloc_arenas()  # before any thread exists
     import uvicorn
 
     from controller.runtime.factory import make_emg

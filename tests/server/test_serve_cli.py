@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+import platform
 from pathlib import Path
 
 import pytest
@@ -65,3 +67,14 @@ def test_a_hand_that_cannot_open_exits_1_with_the_reason(
     assert main([*argv, "--hand", "serial:///dev/no-such-hand", "--log-level", "error"]) == 1
     err = capsys.readouterr().err
     assert "the console did not start" in err and "/dev/no-such-hand" in err
+
+
+def test_serve_caps_malloc_arenas_unless_the_user_chose(monkeypatch: pytest.MonkeyPatch) -> None:
+    from server.commands.serve import MALLOC_ARENAS, limit_malloc_arenas
+
+    monkeypatch.setenv("MALLOC_ARENA_MAX", "")  # unset for the function, restored after
+    applied = limit_malloc_arenas()
+    assert os.environ["MALLOC_ARENA_MAX"] == str(MALLOC_ARENAS)  # the loop process inherits it
+    assert applied is (platform.libc_ver()[0] == "glibc")
+    monkeypatch.setenv("MALLOC_ARENA_MAX", "4")
+    assert limit_malloc_arenas() is False and os.environ["MALLOC_ARENA_MAX"] == "4"
