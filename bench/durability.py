@@ -37,7 +37,6 @@ import importlib.util
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -50,7 +49,8 @@ from typing import Any
 import httpx
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from bench._serve import ROOT, spawn_serve
+
 RECORDER = ROOT / "tests" / "controller" / "trials" / "sigkill_recorder.py"
 SEED = 6
 
@@ -153,36 +153,10 @@ def recorder_rounds(n_rounds: int, seed: int = SEED) -> tuple[list[tuple[str, An
 # Server variant.
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _start_server(data_dir: Path, log_path: Path) -> tuple[subprocess.Popen[bytes], str]:
-    port = _free_port()
-    cmd = [
-        sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
-        "--viser-port", "0", "--data-dir", str(data_dir), "--log-level", "warning",
-    ]  # fmt: skip
-    with log_path.open("ab") as log:
-        # Its own process group: the kill takes the fast-trial worker process too.
-        proc = subprocess.Popen(
-            cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
-        )
-    base = f"http://127.0.0.1:{port}/api"
-    deadline = time.monotonic() + 60.0
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"myohand serve exited: {log_path.read_text()[-1000:]}")
-        try:
-            if httpx.get(f"{base}/health", timeout=1.0).status_code == 200:
-                return proc, base
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    _kill_group(proc)
-    raise RuntimeError("myohand serve did not answer /api/health within 60 s")
+    # Its own process group: the kill takes the loop process and the fast-trial worker too.
+    proc, base = spawn_serve(data_dir, log_path, new_session=True)
+    return proc, f"{base}/api"
 
 
 def _kill_group(proc: subprocess.Popen[bytes]) -> None:

@@ -39,7 +39,6 @@ import math
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -53,9 +52,9 @@ import httpx
 import numpy as np
 import websockets
 
+from bench._serve import ROOT, spawn_serve
 from server.settings import Settings
 
-ROOT = Path(__file__).resolve().parents[1]
 SAMPLES_HEAD = re.compile(r'^\{"type":"samples","dropped":(\d+),"seq0":(\d+),"n":(\d+)')
 """Start of a ``samples`` frame as ``server.ws`` writes it (parsed without the columns)."""
 
@@ -72,12 +71,6 @@ FAST_TRIAL = {
     "pace": "fast",
     "emg": {"kind": "steps", "steps": [[0.0, 0.0], [1.0, 0.6], [3.0, 0.2]]},
 }
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def rss_mib(pid: int) -> float:
@@ -289,29 +282,11 @@ async def run_load(
 
 
 def start_server(data_dir: Path, rt_priority: int) -> tuple[subprocess.Popen[bytes], str, Path]:
-    port, viser_port = free_port(), free_port()
+    """``myohand serve`` with its defaults (3D view on) and the loop at ``rt_priority``."""
     log_path = data_dir / "serve.log"
-    cmd = [
-        sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1",
-        "--port", str(port), "--viser-port", str(viser_port), "--data-dir", str(data_dir),
-        "--log-level", "warning",
-    ]  # fmt: skip
     env = {**os.environ, "MYOHAND_LOOP_RT_PRIORITY": str(rt_priority)}
-    with log_path.open("wb") as log:
-        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60.0
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"myohand serve exited: {log_path.read_text()[-500:]}")
-        try:
-            if httpx.get(f"{base}/api/health", timeout=1.0).status_code == 200:
-                return proc, base, log_path
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    stop_server(proc)
-    raise RuntimeError("myohand serve did not answer /api/health within 60 s")
+    proc, base = spawn_serve(data_dir, log_path, viser=True, env=env)
+    return proc, base, log_path
 
 
 def stop_server(proc: subprocess.Popen[bytes]) -> None:
