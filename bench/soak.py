@@ -17,8 +17,9 @@
    spanned, fast trials completed.
 
 Loopback only; bounded in time (every wait has a timeout); the server is always stopped.
-Exit code 0 when the load held (no lost samples for any client, loop overruns per second no
-more than the bare baseline's, no safety trip, the realtime trial done, fast trials completed,
+Exit code 0 when the load held (no lost samples for any client, loop overruns not more
+frequent than the bare baseline's beyond the machine's noise (:func:`overruns_p_value` at
+least :data:`OVERRUNS_ALPHA`), no safety trip, the realtime trial done, fast trials completed,
 the RSS of the server and the loop process together growing by no more than
 :data:`RSS_SLOPE_LIMIT` MiB/min under the load, from ``--warmup-s`` until the realtime trial
 ends; the step its end leaves is reported on its own), 1 otherwise.
@@ -60,6 +61,9 @@ SAMPLES_HEAD = re.compile(r'^\{"type":"samples","dropped":(\d+),"seq0":(\d+),"n"
 
 DEFAULT_RT_PRIORITY = int(Settings.model_fields["loop_rt_priority"].default)
 """The server's default ``loop_rt_priority``."""
+
+OVERRUNS_ALPHA = 0.01
+"""The load "overruns beyond the bare baseline" when :func:`overruns_p_value` is below this."""
 
 RSS_SLOPE_LIMIT = 1.0
 """Most memory growth the load may show (server + loop process, straight-line fit), MiB/min:
@@ -370,6 +374,10 @@ def soak(
                 "loop_overruns_per_s",
                 (last.overruns - first.overruns) / span_s if span_s > 0 else math.nan,
             ),
+            (
+                "loop_overruns_vs_bare_p_value",
+                overruns_p_value(bare_overruns, bare_s, last.overruns - first.overruns, span_s),
+            ),
             ("loop_lateness_p99_ms_median", float(np.nanmedian(p99))),
             ("loop_lateness_p99_ms_worst", float(np.nanmax(p99))),
             ("loop_lateness_max_ms", float(np.nanmax([h.lateness_max_ms for h in health]))),
@@ -414,6 +422,24 @@ def soak(
     return figures
 
 
+def overruns_p_value(bare_n: int, bare_s: float, load_n: int, load_s: float) -> float:
+    """One-sided p-value of "the loaded loop overruns more often than the bare loop".
+
+    Both counts are rare events at some rate; with equal rates, of the ``bare_n + load_n``
+    overruns a share ``load_s / (bare_s + load_s)`` falls in the loaded run (the exact
+    conditional test for two Poisson rates, ``scipy.stats.binomtest``). A small p-value means
+    the load made the loop overrun more; a large one, that the difference is the machine's
+    noise.
+    """
+    from scipy.stats import binomtest
+
+    total = bare_n + load_n
+    if total == 0 or not (bare_s > 0 and load_s > 0):
+        return 1.0
+    share = load_s / (bare_s + load_s)
+    return float(binomtest(load_n, total, share, alternative="greater").pvalue)
+
+
 def held(figures: Sequence[tuple[str, Any]]) -> bool:
     """Whether the run met the issue's bar (see the module docstring)."""
     f = dict(figures)
@@ -421,7 +447,7 @@ def held(figures: Sequence[tuple[str, Any]]) -> bool:
     return (
         f["samples_lost"] == 0
         and f["clients_contiguous"] == f"{n}/{n}"
-        and f.get("loop_overruns_per_s", math.inf) <= f["bare_overruns_per_s"]
+        and f.get("loop_overruns_vs_bare_p_value", 0.0) >= OVERRUNS_ALPHA
         and f.get("safety_trips", 1) == 0
         and f.get("rss_under_load_slope_mib_per_min", math.inf) <= RSS_SLOPE_LIMIT
         and f["realtime_trial_status"] == "done"

@@ -202,8 +202,11 @@ def migrate(conn: sqlite3.Connection, target: int = SCHEMA_VERSION) -> int:
 READ_BLOCK_ROWS = 2048
 """Rows :meth:`TrialStore.read_samples` converts at a time (bounds its Python objects)."""
 
-METADATA_CACHE_KIB = 1024
-"""Page cache of each thread's metadata connection, KiB (SQLite's default is 2000)."""
+METADATA_CACHE_KIB = 64
+"""Page cache of each thread's metadata connection, KiB (SQLite's default is 2000). These
+connections read small rows (trial records, events, and sample blocks that the OS's page
+cache serves anyway); with the default, each of a server's request threads grew its cache
+as the file grew: most of the server's memory growth under the soak (1.8 -> 0.5 MiB/min)."""
 
 
 def connect(
