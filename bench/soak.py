@@ -4,7 +4,8 @@
 
 1. ``bare``: the loop's own pacer doing nothing (``bench.loop.bare_loop``, on the loop's CPU,
    at the loop's priority) for half of ``--bare-s`` before the server starts and half after
-   it has stopped, pooled — the baseline of this machine in this run;
+   it has stopped, pooled — the baseline of this machine in this run; and, for reference
+   (``bare_busy``), half of ``--bare-s`` more with a busy loop on every other CPU;
 2. ``myohand serve`` as a subprocess on free loopback ports with a temporary data directory;
 3. for ``--seconds`` s: ``--clients`` websocket clients reading ``/ws/telemetry`` at full rate,
    one realtime trial (``POST /api/trials``, ``pace: realtime``) lasting most of the run, fast
@@ -336,6 +337,7 @@ def soak(
             stop_server(proc)
         log_tail = log_path.read_text(errors="replace").strip().splitlines()[-3:]
     after_s, after_overruns = bare_loop(bare_s / 2.0, rt_priority)
+    busy_s, busy_overruns = _bare_with_other_cpus_busy(bare_s / 2.0, rt_priority)
     bare_late_s = np.concatenate([before_s, after_s])
     bare_overruns = before_overruns + after_overruns
     figures += [
@@ -345,6 +347,10 @@ def soak(
         ("bare_overruns_per_s", bare_overruns / bare_s),
         ("bare_lateness_p99_ms", float(np.percentile(bare_late_s, 99)) * 1e3),
         ("bare_lateness_max_ms", float(bare_late_s.max()) * 1e3),
+        ("bare_busy_seconds", bare_s / 2.0),
+        ("bare_busy_overruns", busy_overruns),
+        ("bare_busy_overruns_per_s", busy_overruns / (bare_s / 2.0)),
+        ("bare_busy_lateness_p99_ms", float(np.percentile(busy_s, 99)) * 1e3),
     ]
     health = [h for h in load.health if h.t_s >= warmup_s] or load.health
     if len(health) >= 2:
@@ -377,6 +383,12 @@ def soak(
             (
                 "loop_overruns_vs_bare_p_value",
                 overruns_p_value(bare_overruns, bare_s, last.overruns - first.overruns, span_s),
+            ),
+            (
+                "loop_overruns_vs_bare_busy_p_value",
+                overruns_p_value(
+                    busy_overruns, bare_s / 2.0, last.overruns - first.overruns, span_s
+                ),
             ),
             ("loop_lateness_p99_ms_median", float(np.nanmedian(p99))),
             ("loop_lateness_p99_ms_worst", float(np.nanmax(p99))),
@@ -420,6 +432,29 @@ def soak(
     if not alive or errors:
         figures.append(("server_log_tail", " | ".join(log_tail)[:400]))
     return figures
+
+
+def _bare_with_other_cpus_busy(seconds: float, rt_priority: int) -> tuple[np.ndarray, int]:
+    """The bare loop on the loop's CPU while a busy loop runs on every other CPU.
+
+    Not the baseline the soak is judged by (that is the quiet bare loop): a reference for
+    what the machine alone does to a loop whose own CPU is free while the others are busy
+    (on a VM the host's scheduling of one virtual CPU depends on the others).
+    """
+    from bench.loop import bare_loop
+    from controller.runtime.process import plan_loop_cpu
+
+    cpu, _ = plan_loop_cpu("auto")
+    others = sorted(set(os.sched_getaffinity(0)) - ({cpu} if cpu is not None else set()))
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in others]
+    try:
+        for hog, other in zip(hogs, others, strict=True):
+            os.sched_setaffinity(hog.pid, {other})
+        return bare_loop(seconds, rt_priority)
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait(5.0)
 
 
 def overruns_p_value(bare_n: int, bare_s: float, load_n: int, load_s: float) -> float:
