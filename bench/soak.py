@@ -55,6 +55,7 @@ import numpy as np
 import websockets
 
 from bench._serve import ROOT, spawn_serve
+from controller.runtime.process import set_threads_affinity
 from server.settings import Settings
 
 SAMPLES_HEAD = re.compile(r'^\{"type":"samples","dropped":(\d+),"seq0":(\d+),"n":(\d+)')
@@ -306,12 +307,18 @@ def stop_server(proc: subprocess.Popen[bytes]) -> None:
 
 
 def soak(
-    seconds: float, n_clients: int, bare_s: float, warmup_s: float, rt_priority: int = 0
+    seconds: float,
+    n_clients: int,
+    bare_s: float,
+    warmup_s: float,
+    rt_priority: int = 0,
+    clients_off_loop_cpu: bool = False,
 ) -> list[tuple[str, Any]]:
     """Run the soak; returns ``(name, value)`` figures in print order.
 
     ``rt_priority``: SCHED_FIFO priority of the server's loop and of the bare baseline (0 or
-    refused by the OS: both at normal priority).
+    refused by the OS: both at normal priority). ``clients_off_loop_cpu``: the clients (this
+    process) keep off the loop's CPU, as the server does (default: anywhere, like a browser).
     """
     from bench.loop import _rt_allowed, bare_loop
 
@@ -324,17 +331,22 @@ def soak(
         ("seconds", seconds),
         ("clients", n_clients),
         ("rt_priority", rt_priority),
+        ("clients_off_loop_cpu", clients_off_loop_cpu),
         ("bare_seconds", bare_s),
     ]
     trial_s = max(2.0, seconds - 6.0)
     with tempfile.TemporaryDirectory(prefix="myohand-soak-") as tmp:
         proc, base, log_path = start_server(Path(tmp), rt_priority)
+        if clients_off_loop_cpu:
+            _keep_off_loop_cpu()
         try:
             ws_url = base.replace("http://", "ws://") + "/ws/telemetry"
             load = asyncio.run(run_load(base, ws_url, proc.pid, seconds, n_clients, trial_s))
             alive = proc.poll() is None
         finally:
             stop_server(proc)
+            if clients_off_loop_cpu:
+                set_threads_affinity(_ALL_CPUS)
         log_tail = log_path.read_text(errors="replace").strip().splitlines()[-3:]
     after_s, after_overruns = bare_loop(bare_s / 2.0, rt_priority)
     busy_s, busy_overruns = _bare_with_other_cpus_busy(bare_s / 2.0, rt_priority)
@@ -434,6 +446,18 @@ def soak(
     return figures
 
 
+_ALL_CPUS = set(os.sched_getaffinity(0))
+
+
+def _keep_off_loop_cpu() -> None:
+    """Every thread of this process off the CPU the loop process takes by default."""
+    from controller.runtime.process import plan_loop_cpu
+
+    cpu, isolate = plan_loop_cpu("auto")
+    if cpu is not None and isolate:
+        set_threads_affinity(_ALL_CPUS - {cpu})
+
+
 def _bare_with_other_cpus_busy(seconds: float, rt_priority: int) -> tuple[np.ndarray, int]:
     """The bare loop on the loop's CPU while a busy loop runs on every other CPU.
 
@@ -508,11 +532,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="SCHED_FIFO priority of the loop and the bare baseline, 0 = normal "
         f"(default: MYOHAND_LOOP_RT_PRIORITY, else {DEFAULT_RT_PRIORITY}, the server's default)",
     )
+    parser.add_argument(
+        "--clients-off-loop-cpu",
+        action="store_true",
+        help="keep the clients (this process) off the loop's CPU, like the server",
+    )
     args = parser.parse_args(argv)
     if not (args.seconds > 0 and args.clients >= 1 and args.bare_s > 0 and args.warmup_s >= 0):
         parser.error("--seconds and --bare-s must be > 0, --clients >= 1, --warmup-s >= 0")
     os.chdir(ROOT)
-    figures = soak(args.seconds, args.clients, args.bare_s, args.warmup_s, args.rt_priority)
+    figures = soak(
+        args.seconds,
+        args.clients,
+        args.bare_s,
+        args.warmup_s,
+        args.rt_priority,
+        args.clients_off_loop_cpu,
+    )
     for name, value in figures:
         text = f"{value:.6g}" if isinstance(value, float) else str(value)
         print(f"soak.{name}: {text}", flush=True)

@@ -274,7 +274,7 @@ def build_process_console(settings: Any) -> ProcessConsole:
     return ProcessConsole(SERVER_FACTORY, settings, options)
 
 
-def _threads_affinity(cpus: set[int]) -> None:
+def set_threads_affinity(cpus: set[int]) -> None:
     """Set the CPU affinity of every thread of this process (Linux: a mask is per thread, and
     a new thread inherits its creator's). A thread that ends meanwhile is skipped."""
     try:
@@ -423,7 +423,6 @@ class _ChildServer:
         if not isinstance(console, Console):
             raise TypeError(f"factory {factory!r} returned {type(console).__name__}, not a Console")
         self.console = console
-        _realtime_helpers(console.config.rt_priority)
         self.send(("layout", console.ring.columns, console.ring.capacity))
         reply = self.conn.recv()
         if reply[0] != "ring":
@@ -542,26 +541,6 @@ def _tag_loop_process(record: logging.LogRecord) -> bool:
     """Log filter of the child: every record says where it comes from (a JSON field)."""
     record.source = "loop process"
     return True
-
-
-def _realtime_helpers(loop_priority: int) -> None:
-    """With a real-time loop, the child's other threads run at SCHED_FIFO one level below it.
-
-    They share the loop's CPU and its GIL: a helper (the RPC thread, the event dispatcher,
-    the watchdog, an EMG reader) preempted by an unrelated process while it holds the GIL
-    would make the loop wait for that process's time slice (priority inversion through the
-    GIL). Set on this (main) thread before the console opens, so every thread it starts
-    inherits it; the loop thread then raises itself to ``loop_priority``. Refused: logged,
-    the helpers stay at normal priority.
-    """
-    if loop_priority <= 1 or not hasattr(os, "sched_setscheduler"):
-        return
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(loop_priority - 1))
-    except OSError as exc:
-        logger.info("control process: helper threads stay at normal priority (%s)", exc)
-        return
-    logger.info("control process: helper threads at SCHED_FIFO %d", loop_priority - 1)
 
 
 def _child_main(
@@ -892,7 +871,7 @@ class ProcessConsole:
             logger.info("the server may only use CPU %d: it shares it with the loop", cpu)
             return
         self._affinity_before = before
-        _threads_affinity(rest)
+        set_threads_affinity(rest)
         self.server_cpus = sorted(rest)
         logger.info(
             "control loop on CPU %d; the server's threads on CPU %s",
@@ -903,7 +882,7 @@ class ProcessConsole:
     def _unisolate(self) -> None:
         before, self._affinity_before = self._affinity_before, None
         if before is not None:
-            _threads_affinity(before)
+            set_threads_affinity(before)
             self.server_cpus = None
 
     def _recv_before(self, deadline_s: float, waiting_for: str) -> tuple[Any, ...]:
