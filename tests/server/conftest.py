@@ -6,7 +6,7 @@ import contextlib
 import socket
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -77,6 +77,16 @@ def running_server(settings: Settings, **create_kwargs: Any) -> Iterator[LiveSer
         server.should_exit = True
         thread.join(15)
         assert not thread.is_alive(), "uvicorn did not shut down"
+
+
+def wait_for(predicate: Callable[[], bool], timeout_s: float = 10.0) -> bool:
+    """Poll until ``predicate`` holds (a bound on a loaded machine, not a measurement)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
 
 
 def make_settings(tmp_path: Path, **overrides: Any) -> Settings:

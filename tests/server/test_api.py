@@ -9,20 +9,13 @@ from typing import Any
 import httpx
 import pytest
 
+from tests.server.conftest import wait_for
+
 LiveServer = Any  # conftest.LiveServer
 
 
-def _wait_for(predicate: Any, timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return False
-
-
 def test_health_reports_the_loop_devices_and_safety(live: LiveServer) -> None:
-    assert _wait_for(lambda: live.ticks() > 200)
+    assert wait_for(lambda: live.ticks() > 200)
     r = httpx.get(live.base + "/api/health")
     assert r.status_code == 200
     body = r.json()
@@ -48,7 +41,7 @@ def test_state_has_the_latest_sample(live: LiveServer) -> None:
 def test_emg_level_sets_the_target(fresh: LiveServer) -> None:
     r = httpx.put(fresh.base + "/api/emg", json={"level": 1.0})
     assert r.status_code == 204
-    assert _wait_for(
+    assert wait_for(
         lambda: httpx.get(fresh.base + "/api/state").json()["sample"]["alpha_nmm"] == -150.0
     )
 
@@ -77,24 +70,24 @@ def test_bad_emg_levels_are_422_and_change_nothing(fresh: LiveServer, content: s
     assert r.status_code == 422, r.text
     assert "detail" in r.json()
     assert fresh.console.emg.slider.level == 0.4
-    assert _wait_for(lambda: fresh.ticks() > ticks + 20)
+    assert wait_for(lambda: fresh.ticks() > ticks + 20)
 
 
 def test_release_estop_reset(fresh: LiveServer) -> None:
     base = fresh.base
     assert httpx.post(base + "/api/release").json() == {"released": True}
-    assert _wait_for(lambda: httpx.get(base + "/api/state").json()["sample"]["alpha_nmm"] > 0)
+    assert wait_for(lambda: httpx.get(base + "/api/state").json()["sample"]["alpha_nmm"] > 0)
     assert httpx.post(base + "/api/grasp").json() == {"released": False}
     r = httpx.post(base + "/api/estop")
     assert r.status_code == 200 and r.json()["tripped"] is True and r.json()["cause"] == "estop"
-    assert _wait_for(lambda: httpx.get(base + "/api/state").json()["sample"]["torque_nmm"] == 0.0)
+    assert wait_for(lambda: httpx.get(base + "/api/state").json()["sample"]["torque_nmm"] == 0.0)
     time.sleep(0.05)
     assert httpx.get(base + "/api/state").json()["sample"]["torque_nmm"] == 0.0  # latched
     events = httpx.get(base + "/api/state").json()["events"]
     assert any(e["kind"] == "trip" and e["cause"] == "estop" for e in events)
     r = httpx.post(base + "/api/reset")
     assert r.status_code == 200 and r.json()["tripped"] is False
-    assert _wait_for(
+    assert wait_for(
         lambda: abs(httpx.get(base + "/api/state").json()["sample"]["torque_nmm"]) > 1.0
     )
 
@@ -103,7 +96,7 @@ def test_object_and_plant(fresh: LiveServer) -> None:
     base = fresh.base
     r = httpx.put(base + "/api/object", json={"kind": "rigid", "contact_rad": 0.5})
     assert r.status_code == 200 and r.json()["kind"] == "rigid"
-    assert _wait_for(
+    assert wait_for(
         lambda: abs(httpx.get(base + "/api/state").json()["sample"]["theta_rad"] - 0.5) < 0.01
     )
     r = httpx.put(base + "/api/plant", json={"k_scale": 1.3, "c_scale": 0.9})

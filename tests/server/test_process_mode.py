@@ -12,7 +12,7 @@ import json
 import os
 import signal
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -20,16 +20,7 @@ import pytest
 from websockets.sync.client import connect
 
 from controller.runtime.process import plan_loop_cpu
-from tests.server.conftest import LiveServer, make_settings, running_server
-
-
-def _wait_for(predicate: Callable[[], bool], timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
+from tests.server.conftest import LiveServer, make_settings, running_server, wait_for
 
 
 def _thread_cpus() -> list[set[int]]:
@@ -104,7 +95,7 @@ def test_websocket_samples_are_contiguous_and_an_emg_command_moves_alpha(
 def test_the_emg_service_switches_sources_in_the_control_process(proc_live: LiveServer) -> None:
     base = proc_live.base
     assert httpx.put(base + "/api/emg", json={"level": 1.0}).status_code == 204
-    assert _wait_for(lambda: _alpha(proc_live) == -150.0)
+    assert wait_for(lambda: _alpha(proc_live) == -150.0)
     sources = httpx.get(base + "/api/emg/sources").json()
     assert sources["active"]["url"] == "slider"
     assert {k["kind"] for k in sources["kinds"]} >= {"slider", "lsl", "brainflow"}
@@ -139,7 +130,7 @@ def test_the_emg_service_switches_sources_in_the_control_process(proc_live: Live
     back = httpx.put(base + "/api/emg/source", json={"url": "slider"})
     assert back.status_code == 200 and back.json()["kind"] == "slider"
     assert httpx.put(base + "/api/emg", json={"level": 0.4}).status_code == 204
-    assert _wait_for(lambda: _alpha(proc_live) == -120.0)
+    assert wait_for(lambda: _alpha(proc_live) == -120.0)
     assert httpx.get(base + "/api/health").json()["emg"]["settable"] is True
 
 
@@ -152,7 +143,7 @@ def test_estop_zeroes_the_torque_and_reset_recovers(proc_live: LiveServer) -> No
     time.sleep(0.05)
     assert httpx.get(base + "/api/state").json()["sample"]["torque_nmm"] == 0.0
     assert httpx.post(base + "/api/reset").status_code in (200, 204)
-    assert _wait_for(lambda: httpx.get(base + "/api/state").json()["sample"]["torque_nmm"] != 0.0)
+    assert wait_for(lambda: httpx.get(base + "/api/state").json()["sample"]["torque_nmm"] != 0.0)
 
 
 def test_a_killed_loop_process_is_reported_and_the_server_lives_on(tmp_path: Path) -> None:
@@ -161,7 +152,7 @@ def test_a_killed_loop_process_is_reported_and_the_server_lives_on(tmp_path: Pat
     with running_server(settings) as srv:
         pid = httpx.get(srv.base + "/api/health").json()["loop"]["process"]["pid"]
         os.kill(pid, signal.SIGKILL)
-        assert _wait_for(lambda: httpx.get(srv.base + "/api/health").status_code == 503)
+        assert wait_for(lambda: httpx.get(srv.base + "/api/health").status_code == 503)
         health = httpx.get(srv.base + "/api/health").json()
         assert health["loop"]["running"] is False
         assert health["loop"]["process"]["alive"] is False

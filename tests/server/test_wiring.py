@@ -11,7 +11,7 @@ import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -27,20 +27,11 @@ from server.app import build_console, create_app, select_console_factory
 from server.cli import build_parser, main
 from server.commands.serve import settings_from_args
 from server.settings import Settings
+from tests.server.conftest import wait_for
 
 LOCAL = ("127.0.0.1", 51001)
 REMOTE = ("10.20.30.40", 51002)
 MYOHAND = Path(sys.executable).with_name("myohand")
-
-
-def _wait_for(predicate: Callable[[], bool], timeout_s: float = 10.0) -> bool:
-    """Poll until ``predicate`` holds (a bound on a loaded machine, not a measurement)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
 
 
 @pytest.fixture
@@ -79,7 +70,7 @@ def test_the_emg_manager_is_the_loop_source_and_switches_at_run_time(
             return float(httpx.get(base + "/api/state").json()["sample"]["alpha_nmm"])
 
         assert httpx.put(base + "/api/emg", json={"level": 1.0}).status_code == 204
-        assert _wait_for(lambda: alpha() == -150.0)  # eq. 37: -50 * 1.0 - 100
+        assert wait_for(lambda: alpha() == -150.0)  # eq. 37: -50 * 1.0 - 100
         assert httpx.get(base + "/api/emg/sources").json()["active"]["url"] == "slider"
 
         r = httpx.put(base + "/api/emg/source", json={"url": "brainflow:synthetic"}, timeout=20)
@@ -103,7 +94,7 @@ def test_the_emg_manager_is_the_loop_source_and_switches_at_run_time(
         back = httpx.put(base + "/api/emg/source", json={"url": "slider"})
         assert back.status_code == 200 and back.json()["kind"] == "slider"
         assert httpx.put(base + "/api/emg", json={"level": 0.4}).status_code == 204
-        assert _wait_for(lambda: alpha() == -120.0)
+        assert wait_for(lambda: alpha() == -120.0)
         assert manager.slider.level == 0.4
         assert httpx.get(base + "/api/health").json()["emg"]["settable"] is True
         # The live trial drives the same slider through the manager.
@@ -111,7 +102,7 @@ def test_the_emg_manager_is_the_loop_source_and_switches_at_run_time(
         trial = httpx.post(base + "/api/trials", json=doc)
         assert trial.status_code == 201, trial.text
         tid = trial.json()["id"]
-        assert _wait_for(
+        assert wait_for(
             lambda: httpx.get(f"{base}/api/trials/{tid}").json()["status"] == "done", 20.0
         )
         samples = httpx.get(f"{base}/api/trials/{tid}/samples?format=json").json()
@@ -155,7 +146,7 @@ def test_serve_runs_with_brainflow_emg_an_lsl_outlet_and_json_logs(
             except httpx.HTTPError:
                 return False
 
-        assert _wait_for(healthy, 60.0), log.read_text()[-2000:]
+        assert wait_for(healthy, 60.0), log.read_text()[-2000:]
         health = httpx.get(f"http://127.0.0.1:{port}/api/health").json()
         assert health["emg"]["kind"] == "brainflow" and health["emg"]["settable"] is False
         assert health["lsl_outlet"]["name"] == lsl_on_this_machine
@@ -254,17 +245,17 @@ def test_one_gate_for_rest_emg_trials_and_websocket_commands(
         lease = remote.post("/api/operator/lease", json={"client_id": "remote-page"}).json()
         ws.send_json({"type": "lease", "lease_id": lease["lease_id"]})
         ws.send_json({"type": "emg", "level": 0.7})
-        assert _wait_for(lambda: console.emg.slider.level == 0.7)
+        assert wait_for(lambda: console.emg.slider.level == 0.7)
     section = local.get("/api/health").json()["security"]
     assert section["lease_holder"] == "remote-page" and section["token_required"] is False
     with local.websocket_connect("/ws/telemetry") as ws:
         ws.send_json({"type": "release"})  # the lease is held by the remote page
         assert "'remote-page'" in _next(ws, "error")["message"]
         ws.send_json({"type": "estop"})  # stopping is never gated by the lease
-        assert _wait_for(lambda: console.supervisor.state()["tripped"] is True)
+        assert wait_for(lambda: console.supervisor.state()["tripped"] is True)
     with remote.websocket_connect(f"/ws/telemetry?lease={lease['lease_id']}") as ws:
         ws.send_json({"type": "reset"})
-        assert _wait_for(lambda: console.supervisor.state()["tripped"] is False)
+        assert wait_for(lambda: console.supervisor.state()["tripped"] is False)
     assert console.emg.slider.level == 0.7
     refusals = local.get("/api/health").json()["security"]["refusals"]
     assert refusals["observer"] == 8 and refusals["lease_held"] == 1
