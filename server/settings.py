@@ -88,6 +88,13 @@ class Settings(BaseSettings):
         "allowed CPU when there are two or more and keeps the server off it, an int picks it, "
         "'off' leaves placement to the OS",
     )
+    loop_cpu_idle: Literal["poll", "os"] = Field(
+        default="poll",
+        description="'poll' keeps the loop's own CPU (loop_cpu placed it alone) out of its "
+        "idle states while the console runs, so no tick waits for the CPU to wake up (the "
+        "per-CPU PM QoS file pm_qos_resume_latency_us, restored at stop; not writable: a "
+        "warning); 'os' leaves the CPU's idle states to the OS",
+    )
 
     # simulated object and plant
     object_kind: Literal["none", "sponge", "rigid"] = "sponge"

@@ -77,6 +77,7 @@ from controller.devices.base import HandReading
 from controller.plant.contact import ContactParams
 from controller.plant.true_plant import TruePlantParams
 from controller.runtime.console import Console, ConsoleConfig
+from controller.runtime.cpuidle import CpuIdleHold
 from controller.runtime.events import EventBus, make_event
 from controller.runtime.mailbox import Command
 from controller.runtime.supervisor import SafetyLimits, SafetySupervisor
@@ -129,6 +130,10 @@ class ProcessOptions:
     isolate : bool
         With ``cpu``: while the console runs, keep every thread of *this* process (the
         server) off that CPU, so the loop has it to itself (restored by :meth:`stop`).
+    cpu_idle : {"os", "poll"}
+        With ``cpu``: ``"poll"`` keeps that CPU out of its idle states while the console runs
+        (:class:`controller.runtime.cpuidle.CpuIdleHold`; refused by the OS: a warning),
+        ``"os"`` leaves them to the OS.
     slow_rpc_timeout_s : float
         Longest wait for a call that may open a device (``emg.set_source``), s.
     log_formatter : str, optional
@@ -147,6 +152,7 @@ class ProcessOptions:
     switch_interval_s: float = 5e-5
     cpu: int | None = None
     isolate: bool = False
+    cpu_idle: Literal["os", "poll"] = "os"
     slow_rpc_timeout_s: float = 30.0
     log_formatter: str | None = None
     start_method: Literal["spawn", "forkserver"] = "spawn"
@@ -179,6 +185,10 @@ class ProcessOptions:
             raise ValueError(f"isolate must be a bool, got {self.isolate!r}")
         if self.isolate and self.cpu is None:
             raise ValueError("isolate needs cpu: the CPU to keep the server off")
+        if self.cpu_idle not in ("os", "poll"):
+            raise ValueError(f"cpu_idle must be 'os' or 'poll', got {self.cpu_idle!r}")
+        if self.cpu_idle == "poll" and self.cpu is None:
+            raise ValueError("cpu_idle 'poll' needs cpu: the CPU to keep awake")
         if self.start_method not in ("spawn", "forkserver"):
             raise ValueError(
                 f"start_method must be 'spawn' or 'forkserver', got {self.start_method!r}"
@@ -260,15 +270,21 @@ def build_process_console(settings: Any) -> ProcessConsole:
 
     Same signature and surface as ``server.app.build_console``; the child calls that very
     function with ``settings``, so both modes build the same console. ``settings.loop_cpu``
-    places the child (:func:`plan_loop_cpu`). Raises :class:`LoopProcessError` (with the
-    child's exception as its cause) if it cannot be built, ``ValueError`` for a ``loop_cpu``
-    this process may not use.
+    places the child (:func:`plan_loop_cpu`); ``settings.loop_cpu_idle`` keeps a CPU of its
+    own awake (:class:`controller.runtime.cpuidle.CpuIdleHold`). Raises
+    :class:`LoopProcessError` (with the child's exception as its cause) if it cannot be
+    built, ``ValueError`` for a ``loop_cpu`` this process may not use.
     """
     cpu, isolate = plan_loop_cpu(getattr(settings, "loop_cpu", "auto"))
+    cpu_idle: Literal["os", "poll"] = (
+        "os" if getattr(settings, "loop_cpu_idle", "poll") == "os" else "poll"
+    )
     options = ProcessOptions(
         switch_interval_s=float(getattr(settings, "gil_switch_interval_s", 5e-5)),
         cpu=cpu,
         isolate=isolate,
+        # Only a CPU the loop has to itself is kept awake (not one it shares with the server).
+        cpu_idle=cpu_idle if isolate else "os",
         log_formatter=JSON_LOG_FORMATTER if getattr(settings, "log_format", "") == "json" else None,
     )
     return ProcessConsole(SERVER_FACTORY, settings, options)
@@ -816,6 +832,7 @@ class ProcessConsole:
         self._affinity_before: set[int] | None = None
         self.server_cpus: list[int] | None = None
         """The CPUs this process's threads are kept on (``isolate``), else ``None``."""
+        self._cpu_idle: CpuIdleHold | None = None
 
         mp: Any = multiprocessing.get_context(self.options.start_method)
         self._control = mp.RawArray(ctypes.c_int64, _CONTROL_WORDS)
@@ -837,6 +854,7 @@ class ProcessConsole:
             raise
         self.pid: int = int(info["pid"])
         self._isolate()
+        self._hold_cpu_awake()
         self.config: ConsoleConfig = info["config"]
         self.simulated: bool = bool(info["simulated"])
         self._emg_settable = bool(info["emg_settable"])
@@ -878,6 +896,17 @@ class ProcessConsole:
             cpu,
             ",".join(str(c) for c in self.server_cpus),
         )
+
+    def _hold_cpu_awake(self) -> None:
+        """Keep the loop's CPU out of its idle states (``options.cpu_idle``)."""
+        if self.options.cpu_idle == "poll" and self.options.cpu is not None:
+            self._cpu_idle = CpuIdleHold(self.options.cpu)
+            self._cpu_idle.acquire()
+
+    def _release_cpu(self) -> None:
+        hold, self._cpu_idle = self._cpu_idle, None
+        if hold is not None:
+            hold.release()
 
     def _unisolate(self) -> None:
         before, self._affinity_before = self._affinity_before, None
@@ -1001,6 +1030,8 @@ class ProcessConsole:
             "rpc_timeouts": self.rpc_timeouts,
             "cpu": self.options.cpu,
             "server_cpus": self.server_cpus,
+            "cpu_idle": "os" if self._cpu_idle is None else self._cpu_idle.state,
+            "cpu_idle_reason": None if self._cpu_idle is None else self._cpu_idle.reason,
         }
 
     def _request(self, message: tuple[Any, ...], what: str, timeout_s: float | None) -> Any:
@@ -1111,6 +1142,7 @@ class ProcessConsole:
                 self._reader.join(2.0)
             self._free_ring()
             self.events.stop()
+            self._release_cpu()
             self._unisolate()
             logger.info("control loop process stopped (exit code %s)", self._process.exitcode)
 

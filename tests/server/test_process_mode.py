@@ -19,6 +19,7 @@ import httpx
 import pytest
 from websockets.sync.client import connect
 
+from controller.runtime.cpuidle import NO_IDLE, qos_path
 from controller.runtime.process import plan_loop_cpu
 from tests.server.conftest import LiveServer, make_settings, running_server, wait_for
 
@@ -59,6 +60,12 @@ def test_the_loop_runs_in_a_child_process_on_its_own_cpu(proc_live: LiveServer) 
     assert plan_loop_cpu("auto", mine | child) == (process["cpu"], True)
     assert child == {process["cpu"]}
     assert process["cpu"] not in mine and set(process["server_cpus"]) == mine
+    # ... and kept out of its idle states (the default loop_cpu_idle "poll"), or told why not.
+    path = qos_path(process["cpu"])
+    if process["cpu_idle"] in ("poll", "preset"):
+        assert path.read_text().strip() == NO_IDLE
+    else:
+        assert process["cpu_idle"] == "refused" and str(path) in process["cpu_idle_reason"]
 
 
 def test_websocket_samples_are_contiguous_and_an_emg_command_moves_alpha(

@@ -17,6 +17,7 @@ import pytest
 
 from controller.design.types import DesignError
 from controller.runtime.console import ConsoleConfig, NotSupported
+from controller.runtime.cpuidle import NO_IDLE, CpuIdleHold, qos_path
 from controller.runtime.process import (
     ConsoleSpec,
     LoopProcessError,
@@ -262,6 +263,7 @@ def test_a_failed_build_raises_with_the_childs_exception() -> None:
         ("start_method", "fork"),
         ("slow_rpc_timeout_s", -1.0),
         ("isolate", 1),
+        ("cpu_idle", "sleep"),
     ],
 )
 def test_bad_options_are_refused(field: str, value: object) -> None:
@@ -272,6 +274,8 @@ def test_bad_options_are_refused(field: str, value: object) -> None:
 def test_isolate_needs_the_cpu_to_keep_off() -> None:
     with pytest.raises(ValueError, match="isolate needs cpu"):
         ProcessOptions(isolate=True)
+    with pytest.raises(ValueError, match="cpu_idle 'poll' needs cpu"):
+        ProcessOptions(cpu_idle="poll")
 
 
 @pytest.mark.parametrize(
@@ -316,3 +320,35 @@ def test_a_pinned_isolated_child_runs_alone_on_its_cpu() -> None:
     finally:
         c.stop()
     assert os.sched_getaffinity(0) == allowed
+
+
+def test_the_loop_cpu_is_kept_awake_while_the_console_runs_and_restored_at_stop() -> None:
+    """``cpu_idle="poll"`` on the real sysfs file of the loop's CPU: ``n/a`` while it runs and
+    the value found before after ``stop``; where the OS refuses (no root, no cpuidle), the
+    console says why and the file is untouched."""
+    allowed = set(os.sched_getaffinity(0))
+    cpu, _ = plan_loop_cpu("auto", allowed)
+    if cpu is None:
+        cpu = min(allowed)  # one CPU: it is still the loop's to keep awake
+    path = qos_path(cpu)
+    before = path.read_text().strip() if path.exists() else None
+    record = CpuIdleHold(cpu).record
+    if record.exists():  # left by a killed run: the value to restore is the one it found
+        before = json.loads(record.read_text())["previous"]
+    c = ProcessConsole(FACTORY, ConsoleSpec(), ProcessOptions(nice=0, cpu=cpu, cpu_idle="poll"))
+    try:
+        c.start()
+        info = c.process_info()
+        now = path.read_text().strip() if path.exists() else None
+        if info["cpu_idle"] == "poll":
+            assert now == NO_IDLE and before != NO_IDLE and record.exists()
+        elif info["cpu_idle"] == "preset":
+            assert now == before == NO_IDLE and "already" in info["cpu_idle_reason"]
+        else:
+            assert info["cpu_idle"] == "refused" and info["cpu_idle_reason"]
+            assert now == before
+        _advance(c, 50)
+    finally:
+        c.stop()
+    assert (path.read_text().strip() if path.exists() else None) == before
+    assert c.process_info()["cpu_idle"] == "os" and not record.exists()
