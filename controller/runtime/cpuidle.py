@@ -105,11 +105,13 @@ class CpuIdleHold:
             found = self.path.read_text().strip()
         except OSError as exc:
             return self._refuse(f"{self.path} cannot be read ({exc.strerror or exc})")
-        if not os.access(self.path, os.W_OK):
-            return self._refuse(f"{self.path} cannot be written (no write permission)")
         record = self._read_record()
         if record is not None and record[0] != os.getpid() and _alive(record[0]):
             return self._preset(f"{self.path} is held by process {record[0]} ({self.record})")
+        if record is None and found == NO_IDLE:  # (set on the host of a container, say)
+            return self._preset(f"{self.path} was already {NO_IDLE!r}: left as it is at stop")
+        if not os.access(self.path, os.W_OK):
+            return self._refuse(f"{self.path} cannot be written (no write permission)")
         previous = found
         if record is not None:  # a killed run's change: put back what it found, in its turn
             previous = record[1]
@@ -118,8 +120,6 @@ class CpuIdleHold:
                 f"restoring it to {previous!r}"
             )
             logger.warning("CPU %d: %s", self.cpu, self.reason)
-        elif found == NO_IDLE:
-            return self._preset(f"{self.path} was already {NO_IDLE!r}: left as it is at stop")
         try:
             self._write_record(previous)
         except OSError as exc:

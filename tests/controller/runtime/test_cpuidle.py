@@ -63,6 +63,16 @@ def test_a_cpu_an_administrator_keeps_awake_is_left_as_it_was(tmp_path: Path) ->
     assert path.read_text().strip() == NO_IDLE  # not "restored" to a value it never had
 
 
+def test_a_cpu_kept_awake_where_it_may_not_write_is_reported_as_preset(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A container: ``/sys`` read-only, the host's administrator set ``n/a``."""
+    _sysfs(tmp_path, 3, NO_IDLE)
+    monkeypatch.setattr("controller.runtime.cpuidle.os.access", lambda *_: False)
+    hold = _hold(tmp_path, 3)
+    assert hold.acquire() == "preset"
+
+
 def test_a_killed_run_is_undone_by_the_next_hold(tmp_path: Path) -> None:
     """A run killed while it held the CPU leaves ``n/a`` and its record; the next hold takes
     the CPU over and, at its end, restores the value the killed run had found."""
