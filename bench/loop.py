@@ -4,7 +4,8 @@ In one run, at 1 kHz:
 
 1. ``bare``: the loop's own pacer (same hybrid sleep, same GIL switch interval) with no work,
    on a thread of this process pinned to the CPU the loop process gets by default
-   (``Settings.loop_cpu="auto"``: the highest one) — the baseline;
+   (``Settings.loop_cpu="auto"``: the highest one), kept out of its idle states as the
+   server keeps it (``MYOHAND_LOOP_CPU_IDLE``, default ``poll``) — the baseline;
 2. ``idle``: the console server (uvicorn on a thread, the control loop, the viser view), no
    clients;
 3. ``clients20``: the same with 20 telemetry websocket clients and one viser client, all in a
@@ -83,14 +84,25 @@ def _p(values: np.ndarray, q: float) -> float:
     return float(np.percentile(values, q)) if values.size else float("nan")
 
 
-def bare_loop(seconds: float, rt_priority: int = 0) -> tuple[np.ndarray, int]:
+CPU_IDLE = os.environ.get("MYOHAND_LOOP_CPU_IDLE", "poll")
+"""``Settings.loop_cpu_idle`` of the servers these benchmarks start (the env var or the
+default), which the bare pacer's CPU gets too."""
+
+
+def bare_loop(
+    seconds: float, rt_priority: int = 0, cpu_idle: str = CPU_IDLE, spin_s: float = 2e-4
+) -> tuple[np.ndarray, int]:
     """Lateness (s) of every tick and the overruns of a pacer doing nothing, on the CPU the
-    loop process gets by default."""
+    loop process gets by default, kept out of its idle states as the server keeps it
+    (``cpu_idle="poll"``, where the OS allows; :class:`controller.runtime.cpuidle.CpuIdleHold`).
+    ``spin_s``: the pacer's busy-wait before each deadline (the loop's; 0 = sleep only)."""
+    from controller.runtime.cpuidle import CpuIdleHold
     from controller.runtime.loop import Pacer
     from controller.runtime.process import plan_loop_cpu
 
-    cpu, _ = plan_loop_cpu("auto")
-    pacer = Pacer(1.0 / RATE_HZ)
+    cpu, isolated = plan_loop_cpu("auto")
+    hold = CpuIdleHold(cpu) if cpu is not None and isolated and cpu_idle == "poll" else None
+    pacer = Pacer(1.0 / RATE_HZ, spin_s=spin_s)
     n = int(seconds * RATE_HZ)
     late = np.empty(n)
     result: dict[str, Any] = {}
@@ -106,12 +118,16 @@ def bare_loop(seconds: float, rt_priority: int = 0) -> tuple[np.ndarray, int]:
 
     previous = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
+    if hold is not None:
+        hold.acquire()
     try:
         thread = threading.Thread(target=body, name="bench-bare-loop")
         thread.start()
         thread.join()
     finally:
         sys.setswitchinterval(previous)
+        if hold is not None:
+            hold.release()
     return late, int(result["overruns"])
 
 

@@ -2,15 +2,18 @@
 
 ``python -m bench.soak [--seconds 60] [--clients 50]``:
 
-1. ``bare``: the loop's own pacer doing nothing (``bench.loop.bare_loop``, on the loop's CPU,
-   at the loop's priority) for half of ``--bare-s`` before the server starts and half after
-   it has stopped, pooled — the baseline of this machine in this run; and, for reference
-   (``bare_busy``), half of ``--bare-s`` more with a busy loop on every other CPU;
+1. baselines, the loop's own pacer doing nothing (``bench.loop.bare_loop``, on the loop's
+   CPU, at the loop's priority, that CPU kept out of its idle states as the server keeps it,
+   ``--cpu-idle``): ``bare``, half of ``--bare-s`` before the server starts and half after it
+   has stopped, pooled, the other CPUs quiet; ``bare_busy``, half of ``--bare-s`` more with a
+   spinning process on every other CPU (reference); and ``concurrent_bare``, a bare pacer in a
+   process of its own on the loop's CPU *while the load runs*, over the same stretch as the
+   loop's figures (:data:`CONCURRENT_PACER`) — the baseline the load is judged by (below);
 2. ``myohand serve`` as a subprocess on free loopback ports with a temporary data directory;
-3. for ``--seconds`` s: ``--clients`` websocket clients reading ``/ws/telemetry`` at full rate,
-   one realtime trial (``POST /api/trials``, ``pace: realtime``) lasting most of the run, fast
-   trials posted one after another, and ``/api/health`` plus the server's RSS sampled every
-   second;
+3. for ``--warmup-s`` (:data:`WARMUP_S`, not measured) and then ``--seconds`` s: ``--clients``
+   websocket clients reading ``/ws/telemetry`` at full rate, one realtime trial
+   (``POST /api/trials``, ``pace: realtime``) lasting most of the run, fast trials posted one
+   after another, and ``/api/health`` plus the server's RSS sampled every second;
 4. one ``name: value`` line per figure: loop overruns and lateness p99 against the bare
    baseline, RSS of the server and of the loop process at the start of the load (after
    ``--warmup-s``) and at the end with the slope of a straight-line fit, how many clients
@@ -19,15 +22,27 @@
 
 Loopback only; bounded in time (every wait has a timeout); the server is always stopped.
 Exit code 0 when the load held (no lost samples for any client, loop overruns not more
-frequent than the bare baseline's beyond the machine's noise (:func:`overruns_p_value` at
+frequent than ``concurrent_bare``'s beyond the machine's noise (:func:`overruns_p_value` at
 least :data:`OVERRUNS_ALPHA`), no safety trip, the realtime trial done, fast trials completed,
 the RSS of the server and the loop process together growing by no more than
 :data:`RSS_SLOPE_LIMIT` MiB/min under the load, from ``--warmup-s`` until the realtime trial
 ends; the step its end leaves is reported on its own), 1 otherwise.
 
-The server runs with its defaults (the loop in its own process on a CPU of its own); the
-clients run in this process, which nothing confines: they may share the loop's CPU, as a
-browser on the lab PC would.
+Why a concurrent baseline: on a virtual machine the host delays the loop's vCPU in bursts
+that come and go over seconds to minutes (here the bare loop alone missed 0 to 81 deadlines
+in 20 s between runs a few minutes apart), so a bare loop measured before and after the load
+is not the machine's baseline during it. A bare pacer on the same CPU at the same time meets
+the same host, the same kernel and the same load on the other CPUs; what the loop misses
+beyond it is what the console's own software adds. The before-and-after comparison is
+printed too (``loop_overruns_vs_bare_p_value``), with the hypervisor's ``steal`` time on the
+loop's CPU for every phase (``*loop_cpu_steal_s``) and the overruns it does not account for
+(:func:`overruns_beyond_steal`).
+
+The server runs with its defaults (the loop in its own process on a CPU of its own). The
+clients run in this process, kept off the loop's CPU as the lab PC's other programs should be
+(README, "Timing on a lab PC"); ``--clients-anywhere`` lets them share it. On a kernel that
+does not preempt system calls (``preempt=none``, this machine's), a client's system call on the
+loop's CPU delays the loop's wake-up by milliseconds at times (docs/RELIABILITY.md §3).
 
 Not named ``run``: ``python -m bench`` runs every module's ``run()``, and this one is long.
 """
@@ -64,8 +79,17 @@ SAMPLES_HEAD = re.compile(r'^\{"type":"samples","dropped":(\d+),"seq0":(\d+),"n"
 DEFAULT_RT_PRIORITY = int(Settings.model_fields["loop_rt_priority"].default)
 """The server's default ``loop_rt_priority``."""
 
+DEFAULT_CPU_IDLE = str(Settings.model_fields["loop_cpu_idle"].default)
+"""The server's default ``loop_cpu_idle``."""
+
 OVERRUNS_ALPHA = 0.01
 """The load "overruns beyond the bare baseline" when :func:`overruns_p_value` is below this."""
+
+WARMUP_S = 60.0
+"""The load runs this long before it is measured: the server's memory settles in its first
+minute under this load (1.4 MiB/min then, 0.03-0.25 MiB/min over the next 14 min: a 15-min
+soak, docs/RELIABILITY.md §3), and a slope fitted over a minute that includes it is not
+"growth"."""
 
 RSS_SLOPE_LIMIT = 1.0
 """Most memory growth the load may show (server + loop process, straight-line fit), MiB/min:
@@ -92,6 +116,54 @@ def rss_mib(pid: int) -> float:
             if line.startswith("VmRSS:"):
                 return float(line.split()[1]) / 1024.0
     return math.nan
+
+
+def write_series(path: Path, health: Sequence[Sample]) -> None:
+    """The per-second samples as CSV: time, ticks, overruns, lateness, RSS, trips."""
+    with open(path, "w") as f:
+        f.write("t_s,ticks,overruns,lateness_p99_ms,lateness_max_ms,rss_mib,loop_rss_mib,trips\n")
+        for h in health:
+            f.write(
+                f"{h.t_s:.3f},{h.ticks},{h.overruns},{h.lateness_p99_ms:.4f},"
+                f"{h.lateness_max_ms:.4f},{h.rss_mib:.2f},{h.loop_rss_mib:.2f},{h.trips}\n"
+            )
+
+
+def cpu_times() -> dict[int, tuple[float, float, float]]:
+    """Per CPU, ``(busy_s, steal_s, total_s)`` since boot from ``/proc/stat`` (empty where
+    there is none). ``steal``: time the hypervisor ran something else while this virtual CPU
+    wanted to run; ``busy``: neither idle, I/O wait nor steal."""
+    hz = float(os.sysconf("SC_CLK_TCK")) if hasattr(os, "sysconf") else 100.0
+    out: dict[int, tuple[float, float, float]] = {}
+    try:
+        with open("/proc/stat") as f:
+            for line in f:
+                if not (line.startswith("cpu") and line[3:4].isdigit()):
+                    continue
+                name, *fields = line.split()
+                v = [int(x) for x in fields[:8]] + [0] * (8 - len(fields[:8]))
+                # user nice system idle iowait irq softirq steal
+                idle, steal, total = v[3] + v[4], v[7], sum(v[:8])
+                out[int(name[3:])] = ((total - idle - steal) / hz, steal / hz, total / hz)
+    except OSError:
+        pass
+    return out
+
+
+def cpu_window(
+    a: dict[int, tuple[float, float, float]],
+    b: dict[int, tuple[float, float, float]],
+    loop_cpu: int | None,
+) -> tuple[float, float]:
+    """Between two :func:`cpu_times`: ``(steal on the loop's CPU, s; busy share of the other
+    CPUs, 0..1)`` (NaN where unknown)."""
+    steal = math.nan
+    if loop_cpu is not None and loop_cpu in a and loop_cpu in b:
+        steal = b[loop_cpu][1] - a[loop_cpu][1]
+    others = [c for c in a if c in b and c != loop_cpu]
+    total = sum(b[c][2] - a[c][2] for c in others)
+    busy = sum(b[c][0] - a[c][0] for c in others)
+    return steal, (busy / total if total > 0 else math.nan)
 
 
 def _rss_or_nan(pid: object) -> float:
@@ -141,6 +213,8 @@ class Sample:
     """RSS of the loop's own process (NaN when the loop runs as a thread of the server)."""
     trips: int
     trip_cause: str | None
+    cpu: dict[int, tuple[float, float, float]] = field(default_factory=dict)
+    """:func:`cpu_times` when the sample was taken."""
 
 
 @dataclass
@@ -207,6 +281,7 @@ async def sample_health(
                         _rss_or_nan(child),
                         int(safety.get("trips", 0)),
                         safety.get("cause"),
+                        cpu_times(),
                     )
                 )
             except (httpx.HTTPError, KeyError, ValueError):
@@ -287,10 +362,58 @@ async def run_load(
     return load
 
 
-def start_server(data_dir: Path, rt_priority: int) -> tuple[subprocess.Popen[bytes], str, Path]:
-    """``myohand serve`` with its defaults (3D view on) and the loop at ``rt_priority``."""
+CONCURRENT_PACER = """
+import json, sys, time
+import numpy as np
+from bench.loop import bare_loop
+delay_s, seconds, priority = float(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
+time.sleep(delay_s)
+late, overruns = bare_loop(seconds, priority, sys.argv[4], spin_s=0.0)
+p99, worst = float(np.percentile(late, 99)) * 1e3, float(late.max()) * 1e3
+print(json.dumps({"seconds": seconds, "overruns": overruns, "p99_ms": p99, "max_ms": worst}))
+"""
+"""A bare pacer in its own process on the loop's CPU, at the loop's priority, while the load
+runs (``python -c CONCURRENT_PACER DELAY SECONDS PRIORITY CPU_IDLE``): it sleeps rather than
+spins before each deadline (``spin_s=0``), so that it holds the loop up by no more than its own
+few microseconds a tick; prints one JSON line."""
+
+
+def start_concurrent_pacer(
+    delay_s: float, seconds: float, rt_priority: int, cpu_idle: str
+) -> subprocess.Popen[str]:
+    """:data:`CONCURRENT_PACER` as a subprocess (its output read by :func:`read_pacer`)."""
+    args = [str(delay_s), str(seconds), str(rt_priority), cpu_idle]
+    return subprocess.Popen(
+        [sys.executable, "-c", CONCURRENT_PACER, *args], cwd=ROOT, stdout=subprocess.PIPE, text=True
+    )
+
+
+def read_pacer(proc: subprocess.Popen[str], timeout_s: float) -> dict[str, Any]:
+    """The concurrent pacer's figures (empty if it failed)."""
+    try:
+        out, _ = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        return {}
+    try:
+        result: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        return {}
+    return result
+
+
+def start_server(
+    data_dir: Path, rt_priority: int, cpu_idle: str = "poll"
+) -> tuple[subprocess.Popen[bytes], str, Path]:
+    """``myohand serve`` with its defaults (3D view on), the loop at ``rt_priority`` and
+    ``loop_cpu_idle=cpu_idle``."""
     log_path = data_dir / "serve.log"
-    env = {**os.environ, "MYOHAND_LOOP_RT_PRIORITY": str(rt_priority)}
+    env = {
+        **os.environ,
+        "MYOHAND_LOOP_RT_PRIORITY": str(rt_priority),
+        "MYOHAND_LOOP_CPU_IDLE": cpu_idle,
+    }
     proc, base = spawn_serve(data_dir, log_path, viser=True, env=env)
     return proc, base, log_path
 
@@ -312,44 +435,70 @@ def soak(
     bare_s: float,
     warmup_s: float,
     rt_priority: int = 0,
-    clients_off_loop_cpu: bool = False,
+    clients_off_loop_cpu: bool = True,
+    cpu_idle: str = DEFAULT_CPU_IDLE,
+    series_csv: Path | None = None,
 ) -> list[tuple[str, Any]]:
     """Run the soak; returns ``(name, value)`` figures in print order.
 
     ``rt_priority``: SCHED_FIFO priority of the server's loop and of the bare baseline (0 or
     refused by the OS: both at normal priority). ``clients_off_loop_cpu``: the clients (this
-    process) keep off the loop's CPU, as the server does (default: anywhere, like a browser).
+    process) keep off the loop's CPU, as the server does (``False``: anywhere).
+    ``cpu_idle``: ``loop_cpu_idle`` of the server, and of the bare loop's CPU.
+    ``series_csv``: where to write the per-second samples of ``/api/health`` and the RSS.
     """
     from bench.loop import _rt_allowed, bare_loop
+    from controller.runtime.process import plan_loop_cpu
 
     if rt_priority and not _rt_allowed():
         rt_priority = 0  # the server's loop would be refused it too
+    loop_cpu, _ = plan_loop_cpu("auto")
+
+    def bare(phase_s: float) -> tuple[np.ndarray, int, float, float]:
+        a = cpu_times()
+        late, overruns = bare_loop(phase_s, rt_priority, cpu_idle)
+        return late, overruns, *cpu_window(a, cpu_times(), loop_cpu)
+
     # The bare loop runs half before the load and half after it, and the two are pooled: the
     # machine's own disturbances come and go, and one quiet stretch is not its baseline.
-    before_s, before_overruns = bare_loop(bare_s / 2.0, rt_priority)
+    before_s, before_overruns, before_steal, before_busy = bare(bare_s / 2.0)
     figures: list[tuple[str, Any]] = [
         ("seconds", seconds),
         ("clients", n_clients),
         ("rt_priority", rt_priority),
+        ("cpu_idle", cpu_idle),
+        ("loop_cpu", loop_cpu),
         ("clients_off_loop_cpu", clients_off_loop_cpu),
         ("bare_seconds", bare_s),
     ]
-    trial_s = max(2.0, seconds - 6.0)
+    total_s = warmup_s + seconds  # the load runs through the warm-up; figures after it
+    trial_s = max(2.0, total_s - 6.0)
     with tempfile.TemporaryDirectory(prefix="myohand-soak-") as tmp:
-        proc, base, log_path = start_server(Path(tmp), rt_priority)
+        proc, base, log_path = start_server(Path(tmp), rt_priority, cpu_idle)
         if clients_off_loop_cpu:
             _keep_off_loop_cpu()
         try:
             ws_url = base.replace("http://", "ws://") + "/ws/telemetry"
-            load = asyncio.run(run_load(base, ws_url, proc.pid, seconds, n_clients, trial_s))
+            # The pacer measures the same stretch as the loop's figures (after the warm-up).
+            pacer = start_concurrent_pacer(warmup_s, max(1.0, seconds - 1.0), rt_priority, cpu_idle)
+            try:
+                load = asyncio.run(run_load(base, ws_url, proc.pid, total_s, n_clients, trial_s))
+            finally:
+                concurrent = read_pacer(pacer, total_s + 30.0)
+            if series_csv is not None:
+                write_series(series_csv, load.health)
             alive = proc.poll() is None
         finally:
             stop_server(proc)
             if clients_off_loop_cpu:
                 set_threads_affinity(_ALL_CPUS)
         log_tail = log_path.read_text(errors="replace").strip().splitlines()[-3:]
-    after_s, after_overruns = bare_loop(bare_s / 2.0, rt_priority)
-    busy_s, busy_overruns = _bare_with_other_cpus_busy(bare_s / 2.0, rt_priority)
+    after_s, after_overruns, after_steal, after_busy = bare(bare_s / 2.0)
+    a = cpu_times()
+    busy_s, busy_overruns = _bare_with_other_cpus_busy(bare_s / 2.0, rt_priority, cpu_idle)
+    busy_steal, busy_busy = cpu_window(a, cpu_times(), loop_cpu)
+    bare_steal = before_steal + after_steal
+    bare_beyond = overruns_beyond_steal(before_overruns + after_overruns, bare_steal)
     bare_late_s = np.concatenate([before_s, after_s])
     bare_overruns = before_overruns + after_overruns
     figures += [
@@ -359,15 +508,23 @@ def soak(
         ("bare_overruns_per_s", bare_overruns / bare_s),
         ("bare_lateness_p99_ms", float(np.percentile(bare_late_s, 99)) * 1e3),
         ("bare_lateness_max_ms", float(bare_late_s.max()) * 1e3),
+        ("bare_loop_cpu_steal_s", bare_steal),
+        ("bare_overruns_beyond_steal", bare_beyond),
+        ("bare_other_cpus_busy", (before_busy + after_busy) / 2.0),
         ("bare_busy_seconds", bare_s / 2.0),
         ("bare_busy_overruns", busy_overruns),
         ("bare_busy_overruns_per_s", busy_overruns / (bare_s / 2.0)),
         ("bare_busy_lateness_p99_ms", float(np.percentile(busy_s, 99)) * 1e3),
+        ("bare_busy_lateness_max_ms", float(busy_s.max()) * 1e3),
+        ("bare_busy_loop_cpu_steal_s", busy_steal),
+        ("bare_busy_other_cpus_busy", busy_busy),
     ]
     health = [h for h in load.health if h.t_s >= warmup_s] or load.health
     if len(health) >= 2:
         first, last = health[0], health[-1]
         span_s = last.t_s - first.t_s
+        load_steal, load_busy = cpu_window(first.cpu, last.cpu, loop_cpu)
+        load_beyond = overruns_beyond_steal(last.overruns - first.overruns, load_steal)
         t = np.array([h.t_s for h in health])
         rss = np.array([h.rss_mib for h in health])
         loop_rss = np.array([h.loop_rss_mib for h in health])
@@ -401,6 +558,31 @@ def soak(
                 overruns_p_value(
                     busy_overruns, bare_s / 2.0, last.overruns - first.overruns, span_s
                 ),
+            ),
+            ("loop_cpu_steal_s", load_steal),
+            ("other_cpus_busy", load_busy),
+            ("loop_overruns_beyond_steal", load_beyond),
+            (
+                "loop_overruns_beyond_steal_vs_bare_p_value",
+                overruns_p_value(bare_beyond, bare_s, load_beyond, span_s),
+            ),
+            ("concurrent_bare_seconds", concurrent.get("seconds", math.nan)),
+            ("concurrent_bare_overruns", concurrent.get("overruns", math.nan)),
+            (
+                "concurrent_bare_overruns_per_s",
+                concurrent.get("overruns", math.nan) / concurrent.get("seconds", math.nan),
+            ),
+            ("concurrent_bare_lateness_max_ms", concurrent.get("max_ms", math.nan)),
+            (
+                "loop_overruns_vs_concurrent_bare_p_value",
+                overruns_p_value(
+                    int(concurrent["overruns"]),
+                    float(concurrent["seconds"]),
+                    last.overruns - first.overruns,
+                    span_s,
+                )
+                if concurrent
+                else 0.0,
             ),
             ("loop_lateness_p99_ms_median", float(np.nanmedian(p99))),
             ("loop_lateness_p99_ms_worst", float(np.nanmax(p99))),
@@ -458,27 +640,57 @@ def _keep_off_loop_cpu() -> None:
         set_threads_affinity(_ALL_CPUS - {cpu})
 
 
-def _bare_with_other_cpus_busy(seconds: float, rt_priority: int) -> tuple[np.ndarray, int]:
-    """The bare loop on the loop's CPU while a busy loop runs on every other CPU.
+HOG = """
+import sys, time
+duty, period, clock = float(sys.argv[1]), 0.004, time.perf_counter
+while True:
+    t = clock()
+    while clock() - t < duty * period:
+        pass
+    if duty < 1.0:
+        time.sleep((1.0 - duty) * period)
+"""
+"""A process busy ``duty`` of every 4 ms (``python -c HOG DUTY``)."""
 
-    Not the baseline the soak is judged by (that is the quiet bare loop): a reference for
-    what the machine alone does to a loop whose own CPU is free while the others are busy
-    (on a VM the host's scheduling of one virtual CPU depends on the others).
+
+def _bare_with_other_cpus_busy(
+    seconds: float, rt_priority: int, cpu_idle: str, duty: float = 1.0
+) -> tuple[np.ndarray, int]:
+    """The bare loop on the loop's CPU while every other CPU is kept busy a share ``duty`` of
+    the time by a process doing nothing but spin (:data:`HOG`): a reference for what the
+    machine alone does to a loop whose own CPU is free while the others are busy (on a
+    virtual machine the host runs a vCPU less promptly while the others run: ``steal``).
     """
     from bench.loop import bare_loop
     from controller.runtime.process import plan_loop_cpu
 
     cpu, _ = plan_loop_cpu("auto")
     others = sorted(set(os.sched_getaffinity(0)) - ({cpu} if cpu is not None else set()))
-    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in others]
+    duty = min(1.0, max(0.0, duty)) if math.isfinite(duty) else 1.0
+    hogs = [subprocess.Popen([sys.executable, "-c", HOG, f"{duty:.4f}"]) for _ in others]
     try:
         for hog, other in zip(hogs, others, strict=True):
             os.sched_setaffinity(hog.pid, {other})
-        return bare_loop(seconds, rt_priority)
+        return bare_loop(seconds, rt_priority, cpu_idle)
     finally:
         for hog in hogs:
             hog.kill()
             hog.wait(5.0)
+
+
+def overruns_beyond_steal(overruns: int, steal_s: float, rate_hz: float = 1000.0) -> int:
+    """The overruns that the hypervisor's steal on the loop's CPU does not account for.
+
+    While the host runs something else on the loop's virtual CPU, nothing in the guest runs:
+    ``d`` seconds taken at once make the loop miss about ``d * rate_hz`` deadlines. So at most
+    ``steal_s * rate_hz`` of a window's overruns are the host's; the rest happened inside the
+    machine the software controls. (Generous to the load where steal comes in slices shorter
+    than a period; ``/proc/stat`` counts it in 10 ms units. Unknown steal (NaN, no
+    ``/proc/stat``): nothing is discounted.)
+    """
+    if not math.isfinite(steal_s):
+        return int(overruns)
+    return max(0, int(overruns) - round(steal_s * rate_hz))
 
 
 def overruns_p_value(bare_n: int, bare_s: float, load_n: int, load_s: float) -> float:
@@ -506,7 +718,7 @@ def held(figures: Sequence[tuple[str, Any]]) -> bool:
     return (
         f["samples_lost"] == 0
         and f["clients_contiguous"] == f"{n}/{n}"
-        and f.get("loop_overruns_vs_bare_p_value", 0.0) >= OVERRUNS_ALPHA
+        and f.get("loop_overruns_vs_concurrent_bare_p_value", 0.0) >= OVERRUNS_ALPHA
         and f.get("safety_trips", 1) == 0
         and f.get("rss_under_load_slope_mib_per_min", math.inf) <= RSS_SLOPE_LIMIT
         and f["realtime_trial_status"] == "done"
@@ -519,12 +731,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m bench.soak", description=__doc__.split("\n")[0]
     )
-    parser.add_argument("--seconds", type=float, default=60.0, help="load duration, s (60)")
+    parser.add_argument(
+        "--seconds", type=float, default=60.0, help="load measured after the warm-up, s (60)"
+    )
     parser.add_argument("--clients", type=int, default=50, help="telemetry clients (50)")
     parser.add_argument(
         "--bare-s", type=float, default=20.0, help="bare-loop baseline, half before and after (20)"
     )
-    parser.add_argument("--warmup-s", type=float, default=5.0, help="ignored at the start, s (5)")
+    parser.add_argument(
+        "--warmup-s",
+        type=float,
+        default=WARMUP_S,
+        help=f"the same load first, not measured, s ({WARMUP_S:g})",
+    )
     parser.add_argument(
         "--rt-priority",
         type=int,
@@ -533,13 +752,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"(default: MYOHAND_LOOP_RT_PRIORITY, else {DEFAULT_RT_PRIORITY}, the server's default)",
     )
     parser.add_argument(
-        "--clients-off-loop-cpu",
+        "--cpu-idle",
+        choices=("poll", "os"),
+        default=os.environ.get("MYOHAND_LOOP_CPU_IDLE", DEFAULT_CPU_IDLE),
+        help="loop_cpu_idle of the server and the bare loop's CPU "
+        f"(default: MYOHAND_LOOP_CPU_IDLE, else {DEFAULT_CPU_IDLE}, the server's default)",
+    )
+    parser.add_argument(
+        "--series-csv",
+        type=Path,
+        default=None,
+        help="write the per-second health and RSS samples to this CSV file",
+    )
+    parser.add_argument(
+        "--clients-anywhere",
         action="store_true",
-        help="keep the clients (this process) off the loop's CPU, like the server",
+        help="let the clients (this process) share the loop's CPU (default: kept off it, "
+        "like the server)",
     )
     args = parser.parse_args(argv)
     if not (args.seconds > 0 and args.clients >= 1 and args.bare_s > 0 and args.warmup_s >= 0):
         parser.error("--seconds and --bare-s must be > 0, --clients >= 1, --warmup-s >= 0")
+    series_csv = args.series_csv.resolve() if args.series_csv is not None else None
     os.chdir(ROOT)
     figures = soak(
         args.seconds,
@@ -547,7 +781,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.bare_s,
         args.warmup_s,
         args.rt_priority,
-        args.clients_off_loop_cpu,
+        not args.clients_anywhere,
+        args.cpu_idle,
+        series_csv,
     )
     for name, value in figures:
         text = f"{value:.6g}" if isinstance(value, float) else str(value)
