@@ -1002,6 +1002,7 @@ class ProcessConsole:
             item.done.set()
         if self._stopping:
             return
+        self._release_cpu()  # no loop left to keep the CPU awake for
         t_s = float(self._status_cache.get("loop.stats", {}).get("t_s", math.nan))
         logger.error("%s unexpectedly: the hand is no longer driven", reason)
         self.events.publish(

@@ -157,13 +157,18 @@ def test_a_killed_loop_process_is_reported_and_the_server_lives_on(tmp_path: Pat
     settings = make_settings(tmp_path, loop_process=True)
     original = set(os.sched_getaffinity(0))
     with running_server(settings) as srv:
-        pid = httpx.get(srv.base + "/api/health").json()["loop"]["process"]["pid"]
+        process = httpx.get(srv.base + "/api/health").json()["loop"]["process"]
+        pid, cpu = process["pid"], process["cpu"] if process["cpu"] is not None else 0
         os.kill(pid, signal.SIGKILL)
         assert wait_for(lambda: httpx.get(srv.base + "/api/health").status_code == 503)
         health = httpx.get(srv.base + "/api/health").json()
         assert health["loop"]["running"] is False
         assert health["loop"]["process"]["alive"] is False
         assert health["loop"]["process"]["exitcode"] == -signal.SIGKILL
+        # no loop left to keep its CPU awake for: released at once, not at the server's stop
+        assert health["loop"]["process"]["cpu_idle"] == "os"
+        if process["cpu_idle"] == "poll":  # this server had set it: now put back
+            assert qos_path(cpu).read_text().strip() != NO_IDLE
         state = httpx.get(srv.base + "/api/state").json()
         assert state["safety"]["tripped"] is True and state["safety"]["cause"] == "loop_died"
         refused = httpx.put(srv.base + "/api/emg", json={"level": 0.2})
