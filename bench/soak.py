@@ -640,34 +640,20 @@ def _keep_off_loop_cpu() -> None:
         set_threads_affinity(_ALL_CPUS - {cpu})
 
 
-HOG = """
-import sys, time
-duty, period, clock = float(sys.argv[1]), 0.004, time.perf_counter
-while True:
-    t = clock()
-    while clock() - t < duty * period:
-        pass
-    if duty < 1.0:
-        time.sleep((1.0 - duty) * period)
-"""
-"""A process busy ``duty`` of every 4 ms (``python -c HOG DUTY``)."""
-
-
 def _bare_with_other_cpus_busy(
-    seconds: float, rt_priority: int, cpu_idle: str, duty: float = 1.0
+    seconds: float, rt_priority: int, cpu_idle: str
 ) -> tuple[np.ndarray, int]:
-    """The bare loop on the loop's CPU while every other CPU is kept busy a share ``duty`` of
-    the time by a process doing nothing but spin (:data:`HOG`): a reference for what the
-    machine alone does to a loop whose own CPU is free while the others are busy (on a
-    virtual machine the host runs a vCPU less promptly while the others run: ``steal``).
+    """The bare loop on the loop's CPU while a process doing nothing but spin runs on every
+    other CPU: a reference for what the machine alone does to a loop whose own CPU is free
+    while the others are busy (on a virtual machine the host runs a vCPU less promptly while
+    the others run: ``steal``).
     """
     from bench.loop import bare_loop
     from controller.runtime.process import plan_loop_cpu
 
     cpu, _ = plan_loop_cpu("auto")
     others = sorted(set(os.sched_getaffinity(0)) - ({cpu} if cpu is not None else set()))
-    duty = min(1.0, max(0.0, duty)) if math.isfinite(duty) else 1.0
-    hogs = [subprocess.Popen([sys.executable, "-c", HOG, f"{duty:.4f}"]) for _ in others]
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in others]
     try:
         for hog, other in zip(hogs, others, strict=True):
             os.sched_setaffinity(hog.pid, {other})
