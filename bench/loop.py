@@ -41,7 +41,6 @@ import asyncio
 import json
 import os
 import resource
-import socket
 import subprocess
 import sys
 import tempfile
@@ -51,6 +50,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from bench._serve import free_port
+from server.settings import Settings
 
 PHASE_S = 5.0
 N_CLIENTS = (20, 50)
@@ -74,19 +76,15 @@ RT_PRIORITY = 50
 """SCHED_FIFO priority of the ``rt_`` runs (only when the OS allows it)."""
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _p(values: np.ndarray, q: float) -> float:
     return float(np.percentile(values, q)) if values.size else float("nan")
 
 
-CPU_IDLE = os.environ.get("MYOHAND_LOOP_CPU_IDLE", "poll")
-"""``Settings.loop_cpu_idle`` of the servers these benchmarks start (the env var or the
-default), which the bare pacer's CPU gets too."""
+CPU_IDLE = os.environ.get("MYOHAND_LOOP_CPU_IDLE") or str(
+    Settings.model_fields["loop_cpu_idle"].default
+)
+"""``Settings.loop_cpu_idle`` of the servers these benchmarks start (the env var, else the
+server's default), which the bare pacer's CPU gets too."""
 
 
 def bare_loop(
@@ -153,14 +151,13 @@ def _server_phases(prefix: str, rt_priority: int, mode: str) -> list[tuple[str, 
 
     from server.app import create_app
     from server.commands.serve import WS_MAX_SIZE_BYTES
-    from server.settings import Settings
 
     if mode not in _MODE_SETTINGS:
         raise ValueError(f"unknown mode {mode!r}; use one of {sorted(_MODE_SETTINGS)}")
     mode_prefix, mode_settings = _MODE_SETTINGS[mode]
     prefix = f"{prefix}{mode_prefix}"
     out: list[tuple[str, object]] = []
-    port, viser_port = _free_port(), _free_port()
+    port, viser_port = free_port(), free_port()
     with tempfile.TemporaryDirectory() as tmp:
         settings = Settings(
             port=port,

@@ -29,7 +29,7 @@ the RSS of the server and the loop process together growing by no more than
 ends; the step its end leaves is reported on its own), 1 otherwise.
 
 Why a concurrent baseline: on a virtual machine the host delays the loop's vCPU in bursts
-that come and go over seconds to minutes (here the bare loop alone missed 0 to 81 deadlines
+that come and go over seconds to minutes (here the bare loop alone missed 0 to 88 deadlines
 in 20 s between runs a few minutes apart), so a bare loop measured before and after the load
 is not the machine's baseline during it. A bare pacer on the same CPU at the same time meets
 the same host, the same kernel and the same load on the other CPUs; what the loop misses
@@ -70,6 +70,7 @@ import numpy as np
 import websockets
 
 from bench._serve import ROOT, spawn_serve
+from bench.loop import CPU_IDLE
 from controller.runtime.process import set_threads_affinity
 from server.settings import Settings
 
@@ -78,9 +79,6 @@ SAMPLES_HEAD = re.compile(r'^\{"type":"samples","dropped":(\d+),"seq0":(\d+),"n"
 
 DEFAULT_RT_PRIORITY = int(Settings.model_fields["loop_rt_priority"].default)
 """The server's default ``loop_rt_priority``."""
-
-DEFAULT_CPU_IDLE = str(Settings.model_fields["loop_cpu_idle"].default)
-"""The server's default ``loop_cpu_idle``."""
 
 OVERRUNS_ALPHA = 0.01
 """The load "overruns beyond the bare baseline" when :func:`overruns_p_value` is below this."""
@@ -404,7 +402,7 @@ def read_pacer(proc: subprocess.Popen[str], timeout_s: float) -> dict[str, Any]:
 
 
 def start_server(
-    data_dir: Path, rt_priority: int, cpu_idle: str = "poll"
+    data_dir: Path, rt_priority: int, cpu_idle: str = CPU_IDLE
 ) -> tuple[subprocess.Popen[bytes], str, Path]:
     """``myohand serve`` with its defaults (3D view on), the loop at ``rt_priority`` and
     ``loop_cpu_idle=cpu_idle``."""
@@ -436,7 +434,7 @@ def soak(
     warmup_s: float,
     rt_priority: int = 0,
     clients_off_loop_cpu: bool = True,
-    cpu_idle: str = DEFAULT_CPU_IDLE,
+    cpu_idle: str = CPU_IDLE,
     series_csv: Path | None = None,
 ) -> list[tuple[str, Any]]:
     """Run the soak; returns ``(name, value)`` figures in print order.
@@ -475,8 +473,8 @@ def soak(
     trial_s = max(2.0, total_s - 6.0)
     with tempfile.TemporaryDirectory(prefix="myohand-soak-") as tmp:
         proc, base, log_path = start_server(Path(tmp), rt_priority, cpu_idle)
-        if clients_off_loop_cpu:
-            _keep_off_loop_cpu()
+        if clients_off_loop_cpu and loop_cpu is not None:
+            set_threads_affinity(_ALL_CPUS - {loop_cpu})
         try:
             ws_url = base.replace("http://", "ws://") + "/ws/telemetry"
             # The pacer measures the same stretch as the loop's figures (after the warm-up).
@@ -495,12 +493,14 @@ def soak(
         log_tail = log_path.read_text(errors="replace").strip().splitlines()[-3:]
     after_s, after_overruns, after_steal, after_busy = bare(bare_s / 2.0)
     a = cpu_times()
-    busy_s, busy_overruns = _bare_with_other_cpus_busy(bare_s / 2.0, rt_priority, cpu_idle)
+    busy_s, busy_overruns = _bare_with_other_cpus_busy(
+        bare_s / 2.0, rt_priority, cpu_idle, loop_cpu
+    )
     busy_steal, busy_busy = cpu_window(a, cpu_times(), loop_cpu)
-    bare_steal = before_steal + after_steal
-    bare_beyond = overruns_beyond_steal(before_overruns + after_overruns, bare_steal)
     bare_late_s = np.concatenate([before_s, after_s])
     bare_overruns = before_overruns + after_overruns
+    bare_steal = before_steal + after_steal
+    bare_beyond = overruns_beyond_steal(bare_overruns, bare_steal)
     figures += [
         ("bare_overruns_before", before_overruns),
         ("bare_overruns_after", after_overruns),
@@ -523,8 +523,9 @@ def soak(
     if len(health) >= 2:
         first, last = health[0], health[-1]
         span_s = last.t_s - first.t_s
+        load_overruns = last.overruns - first.overruns
         load_steal, load_busy = cpu_window(first.cpu, last.cpu, loop_cpu)
-        load_beyond = overruns_beyond_steal(last.overruns - first.overruns, load_steal)
+        load_beyond = overruns_beyond_steal(load_overruns, load_steal)
         t = np.array([h.t_s for h in health])
         rss = np.array([h.rss_mib for h in health])
         loop_rss = np.array([h.loop_rss_mib for h in health])
@@ -544,20 +545,15 @@ def soak(
             ("loop_seconds_measured", span_s),
             ("loop_ticks", last.ticks - first.ticks),
             ("loop_rate_hz", (last.ticks - first.ticks) / span_s if span_s > 0 else math.nan),
-            ("loop_overruns", last.overruns - first.overruns),
-            (
-                "loop_overruns_per_s",
-                (last.overruns - first.overruns) / span_s if span_s > 0 else math.nan,
-            ),
+            ("loop_overruns", load_overruns),
+            ("loop_overruns_per_s", load_overruns / span_s if span_s > 0 else math.nan),
             (
                 "loop_overruns_vs_bare_p_value",
-                overruns_p_value(bare_overruns, bare_s, last.overruns - first.overruns, span_s),
+                overruns_p_value(bare_overruns, bare_s, load_overruns, span_s),
             ),
             (
                 "loop_overruns_vs_bare_busy_p_value",
-                overruns_p_value(
-                    busy_overruns, bare_s / 2.0, last.overruns - first.overruns, span_s
-                ),
+                overruns_p_value(busy_overruns, bare_s / 2.0, load_overruns, span_s),
             ),
             ("loop_cpu_steal_s", load_steal),
             ("other_cpus_busy", load_busy),
@@ -576,10 +572,7 @@ def soak(
             (
                 "loop_overruns_vs_concurrent_bare_p_value",
                 overruns_p_value(
-                    int(concurrent["overruns"]),
-                    float(concurrent["seconds"]),
-                    last.overruns - first.overruns,
-                    span_s,
+                    int(concurrent["overruns"]), float(concurrent["seconds"]), load_overruns, span_s
                 )
                 if concurrent
                 else 0.0,
@@ -631,17 +624,8 @@ def soak(
 _ALL_CPUS = set(os.sched_getaffinity(0))
 
 
-def _keep_off_loop_cpu() -> None:
-    """Every thread of this process off the CPU the loop process takes by default."""
-    from controller.runtime.process import plan_loop_cpu
-
-    cpu, isolate = plan_loop_cpu("auto")
-    if cpu is not None and isolate:
-        set_threads_affinity(_ALL_CPUS - {cpu})
-
-
 def _bare_with_other_cpus_busy(
-    seconds: float, rt_priority: int, cpu_idle: str
+    seconds: float, rt_priority: int, cpu_idle: str, loop_cpu: int | None
 ) -> tuple[np.ndarray, int]:
     """The bare loop on the loop's CPU while a process doing nothing but spin runs on every
     other CPU: a reference for what the machine alone does to a loop whose own CPU is free
@@ -649,10 +633,8 @@ def _bare_with_other_cpus_busy(
     the others run: ``steal``).
     """
     from bench.loop import bare_loop
-    from controller.runtime.process import plan_loop_cpu
 
-    cpu, _ = plan_loop_cpu("auto")
-    others = sorted(set(os.sched_getaffinity(0)) - ({cpu} if cpu is not None else set()))
+    others = sorted(_ALL_CPUS - {loop_cpu})
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in others]
     try:
         for hog, other in zip(hogs, others, strict=True):
@@ -740,9 +722,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--cpu-idle",
         choices=("poll", "os"),
-        default=os.environ.get("MYOHAND_LOOP_CPU_IDLE", DEFAULT_CPU_IDLE),
+        default=CPU_IDLE,
         help="loop_cpu_idle of the server and the bare loop's CPU "
-        f"(default: MYOHAND_LOOP_CPU_IDLE, else {DEFAULT_CPU_IDLE}, the server's default)",
+        f"(default {CPU_IDLE}: MYOHAND_LOOP_CPU_IDLE, else the server's default)",
     )
     parser.add_argument(
         "--series-csv",
