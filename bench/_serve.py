@@ -9,7 +9,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import httpx
@@ -32,6 +32,8 @@ def spawn_serve(
     env: Mapping[str, str] | None = None,
     new_session: bool = False,
     timeout_s: float = 60.0,
+    args: Sequence[str] = (),
+    log_level: str = "warning",
 ) -> tuple[subprocess.Popen[bytes], str]:
     """Start ``myohand serve`` on free loopback ports and wait until ``/api/health`` is 200.
 
@@ -48,6 +50,10 @@ def spawn_serve(
         the fast-trial worker) too.
     timeout_s : float
         Longest start-up, s.
+    args : sequence of str
+        More ``myohand serve`` options (e.g. ``["--token", T]``).
+    log_level : str
+        Its ``--log-level`` (``info`` writes the access log).
 
     Returns
     -------
@@ -63,7 +69,7 @@ def spawn_serve(
     cmd = [
         sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
         "--viser-port", str(free_port() if viser else 0), "--data-dir", str(data_dir),
-        "--log-level", "warning",
+        "--log-level", log_level, *args,
     ]  # fmt: skip
     with log_path.open("ab") as log:
         proc = subprocess.Popen(
