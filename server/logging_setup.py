@@ -17,6 +17,8 @@ import sys
 from datetime import UTC, datetime
 from typing import IO, Any, Literal
 
+from server.security.redact import install_redaction
+
 LogFormat = Literal["text", "json"]
 
 TEXT_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -88,6 +90,7 @@ def configure_logging(
         raise ValueError(f"unknown log level {level!r}")
     handler = logging.StreamHandler(sys.stderr if stream is None else stream)
     handler.setFormatter(JsonFormatter() if fmt == "json" else logging.Formatter(TEXT_FORMAT))
+    install_redaction(handler)  # no token, lease or ticket in any line
     root = logging.getLogger()
     for old in list(root.handlers):
         root.removeHandler(old)
@@ -102,10 +105,17 @@ def uvicorn_log_config(fmt: LogFormat) -> dict[str, Any]:
     Text: uvicorn's own configuration. JSON: uvicorn's loggers get no handlers of their own
     and propagate to the root handler installed by :func:`configure_logging`.
     """
+    redact = {"redact": {"()": "server.security.redact.RedactSecrets"}}
     if fmt == "text":
+        import copy
+
         from uvicorn.config import LOGGING_CONFIG
 
-        return dict(LOGGING_CONFIG)
+        config = copy.deepcopy(LOGGING_CONFIG)
+        config["filters"] = redact
+        for handler in config.get("handlers", {}).values():
+            handler["filters"] = ["redact"]
+        return config
     return {
         "version": 1,
         "disable_existing_loggers": False,

@@ -12,10 +12,25 @@ import math
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import BeforeValidator, Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from server.security import is_loopback_host
+from server.security.hosts import is_loopback_host
+
+
+def _comma_list(value: object) -> object:
+    """``"a, b"`` (an environment variable) -> ``("a", "b")``; a JSON list works too."""
+    if isinstance(value, str):
+        text = value.strip()
+        if text.startswith("["):
+            import json
+
+            return tuple(json.loads(text))
+        return tuple(part.strip() for part in text.split(",") if part.strip())
+    return value
+
+
+NameList = Annotated[tuple[str, ...], NoDecode, BeforeValidator(_comma_list)]
 
 
 class Settings(BaseSettings):
@@ -30,10 +45,19 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=0, le=65535)
     viser_port: int = Field(default=8080, ge=0, le=65535, description="0 disables the 3D view")
-    token: str | None = Field(default=None, description="bearer token for state-changing requests")
-    allowed_origins: tuple[str, ...] = Field(
+    token: str | None = Field(
+        default=None,
+        description="bearer token: every /api and /ws request needs it (but /api/health and "
+        "e-stop); required to listen beyond loopback",
+    )
+    allowed_hosts: NameList = Field(
         default=(),
-        description="extra browser Origins allowed (same-origin is always allowed); opens CORS",
+        description="more names of this console for the Host check (comma-separated; "
+        "'name' or 'name:port'); loopback and --host are always allowed",
+    )
+    allowed_origins: NameList = Field(
+        default=(),
+        description="more browser Origins allowed (the allowed hosts' own are); opens CORS",
     )
 
     # access (server.security): the operator lease, command rate, body sizes
@@ -43,6 +67,9 @@ class Settings(BaseSettings):
         "loopback client acts as the operator implicitly), 'always', 'never'",
     )
     lease_ttl_s: float = Field(default=15.0, gt=0, le=3600, description="lease lifetime, s")
+    handover_timeout_s: float = Field(
+        default=5.0, gt=0, le=60, description="how long a hand-over request waits for an answer, s"
+    )
     commands_per_s: float = Field(
         default=100.0, gt=0, le=1e6, description="sustained state changes per client, 1/s"
     )
@@ -51,7 +78,36 @@ class Settings(BaseSettings):
     max_trial_body_bytes: int = Field(
         default=1 << 20, ge=1024, le=1 << 26, description="POST /api/trials body limit"
     )
+    ws_connections_per_peer: int = Field(
+        default=16, ge=1, le=10000, description="websocket connections per peer address"
+    )
+    ws_connections_total: int = Field(
+        default=64, ge=1, le=100000, description="websocket connections in total"
+    )
     log_format: Literal["text", "json"] = "text"
+
+    # bounds on what a request may make the server hold or do
+    max_trial_samples: int = Field(
+        default=20_000_000,
+        ge=1000,
+        le=1_000_000_000,
+        description="largest trial, duration_s x rate_hz samples (REST); beyond: 422",
+    )
+    max_recording_s: float = Field(
+        default=3600.0, gt=0, le=7 * 86400, description="longest live recording, s"
+    )
+    max_queued_trials: int = Field(
+        default=8, ge=1, le=1000, description="trials waiting to run; beyond: 429"
+    )
+    emg_script_dir: Path | None = Field(
+        default=None,
+        description="folder of EMG script files the API may open (default <data_dir>/scripts)",
+    )
+    allow_serial_url_handlers: bool = Field(
+        default=False,
+        description="let the API open pyserial URLs (socket://, rfc2217://, loop://, ...) as EMG "
+        "devices; for tests only",
+    )
 
     # devices
     hand: str = Field(default="sim", description="'sim' or 'serial://DEVICE'")

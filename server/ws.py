@@ -29,13 +29,15 @@ message beyond its ``ws_max_size`` (64 KiB, set by ``myohand serve``). ``?decima
 URL sets the decimation at connect.
 
 Commands (everything but ``subscribe`` and ``lease``) pass the app's one gate,
-``server.security.Security.ws_command_error``, exactly as REST state changes do: the token
-when one is configured (``?token=...`` or ``Authorization: Bearer``), the operator lease
-(``?lease=...``, the ``X-Myohand-Lease`` header, or a ``lease`` message; a loopback client
-acts as the operator while nobody holds it, by default), and the per-client command rate.
-A refused command gets an ``error`` frame; watching needs nothing. Browser connections must
-come from the same origin or an allowed one: the gate's middleware refuses the others before
-the handshake (close 1008).
+``server.security.Security.ws_command_error``, exactly as REST state changes do: the per-peer
+command rate and the operator lease (a ``lease`` message; ``?lease=`` or the
+``X-Myohand-Lease`` header from older clients). A script on loopback (no ``Origin``) acts as
+the operator while nobody holds the lease, by default; a browser page never does. A refused
+command gets an ``error`` frame; watching needs nothing more than the handshake. The
+handshake itself has passed the gate's middleware (Host, Origin, the token when one is
+configured — ``Authorization: Bearer``, or the subprotocol ``myohand.token.<base64url>``
+offered beside ``myohand``, which the server then selects — and the connection caps).
+JSON nested deeper than ``server.security.limits.MAX_JSON_DEPTH`` gets an ``error`` frame.
 """
 
 from __future__ import annotations
@@ -58,6 +60,9 @@ from controller.devices.emg.slider import MAX_LEVEL
 from controller.runtime.console import Console, NotSupported
 from controller.runtime.process import ProcessConsole
 from server.deps import AppContext, jsonable, websocket_context
+from server.security import WS_SUBPROTOCOL
+from server.security.limits import MAX_JSON_DEPTH, json_depth
+from server.security.token import offered_subprotocols
 
 logger = logging.getLogger(__name__)
 
@@ -359,7 +364,8 @@ class TelemetryHub:
             await ws.close(code=1008, reason=f"decimate must be an integer in 1..{MAX_DECIMATE}")
             return
         lease_id = ws.query_params.get("lease") or ws.headers.get("x-myohand-lease") or None
-        await ws.accept()
+        offered = offered_subprotocols(ws.headers)
+        await ws.accept(subprotocol=WS_SUBPROTOCOL if WS_SUBPROTOCOL in offered else None)
         client = _Client(ws, decimate, self.queue_frames, lease_id)
         self.clients.add(client)
         self.connections_total += 1
@@ -406,9 +412,11 @@ class TelemetryHub:
 
     def _handle(self, client: _Client, text: str) -> str | None:
         """Apply one client message; returns an ``error`` frame or ``None``."""
+        if json_depth(text) > MAX_JSON_DEPTH:
+            return _error(f"JSON nested deeper than {MAX_JSON_DEPTH} levels")
         try:
             raw = json.loads(text)
-        except ValueError as exc:
+        except (ValueError, RecursionError) as exc:
             return _error(f"malformed JSON: {exc}")
         if not isinstance(raw, dict):
             return _error("a message must be a JSON object with a 'type'")
@@ -429,7 +437,13 @@ class TelemetryHub:
             return None
         if self.security is not None:
             security = self.security
-            refused: str | None = security.ws_command_error(client.ws, msg.type, client.lease_id)
+            peer = client.ws.client
+            refused: str | None = security.ws_command_error(
+                msg.type,
+                client_host=peer.host if peer is not None else None,
+                origin=client.ws.headers.get("origin"),
+                lease_id=client.lease_id,
+            )
             if refused is not None:
                 return _error(refused)
         console = self.console
