@@ -1,8 +1,15 @@
 """The viser 3D view of the hand: three tendon-driven fingers closing on the grasped object.
 
-``HandScene`` owns a ``viser.ViserServer`` on its own port (viser runs its own thread and
-event loop). Its nodes are created once, at ``start()``; ``update(sample, ...)`` only moves
-the nine joint frames and rescales/recolours the object, so it is cheap enough to call at
+``HandScene`` owns a ``viser.ViserServer`` (viser runs its own thread and event loop). In the
+console it listens **internally**: on 127.0.0.1, on the first free port of the Fetch
+standard's "bad ports" (:data:`BROWSER_BLOCKED_PORTS`), which no browser connects to over
+http or ws whatever a page's DNS says. Browsers reach the view only through the gate of
+:mod:`server.scene_gate` (Host, Origin, token, message filter) on the public 3D-view port.
+viser's share-URL handlers (a public tunnel through share.viser.studio) are replaced on the
+instance by a refusal that logs (:attr:`HandScene.share_url_refusals` counts them).
+
+Its nodes are created once, at ``start()``; ``update(sample, ...)`` only moves the nine joint
+frames and rescales/recolours the object, so it is cheap enough to call at
 30-60 Hz. ``SceneFeeder`` is the daemon thread that calls ``update`` from the latest
 telemetry sample, so the control thread never touches viser.
 
@@ -36,6 +43,7 @@ import viser
 from controller.plant import HandModel
 
 __all__ = [
+    "BROWSER_BLOCKED_PORTS",
     "OBJECT_KINDS",
     "HandGeometry",
     "HandScene",
@@ -239,6 +247,14 @@ class _Nodes:
     contact_rad: float = field(default=math.nan)
 
 
+BROWSER_BLOCKED_PORTS = (
+    1719, 1720, 1723, 2049, 3659, 4045, 4190, 5060, 5061, 6000, 6566,
+    6665, 6666, 6667, 6668, 6669, 6679, 6697, 10080,
+)  # fmt: skip
+"""The unprivileged ports of https://fetch.spec.whatwg.org/#port-blocking: a browser refuses
+to fetch or open a websocket to them (Chromium: ``ERR_UNSAFE_PORT``), so no web page can
+reach a server listening there, DNS rebinding or not. Only local programs can."""
+
 _DEFAULT_HAND = HandModel()
 _DEFAULT_GEOMETRY = HandGeometry()
 
@@ -249,9 +265,10 @@ class HandScene:
     Parameters
     ----------
     host : str
-        Interface viser binds to; the page embedding it must reach this host name.
-    port : int
-        viser's HTTP/websocket port (0 = any free port; see ``port`` after ``start``).
+        Interface viser binds to (the console: 127.0.0.1, behind :mod:`server.scene_gate`).
+    port : int or None
+        viser's HTTP/websocket port; ``None`` (the default): the first free one of
+        :data:`BROWSER_BLOCKED_PORTS`; 0: any free port (see ``port`` after ``start``).
     hand : HandModel
         The hand's model; its pulley radius turns grip (N·mm) into tendon tension (N).
     geometry : HandGeometry
@@ -265,14 +282,14 @@ class HandScene:
     def __init__(
         self,
         host: str = "127.0.0.1",
-        port: int = 8080,
+        port: int | None = None,
         *,
         hand: HandModel = _DEFAULT_HAND,
         geometry: HandGeometry = _DEFAULT_GEOMETRY,
         full_scale_grip_nmm: float = 200.0,
     ) -> None:
-        if not isinstance(port, int) or not 0 <= port <= 65535:
-            raise ValueError(f"port must be an int in 0..65535, got {port!r}")
+        if port is not None and (not isinstance(port, int) or not 0 <= port <= 65535):
+            raise ValueError(f"port must be None or an int in 0..65535, got {port!r}")
         _validate_positive("full_scale_grip_nmm", full_scale_grip_nmm)
         self._host = host
         self._requested_port = port
@@ -282,6 +299,7 @@ class HandScene:
         self._lock = threading.Lock()
         self._server: viser.ViserServer | None = None
         self._nodes: _Nodes | None = None
+        self._share_refusals = 0
 
     # -- lifecycle --------------------------------------------------------------------
 
@@ -291,25 +309,26 @@ class HandScene:
         Raises
         ------
         ScenePortInUseError
-            If the port is taken (an ``OSError`` with ``errno.EADDRINUSE``).
+            If the port is taken (with ``port=None``: every browser-blocked port is), an
+            ``OSError`` with ``errno.EADDRINUSE``.
         """
         with self._lock:
             if self._server is not None:
                 return
-            _check_port_free(self._host, self._requested_port)
-            with _quiet_rich():
-                server = viser.ViserServer(
-                    host=self._host, port=self._requested_port, label="myohand", verbose=False
-                )
-            bound = server.get_port()
-            if self._requested_port != 0 and bound != self._requested_port:
-                # Lost a race for the port after the probe: viser moved on to the next one.
-                with _quiet_rich():
-                    server.stop()
-                raise ScenePortInUseError(
-                    errno.EADDRINUSE,
-                    f"viser port {self._host}:{self._requested_port} is already in use",
-                )
+            candidates = (
+                BROWSER_BLOCKED_PORTS if self._requested_port is None else (self._requested_port,)
+            )
+            server: viser.ViserServer | None = None
+            for candidate in candidates:
+                server = self._start_on(candidate, last=candidate == candidates[-1])
+                if server is not None:
+                    break
+            assert server is not None
+            # The share URL (a public tunnel to this scene) is never opened: viser's
+            # ShareUrlRequest/ShareUrlDisconnect handlers look these up on the instance when
+            # a message arrives, so replacing them there disarms the handlers.
+            setattr(server, "request_share_url", self._refuse_share_url)  # noqa: B010
+            setattr(server, "disconnect_share_url", self._refuse_share_disconnect)  # noqa: B010
             try:
                 self._nodes = self._build(server)
             except BaseException:
@@ -317,7 +336,44 @@ class HandScene:
                     server.stop()
                 raise
             self._server = server
-        logger.info("viser scene serving http://%s:%d/", self._host, bound)
+            bound = server.get_port()
+        logger.info("viser scene serving http://%s:%d/ (internal)", self._host, bound)
+
+    def _start_on(self, port: int, *, last: bool) -> viser.ViserServer | None:
+        """viser on ``port``, or ``None`` if it is taken and other candidates remain."""
+        try:
+            _check_port_free(self._host, port)
+        except ScenePortInUseError:
+            if last:
+                raise
+            return None
+        with _quiet_rich():
+            server = viser.ViserServer(host=self._host, port=port, label="myohand", verbose=False)
+        bound = server.get_port()
+        if port != 0 and bound != port:
+            # Lost a race for the port after the probe: viser moved on to the next one
+            # (which may not be a blocked port).
+            with _quiet_rich():
+                server.stop()
+            if last:
+                raise ScenePortInUseError(
+                    errno.EADDRINUSE, f"viser port {self._host}:{port} is already in use"
+                )
+            return None
+        return server
+
+    def _refuse_share_url(self, verbose: bool = True) -> None:
+        self._share_refusals += 1
+        logger.warning("refused a request to open a public share URL of the 3D view")
+
+    def _refuse_share_disconnect(self) -> None:
+        self._share_refusals += 1
+        logger.warning("refused a share-URL disconnect request (no share URL is ever open)")
+
+    @property
+    def share_url_refusals(self) -> int:
+        """How many share-URL requests (open or disconnect) reached viser and were refused."""
+        return self._share_refusals
 
     def stop(self) -> None:
         """Stop viser and free the port; idempotent."""
@@ -358,8 +414,8 @@ class HandScene:
         return self._host
 
     @property
-    def port(self) -> int:
-        """The bound port while running, else the requested one."""
+    def port(self) -> int | None:
+        """The bound port while running, else the requested one (``None``: a blocked port)."""
         server = self._server
         return server.get_port() if server is not None else self._requested_port
 
