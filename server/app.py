@@ -22,7 +22,6 @@ route included after it).
 from __future__ import annotations
 
 import gc
-import importlib
 import inspect
 import logging
 import sys
@@ -58,6 +57,7 @@ from server.deps import AppContext, jsonable
 from server.metrics import install_metrics
 from server.routes import commands, controller, emg, health, state, trials
 from server.routes import scene as scene_routes
+from server.scene_service import make_scene
 from server.security import LEASE_HEADER, install_security
 from server.settings import Settings
 
@@ -76,52 +76,6 @@ class Component:
     name: str
     router: APIRouter | None = None
     service: ServiceFactory | None = None
-
-
-def make_scene(ctx: AppContext) -> Any:
-    """The viser 3D view fed from the latest sample, or ``None`` if disabled (port 0)."""
-    if ctx.settings.viser_port == 0:
-        return None
-    try:
-        scene_mod = importlib.import_module("server.scene")
-    except ModuleNotFoundError as exc:
-        if exc.name != "server.scene":
-            raise
-        logger.warning("server.scene is missing: no 3D view")
-        return None
-    return _SceneService(scene_mod, ctx)
-
-
-class _SceneService:
-    """``HandScene`` plus its ``SceneFeeder`` as one service; the feeder reads the app's
-    ``SceneSource`` (live ring or replayed trial, ``server.routes.scene``)."""
-
-    def __init__(self, scene_mod: Any, ctx: AppContext) -> None:
-        console = ctx.console
-        self.scene = scene_mod.HandScene(
-            ctx.settings.host,
-            ctx.settings.viser_port,
-            full_scale_grip_nmm=console.config.feedback.full_scale_nmm,
-        )
-
-        # The one switch between the live hand and a replayed trial (PUT /api/scene/replay);
-        # an app assembled without the scene_source component shows the live hand only.
-        source = ctx.services.get("scene_source")
-        if not isinstance(source, scene_routes.SceneSource):
-            source = scene_routes.SceneSource.for_console(console)
-        self.source = source
-        self.feeder = scene_mod.SceneFeeder(self.scene, source.latest, source.object_info)
-
-    def start(self) -> None:
-        self.scene.start()
-        self.feeder.start()
-
-    def stop(self) -> None:
-        self.feeder.stop()
-        self.scene.stop()
-
-    def stats(self) -> dict[str, object]:
-        return {"running": self.scene.running, **self.feeder.stats()}
 
 
 def make_lsl_outlet(ctx: AppContext) -> Any:

@@ -19,6 +19,10 @@ Endpoints (JSON):
 - ``DELETE /api/scene/replay``: back to the live hand (idempotent).
 - ``GET /api/scene``: ``{"mode": "live" | "replay", "trial_id", "t_s", "port"}`` (``t_s``
   the shown sample's time stamp; ``port`` the viser port, ``null`` without a 3D view).
+- ``GET /api/scene/ticket``: ``{"ticket", "expires_s"}``, a single-use ticket the page puts
+  in the 3D view's URL (``http://HOST:PORT/?ticket=T``) for the view's gate to trade for a
+  session cookie (``server.security.tickets``); needs the token when one is configured
+  (401 otherwise), 503 without a 3D view. Never cached.
 
 State changes pass the app's one gate (``server.security``), as every PUT/DELETE does.
 """
@@ -33,19 +37,21 @@ from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from fastapi import APIRouter, Depends, HTTPException, Request, status
+from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
 from controller.trials.service import TrialService
 from controller.trials.store import FINAL_STATUSES, STORED_COLUMNS, TrialNotFound, TrialRecord
-from server.deps import AppContext, ContextDep, get_service, problem_responses
+from server.deps import AppContext, ContextDep, Problem, get_service, problem_responses
 from server.routes.trials import get_trials
+from server.security.token import bearer_token
 
 __all__ = [
     "ReplayRequest",
     "ReplayTrial",
     "SceneSource",
+    "ViewTicket",
     "console_object_info",
     "load_replay_trial",
     "make_source",
@@ -340,11 +346,11 @@ class SceneState(BaseModel):
 
 
 def _port(ctx: AppContext) -> int | None:
-    """The viser port while the 3D view runs, else ``None``."""
-    scene = getattr(ctx.services.get("scene"), "scene", None)
-    if scene is None or not getattr(scene, "running", False):
+    """The 3D view's (public) port while it runs, else ``None``."""
+    service = ctx.services.get("scene")
+    if service is None or not getattr(service, "running", False):
         return None
-    port = getattr(scene, "port", None)
+    port = getattr(service, "port", None)
     return int(port) if isinstance(port, int) else None
 
 
@@ -356,6 +362,45 @@ def _answer(ctx: AppContext, source: SceneSource) -> SceneState:
 def get_scene(ctx: ContextDep, source: Source) -> SceneState:
     """What the 3D view shows: ``live`` or ``replay`` (trial and sample time), and its port."""
     return _answer(ctx, source)
+
+
+class ViewTicket(BaseModel):
+    """A single-use ticket for the 3D view (``GET /api/scene/ticket``)."""
+
+    ticket: str
+    expires_s: float
+
+
+@router.get(
+    "/ticket",
+    response_model=ViewTicket,
+    responses={401: {"model": Problem, "description": "the token is missing or wrong"}},
+)
+def get_ticket(request: Request, response: Response, ctx: ContextDep) -> ViewTicket:
+    """A ticket the page trades, in the 3D view's URL, for the view's session cookie.
+
+    Checked here too (not only by the app's gate, which may let reads pass): a ticket is a
+    session of the live view, so it needs the token when one is configured.
+    """
+    security = ctx.security
+    token_required = bool(ctx.settings.token) or bool(
+        getattr(getattr(security, "policy", None), "token_required", False)
+    )
+    if token_required:
+        presented = bearer_token(request.headers.get("authorization"))
+        ok = security.token_ok(presented) if security is not None else False
+        if not ok:
+            raise HTTPException(
+                status.HTTP_401_UNAUTHORIZED,
+                "a 3D-view ticket needs 'Authorization: Bearer <token>'",
+                headers={"WWW-Authenticate": "Bearer"},
+            )
+    service = get_service(ctx, "scene")
+    tickets = getattr(service, "tickets", None)
+    if tickets is None:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "the 3D view is not running")
+    response.headers["Cache-Control"] = "no-store"
+    return ViewTicket(ticket=tickets.issue(), expires_s=tickets.ticket_ttl_s)
 
 
 @router.put("/replay", response_model=SceneState, responses=problem_responses(404, 409, 422))

@@ -1,0 +1,147 @@
+"""The 3D view as one service of the app: the internal viser scene, its feeder and its gate.
+
+``make_scene`` is the ``scene`` component's factory (``server.app.COMPONENTS``). The service
+starts, in order, the viser scene on 127.0.0.1 at a browser-blocked port
+(:class:`server.scene.HandScene`), the gate on the public 3D-view port
+(:class:`server.scene_gate.ViewGate`, with the console's Host/Origin policy and, when a
+token is configured, view sessions from tickets), then the feeder; it stops them in
+reverse and frees both ports.
+
+The view's tickets (``GET /api/scene/ticket``) come from :attr:`SceneService.tickets`: the
+``Security`` object's ``view_tickets`` when it has one, else the service's own store.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+from typing import Any
+
+from server.deps import AppContext
+from server.routes import scene as scene_routes
+from server.security.hosts import HostPolicy
+from server.security.tickets import ViewTickets
+
+__all__ = ["SceneService", "make_scene"]
+
+logger = logging.getLogger(__name__)
+
+INTERNAL_HOST = "127.0.0.1"
+"""Where viser listens: this machine only (and a browser-blocked port)."""
+
+
+def make_scene(ctx: AppContext) -> SceneService | None:
+    """The viser 3D view fed from the latest sample, or ``None`` if disabled (port 0)."""
+    if ctx.settings.viser_port == 0:
+        return None
+    try:
+        scene_mod = importlib.import_module("server.scene")
+        gate_mod = importlib.import_module("server.scene_gate")
+    except ModuleNotFoundError as exc:
+        if exc.name not in ("server.scene", "server.scene_gate", "viser"):
+            raise
+        logger.warning("%s is missing: no 3D view", exc.name)
+        return None
+    return SceneService(scene_mod, gate_mod, ctx)
+
+
+def host_policy(ctx: AppContext) -> HostPolicy:
+    """The console's :class:`HostPolicy` (``ctx.security.hosts``), or one built from the
+    settings the same way when the app has no ``Security``."""
+    hosts = getattr(ctx.security, "hosts", None)
+    if isinstance(hosts, HostPolicy):
+        return hosts
+    settings = ctx.settings
+    return HostPolicy.build(
+        bind_host=settings.host,
+        ports=(settings.port, settings.viser_port),
+        allowed_hosts=getattr(settings, "allowed_hosts", ()) or (),
+        allowed_origins=getattr(settings, "allowed_origins", ()) or (),
+    )
+
+
+class SceneService:
+    """``HandScene`` + ``ViewGate`` + ``SceneFeeder``; the feeder reads the app's
+    ``SceneSource`` (live ring or replayed trial, ``server.routes.scene``)."""
+
+    def __init__(self, scene_mod: Any, gate_mod: Any, ctx: AppContext) -> None:
+        console = ctx.console
+        settings = ctx.settings
+        self._gate_mod = gate_mod
+        self._settings = settings
+        self._security = ctx.security
+        self.scene = scene_mod.HandScene(
+            INTERNAL_HOST, None, full_scale_grip_nmm=console.config.feedback.full_scale_nmm
+        )
+        tickets = getattr(ctx.security, "view_tickets", None)
+        self.tickets: ViewTickets = tickets if isinstance(tickets, ViewTickets) else ViewTickets()
+        self.hosts = host_policy(ctx)
+        extra = tuple(o for o in self.hosts.extra_origins if o != "*")
+        self.frame_ancestors = tuple(
+            dict.fromkeys((*self.hosts.origins_for_port(settings.port), *extra))
+        )
+        self.gate: Any = None
+
+        # The one switch between the live hand and a replayed trial (PUT /api/scene/replay);
+        # an app assembled without the scene_source component shows the live hand only.
+        source = ctx.services.get("scene_source")
+        if not isinstance(source, scene_routes.SceneSource):
+            source = scene_routes.SceneSource.for_console(console)
+        self.source = source
+        self.feeder = scene_mod.SceneFeeder(self.scene, source.latest, source.object_info)
+
+    def token_required(self) -> bool:
+        """Whether the view needs a session: a token is configured (fails closed: the
+        settings' token counts when the app's ``Security`` says nothing)."""
+        policy = getattr(self._security, "policy", None)
+        required = getattr(policy, "token_required", None)
+        if isinstance(required, bool):
+            return required or bool(self._settings.token)
+        return bool(self._settings.token)
+
+    def start(self) -> None:
+        self.scene.start()
+        try:
+            app = self._gate_mod.ViewGateApp(
+                upstream_port=self.scene.port,
+                hosts=self.hosts,
+                frame_ancestors=self.frame_ancestors,
+                token_required=self.token_required,
+                tickets=self.tickets,
+            )
+            self.gate = self._gate_mod.ViewGate(app, self._settings.host, self._settings.viser_port)
+            self.gate.start()
+        except BaseException:
+            self.gate = None
+            self.scene.stop()
+            raise
+        self.feeder.start()
+
+    def stop(self) -> None:
+        self.feeder.stop()
+        gate, self.gate = self.gate, None
+        if gate is not None:
+            gate.stop()
+        self.scene.stop()
+
+    @property
+    def running(self) -> bool:
+        """Whether the scene and its gate are up."""
+        return bool(self.scene.running and self.gate is not None and self.gate.running)
+
+    @property
+    def port(self) -> int | None:
+        """The public 3D-view port (the gate's) while running, else ``None``."""
+        gate = self.gate
+        return int(gate.port) if gate is not None and self.running else None
+
+    def stats(self) -> dict[str, object]:
+        gate = self.gate
+        return {
+            "running": self.running,
+            **self.feeder.stats(),
+            "port": self.port,
+            "internal_port": self.scene.port if self.scene.running else None,
+            "token_required": self.token_required(),
+            "gate": gate.stats() if gate is not None else None,
+        }
