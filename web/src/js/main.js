@@ -1,7 +1,7 @@
 // The operator console: wires the telemetry socket, the charts, the gauge, the operator's
 // controls and the panels to the server's API (DESIGN.md §7).
 
-import { ApiError, OperatorLease, getJson, postJson, putJson, setToken } from "./api.js";
+import { ApiError, OperatorLease, getJson, getToken, postJson, putJson, setToken } from "./api.js";
 import { CHART_COLUMNS, TelemetryCharts } from "./charts.js";
 import { ControllerPanel } from "./design.js";
 import { FeedbackGauge, FeedbackTone, StepQuantiser } from "./gauge.js";
@@ -426,13 +426,25 @@ class Console {
     this.viserPort = port;
     const panel = document.querySelector(".panel-viser");
     panel.hidden = port === null;
+    const frame = $("viser-frame");
     if (port === null) {
-      $("viser-frame").removeAttribute("src");
+      frame.removeAttribute("src");
       return;
     }
     const url = `${location.protocol}//${location.hostname}:${port}/`;
-    $("viser-frame").src = url;
-    $("viser-link").href = url;
+    $("viser-link").href = url; // works once the frame holds the view's session cookie
+    if (!getToken()) {
+      frame.src = url;
+      return;
+    }
+    // With a token the view's gate wants a session: the frame's URL carries a single-use,
+    // 30 s ticket (never the token), which the gate trades for an HttpOnly cookie.
+    getJson("/api/scene/ticket")
+      .then(({ ticket }) => {
+        if (this.viserPort !== port) return; // the port changed meanwhile
+        frame.src = `${url}?ticket=${encodeURIComponent(ticket)}`;
+      })
+      .catch((err) => this.showCommandError(`3D view: ${err.message}`));
   }
 
   /**
