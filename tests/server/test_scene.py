@@ -1,5 +1,6 @@
 """The viser scene: page served and port freed, poses from theta, object squeeze and colour,
-the feeder thread."""
+the feeder thread; viser on a browser-blocked port with its share URL refused, and the 3D
+view's gate (``server.scene_gate``) started and stopped around it."""
 
 from __future__ import annotations
 
@@ -16,7 +17,16 @@ import pytest
 import viser
 from scipy.spatial.transform import Rotation
 
-from server.scene import HandGeometry, HandScene, SceneFeeder, ScenePortInUseError
+from server.scene import (
+    BROWSER_BLOCKED_PORTS,
+    HandGeometry,
+    HandScene,
+    SceneFeeder,
+    ScenePortInUseError,
+)
+from server.scene_gate import ViewGate, ViewGateApp, client_message_allowed
+from server.security.hosts import HostPolicy
+from server.security.tickets import ViewTickets
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -112,6 +122,119 @@ def test_page_is_served_while_running_and_port_is_freed_after_stop() -> None:
         httpx.get(f"http://127.0.0.1:{port}/", timeout=2.0)
 
 
+def test_by_default_viser_takes_a_free_browser_blocked_port_on_loopback() -> None:
+    first, second = HandScene(), HandScene()
+    with first, second:
+        assert first.host == "127.0.0.1"
+        assert first.port in BROWSER_BLOCKED_PORTS and second.port in BROWSER_BLOCKED_PORTS
+        assert first.port != second.port  # the first one taken: the next free one
+        assert httpx.get(f"http://127.0.0.1:{second.port}/", timeout=10).status_code == 200
+        ports = (first.port, second.port)
+    assert all(can_bind(p) for p in ports if p is not None)
+
+
+def test_the_share_url_is_refused_even_when_asked_over_the_wire(scene: HandScene) -> None:
+    import msgspec
+    from websockets.sync.client import connect
+
+    server = scene.server
+    assert server is not None
+    before = scene.share_url_refusals
+    assert server.request_share_url() is None
+    server.disconnect_share_url()
+    assert scene.share_url_refusals == before + 2
+    # What viser's handlers do with a client's ShareUrlRequest: the instance's method, now the
+    # refusal (no tunnel to share.viser.studio is ever opened).
+    with connect(
+        f"ws://127.0.0.1:{scene.port}/",
+        subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+        compression=None,
+        max_size=None,
+    ) as ws:
+        ws.send(msgspec.msgpack.encode({"type": "ShareUrlRequest"}))
+        deadline = time.monotonic() + 10
+        while scene.share_url_refusals < before + 3:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+
+
+def test_the_gate_serves_the_view_and_frees_its_port_at_stop(scene: HandScene) -> None:
+    from websockets.sync.client import connect
+
+    assert scene.port is not None
+    port = free_port()
+    hosts = HostPolicy.build(bind_host="127.0.0.1", ports=(8000, port))
+    app = ViewGateApp(
+        upstream_port=scene.port,
+        hosts=hosts,
+        frame_ancestors=hosts.origins_for_port(8000),
+        token_required=lambda: False,
+        tickets=ViewTickets(),
+    )
+    gate = ViewGate(app, "127.0.0.1", port)
+    threads = set(threading.enumerate())
+    gate.start()
+    gate.start()  # idempotent
+    try:
+        assert gate.running and not can_bind(port)
+        page = httpx.get(f"http://127.0.0.1:{port}/", timeout=10)
+        assert page.status_code == 200 and "<title>Viser</title>" in page.text
+        assert "frame-ancestors http://127.0.0.1:8000" in page.headers["content-security-policy"]
+        assert httpx.get(f"http://127.0.0.1:{port}/", headers={"Host": "evil"}).status_code == 421
+        # A viewer stays connected through stop(): the gate closes it and still frees the port.
+        ws = connect(
+            f"ws://127.0.0.1:{port}/",
+            subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+            compression=None,
+            max_size=None,
+        )
+        assert ws.recv(timeout=10)
+    finally:
+        started = time.monotonic()
+        gate.stop()
+        stop_s = time.monotonic() - started
+    gate.stop()  # idempotent
+    assert not gate.running and can_bind(port) and stop_s < 5.0
+    with pytest.raises(httpx.ConnectError):
+        httpx.get(f"http://127.0.0.1:{port}/", timeout=2.0)
+    ws.close()
+    deadline = time.monotonic() + 5
+    while {t for t in threading.enumerate() if t.name == "myohand-view-gate"} - threads:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+
+
+def test_the_gate_lets_camera_poses_through_and_nothing_else() -> None:
+    import msgspec
+
+    camera = {
+        "type": "ViewerCameraMessage",
+        "wxyz": [1.0, 0.0, 0.0, 0.0],
+        "position": [0.2, -0.26, 0.2],
+        "fov": 1.0,
+        "near": 0.01,
+        "far": 100.0,
+        "image_height": 480,
+        "image_width": 640,
+        "look_at": [0.0, 0.0, 0.05],
+        "up_direction": [0.0, 0.0, 1.0],
+    }
+    assert client_message_allowed(msgspec.msgpack.encode(camera)) is None
+    refused = {
+        "GuiUpdateMessage": {"type": "GuiUpdateMessage", "uuid": "x", "updates": {"value": 1}},
+        "ShareUrlRequest": {"type": "ShareUrlRequest"},
+        "ShareUrlDisconnect": {"type": "ShareUrlDisconnect"},
+        "FileTransferPart": {"type": "FileTransferPart"},
+        "GetRenderResponseMessage": {"type": "GetRenderResponseMessage"},
+        "malformed ViewerCameraMessage": {**camera, "fov": "wide"},
+    }
+    for why, message in refused.items():
+        assert client_message_allowed(msgspec.msgpack.encode(message)) == why
+    assert client_message_allowed(msgspec.msgpack.encode({**camera, "extra": 1})) is not None
+    assert client_message_allowed(b"\xc1") == "malformed"
+    assert client_message_allowed(msgspec.msgpack.encode([1, 2])) == "malformed"
+
+
 def test_a_taken_port_raises_a_clear_oserror() -> None:
     with socket.socket() as blocker:
         blocker.bind(("127.0.0.1", 0))
@@ -129,6 +252,7 @@ def test_a_taken_port_raises_a_clear_oserror() -> None:
 def test_construction_validates_and_opens_nothing() -> None:
     with pytest.raises(ValueError, match="port"):
         HandScene(port=70000)
+    assert HandScene().port is None  # a browser-blocked port, chosen at start
     with pytest.raises(ValueError, match="full_scale_grip_nmm"):
         HandScene(full_scale_grip_nmm=0.0)
     with pytest.raises(ValueError, match="flex_gain"):
