@@ -10,7 +10,10 @@ Include with ``app.include_router(server.routes.emg.router)`` (the paths carry t
 
 - ``GET /api/emg/sources``: the kinds with their URL syntax, and the active source;
 - ``PUT /api/emg/source`` ``{"url": "lsl:MyEMG"}``: switch (422 bad URL or cannot open,
-  409 while a calibration records);
+  409 while a calibration records). The URL first passes the API's rules
+  (:class:`~controller.devices.emg.factory.ApiUrlPolicy` from the app's settings: script files
+  only from ``emg_script_dir``, serial devices only, no BrainFlow file or network parameters),
+  here in the server's process before it reaches the loop's (422 naming ``url``);
 - ``POST /api/emg/calibration/start`` ``{"phase": "rest"|"max", "duration_s": 2..5}``: 202,
   records the envelope (the page says "relax" / "squeeze"); 409 if the source is not raw EMG
   or a recording runs;
@@ -31,6 +34,7 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, HTTPException, Request, status
 from pydantic import BaseModel, ConfigDict, Field
 
+from controller.devices.emg.factory import ApiUrlPolicy
 from controller.devices.emg.manager import (
     MAX_DURATION_S,
     MIN_DURATION_S,
@@ -68,6 +72,18 @@ def get_manager(request: Request) -> EmgService:
     return manager
 
 
+def get_url_policy(request: Request) -> ApiUrlPolicy:
+    """The rules for client URLs: ``app.state.emg_url_policy`` if an app set one, else from
+    ``app.state.settings``; an app with neither gets the strictest (no scripts, devices only)."""
+    policy = getattr(request.app.state, "emg_url_policy", None)
+    if isinstance(policy, ApiUrlPolicy):
+        return policy
+    settings = getattr(request.app.state, "settings", None)
+    if settings is not None:
+        return ApiUrlPolicy.from_settings(settings)
+    return ApiUrlPolicy(script_dir=None)
+
+
 def _call(fn: Any, *args: Any, field: str | None = None) -> dict[str, Any]:
     try:
         result: dict[str, Any] = fn(*args)
@@ -87,7 +103,12 @@ def list_sources(request: Request) -> dict[str, Any]:
 @router.put("/source", summary="Switch the EMG source", responses=_CHANGE)
 def set_source(body: SourceRequest, request: Request) -> dict[str, Any]:
     """Switch the EMG source; the loop keeps running on the old one if this fails."""
-    return _call(get_manager(request).set_source, body.url, field="url")
+    manager = get_manager(request)
+    try:
+        url = get_url_policy(request).check(body.url)
+    except ValueError as exc:
+        raise unprocessable(str(exc), "url") from exc
+    return _call(manager.set_source, url, field="url")
 
 
 @router.get("/calibration", summary="State of the EMG calibration")

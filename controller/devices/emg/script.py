@@ -4,7 +4,13 @@
 (the trial document's ``emg: {"kind": "steps", ...}``); time runs from ``start_s`` (by
 default the first ``poll``). A script file (``script:FILE.json`` in the factory) is either the
 list of steps, or an object ``{"steps": [[t_s, E], ...], "loop_s": 10.0}`` (``kind: "steps"``
-allowed, so a trial document's ``emg`` object works as is).
+allowed, so a trial document's ``emg`` object works as is). A profile has at most
+:data:`MAX_STEPS` steps; a file at most :data:`MAX_SCRIPT_BYTES` bytes, and must be a regular
+file (a FIFO or a device is refused rather than read).
+
+The errors of :meth:`ScriptedEmg.from_file` never quote the file: they say where (line and
+column, ``steps[3]``) and what is wrong, not what the file holds, so that an error shown to a
+client (``PUT /api/emg/source``) cannot be used to read a file.
 
 :func:`synthetic_emg` makes raw EMG for tests and feeders: zero-mean Gaussian noise whose RMS
 follows the same kind of step profile, optionally with mains hum.
@@ -14,6 +20,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import stat
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -25,15 +33,30 @@ from controller.devices.base import EmgReading
 
 FloatArray = NDArray[np.float64]
 
+MAX_STEPS = 10_000
+"""Most steps in one EMG profile (a script file, a trial document's ``emg.steps``)."""
 
-def validate_steps(steps: object, *, level_cap: float = DEFAULT_LEVEL_CAP) -> FloatArray:
+MAX_SCRIPT_BYTES = 1 << 20
+"""Largest script file read, bytes (10 000 steps take about 250 kB)."""
+
+
+def validate_steps(
+    steps: object, *, level_cap: float = DEFAULT_LEVEL_CAP, quote: bool = True
+) -> FloatArray:
     """Check a step profile and return it as an array of shape (n, 2).
 
     Raises ``ValueError`` naming the offending step: each must be ``[t_s, E]`` with finite
-    ``t_s >= 0`` strictly increasing and ``0 <= E <= level_cap``.
+    ``t_s >= 0`` strictly increasing and ``0 <= E <= level_cap``; at most :data:`MAX_STEPS`.
+    ``quote=False`` leaves the offending values out of the message (a file's content).
     """
     if not isinstance(steps, Sequence) or isinstance(steps, str | bytes) or not steps:
         raise ValueError("steps must be a non-empty list of [t_s, E] pairs")
+    if len(steps) > MAX_STEPS:
+        raise ValueError(f"steps: at most {MAX_STEPS} steps, got {len(steps)}")
+
+    def got(value: object) -> str:
+        return f", got {value!r}" if quote else ""
+
     out = np.empty((len(steps), 2))
     for i, step in enumerate(steps):
         if (
@@ -42,16 +65,82 @@ def validate_steps(steps: object, *, level_cap: float = DEFAULT_LEVEL_CAP) -> Fl
             or len(step) != 2
             or any(isinstance(v, bool) or not isinstance(v, int | float) for v in step)
         ):
-            raise ValueError(f"steps[{i}] must be a pair of numbers [t_s, E], got {step!r}")
+            raise ValueError(f"steps[{i}] must be a pair of numbers [t_s, E]{got(step)}")
         t_s, level = float(step[0]), float(step[1])
         if not (math.isfinite(t_s) and t_s >= 0.0):
-            raise ValueError(f"steps[{i}]: t_s must be finite and >= 0, got {t_s}")
+            raise ValueError(f"steps[{i}]: t_s must be finite and >= 0{got(t_s)}")
         if i and t_s <= out[i - 1, 0]:
-            raise ValueError(f"steps[{i}]: t_s {t_s} must be after the previous step's")
+            raise ValueError(f"steps[{i}]: t_s must be after the previous step's{got(t_s)}")
         if not (math.isfinite(level) and 0.0 <= level <= level_cap):
-            raise ValueError(f"steps[{i}]: E must be between 0 and {level_cap}, got {level}")
+            raise ValueError(f"steps[{i}]: E must be between 0 and {level_cap}{got(level)}")
         out[i] = t_s, level
     return out
+
+
+def read_script_text(path: str | Path, *, max_bytes: int = MAX_SCRIPT_BYTES) -> str:
+    """The text of a script file: a regular file of at most ``max_bytes``, UTF-8.
+
+    Opened without blocking (a FIFO would wait for a writer), checked to be a regular file
+    before anything is read, read up to ``max_bytes + 1``. Raises ``ValueError`` saying what
+    is wrong, never quoting the content.
+    """
+    label = repr(str(path))
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError as exc:
+        raise ValueError(f"cannot read EMG script {label}: {exc.strerror}") from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ValueError(f"EMG script {label} is not a regular file")
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            data = f.read(max_bytes + 1)
+    except OSError as exc:
+        raise ValueError(f"cannot read EMG script {label}: {exc.strerror}") from None
+    finally:
+        os.close(fd)
+    if len(data) > max_bytes:
+        raise ValueError(f"EMG script {label} is larger than {max_bytes} bytes")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ValueError(f"EMG script {label} is not UTF-8 text") from None
+
+
+def parse_script(text: str, *, label: str = "the EMG script") -> tuple[FloatArray, float | None]:
+    """``(steps, loop_s)`` of a script's JSON text; ``ValueError`` that never quotes it."""
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(
+            f"{label} is not valid JSON (line {exc.lineno}, column {exc.colno})"
+        ) from None
+    except RecursionError:
+        raise ValueError(f"{label} is nested too deeply") from None
+    if isinstance(doc, list):
+        steps: object = doc
+        loop_s = None
+    elif isinstance(doc, dict):
+        if set(doc) - {"kind", "steps", "loop_s"}:
+            raise ValueError(f"{label} has unknown fields; allowed: kind, steps, loop_s")
+        if doc.get("kind", "steps") != "steps":
+            raise ValueError(f"{label}: kind must be 'steps'")
+        if "steps" not in doc:
+            raise ValueError(f"{label} has no 'steps'")
+        steps, loop_s = doc["steps"], doc.get("loop_s")
+        if loop_s is not None and (isinstance(loop_s, bool) or not isinstance(loop_s, int | float)):
+            raise ValueError(f"{label}: loop_s must be a number")
+    else:
+        raise ValueError(f"{label} must be a list of steps or an object with 'steps'")
+    try:
+        profile = validate_steps(steps, quote=False)
+    except ValueError as exc:
+        raise ValueError(f"{label}: {exc}") from None
+    if loop_s is not None:
+        loop_s = float(loop_s)
+        if not (math.isfinite(loop_s) and loop_s > profile[-1, 0]):
+            raise ValueError(f"{label}: loop_s must be finite and longer than the last step")
+    return profile, loop_s
 
 
 def level_at(steps: FloatArray, t_s: float) -> float:
@@ -95,28 +184,14 @@ class ScriptedEmg:
 
     @classmethod
     def from_file(cls, path: str | Path) -> ScriptedEmg:
-        """Load a script file (a list of steps, or ``{"steps": ..., "loop_s": ...}``)."""
-        try:
-            doc = json.loads(Path(path).read_text())
-        except OSError as exc:
-            raise ValueError(f"cannot read EMG script {str(path)!r}: {exc.strerror}") from exc
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"EMG script {str(path)!r} is not valid JSON: {exc}") from exc
-        if isinstance(doc, list):
-            return cls(doc)
-        if not isinstance(doc, dict):
-            raise ValueError("an EMG script must be a list of steps or an object with 'steps'")
-        unknown = set(doc) - {"kind", "steps", "loop_s"}
-        if unknown:
-            raise ValueError(f"unknown field(s) in EMG script: {', '.join(sorted(unknown))}")
-        if doc.get("kind", "steps") != "steps":
-            raise ValueError(f"EMG script kind must be 'steps', got {doc['kind']!r}")
-        if "steps" not in doc:
-            raise ValueError("EMG script has no 'steps'")
-        loop_s = doc.get("loop_s")
-        if loop_s is not None and (isinstance(loop_s, bool) or not isinstance(loop_s, int | float)):
-            raise ValueError("loop_s must be a number")
-        return cls(doc["steps"], loop_s=loop_s)
+        """Load a script file (a list of steps, or ``{"steps": ..., "loop_s": ...}``).
+
+        ``ValueError`` (unreadable, not a regular file, too large, not JSON, not a script)
+        says where and why, never what the file holds (see the module docstring).
+        """
+        text = read_script_text(path)
+        steps, loop_s = parse_script(text, label=f"EMG script {str(path)!r}")
+        return cls(steps.tolist(), loop_s=loop_s)
 
     def open(self) -> None:
         """Nothing to open; present for the protocol."""

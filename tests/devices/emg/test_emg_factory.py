@@ -83,7 +83,7 @@ def test_script_file_errors(tmp_path: Path) -> None:
         ("{", "not valid JSON"),
         (json.dumps({"steps": [[0, 0.5]], "speed": 2}), "unknown field"),
         (json.dumps({"kind": "ramp", "steps": [[0, 0.5]]}), "kind must be 'steps'"),
-        (json.dumps([[1, 0.5], [0.5, 1.0]]), r"steps\[1\]: t_s 0.5 must be after"),
+        (json.dumps([[1, 0.5], [0.5, 1.0]]), r"steps\[1\]: t_s must be after"),
         (json.dumps([[0, 3.0]]), r"steps\[0\]: E must be between 0 and 2"),
         (json.dumps([[0]]), r"steps\[0\] must be a pair"),
     ):

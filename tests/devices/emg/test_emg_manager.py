@@ -12,7 +12,7 @@ from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from controller.core.emg import EmgFilterParams, EmgProcessor
-from controller.devices.emg.factory import make_emg_source
+from controller.devices.emg.factory import ApiUrlPolicy, make_emg_source
 from controller.devices.emg.manager import EmgConflictError, EmgManager
 from controller.devices.emg.script import synthetic_emg
 from controller.devices.emg.serial_emg import SerialEmg, format_line
@@ -22,13 +22,14 @@ RATE = 1000.0
 
 
 class LoopFactory:
-    """``loop`` -> a raw SerialEmg over pyserial's loop:// (the test writes its lines)."""
+    """``loop`` (or ``serial://loop://``) -> a raw SerialEmg over pyserial's loop:// (the test
+    writes its lines)."""
 
     def __init__(self) -> None:
         self.port: serial.SerialBase | None = None
 
     def __call__(self, url: str):
-        if url != "loop":
+        if url not in ("loop", "serial://loop://"):
             return make_emg_source(url)
         port = serial.serial_for_url("loop://", timeout=0.05)
         self.port = port
@@ -146,6 +147,8 @@ def client(manager) -> Iterator[tuple[TestClient, LoopFactory]]:
     app = FastAPI()
     app.include_router(router)
     app.state.emg_manager = manager[0]
+    # the API's URL rules, with pyserial URLs allowed (the test's loop://)
+    app.state.emg_url_policy = ApiUrlPolicy(script_dir=None, allow_url_handlers=True)
     with TestClient(app) as c:
         yield c, manager[1]
 
@@ -165,7 +168,7 @@ def test_routes(client) -> None:
     r = c.post("/api/emg/calibration/start", json={"phase": "rest", "duration_s": 2})
     assert r.status_code == 409 and "raw EMG" in r.json()["detail"]
 
-    assert c.put("/api/emg/source", json={"url": "loop"}).json()["kind"] == "serial"
+    assert c.put("/api/emg/source", json={"url": "serial://loop://"}).json()["kind"] == "serial"
     for bad in ({"phase": "nap"}, {"phase": "rest", "duration_s": 9}, {"phase": "max", "s": 1}):
         assert c.post("/api/emg/calibration/start", json=bad).status_code == 422
     assert c.post("/api/emg/calibration/apply").status_code == 409
