@@ -36,6 +36,13 @@ from controller.plant.true_plant import (
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 
+MAX_EMG_STEPS = 10_000
+"""Most steps in ``emg.steps`` (the same bound as a script file's,
+``controller.devices.emg.script.MAX_STEPS``)."""
+
+MAX_NAME_CHARS = 200
+"""Longest trial ``name``."""
+
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -88,7 +95,7 @@ class EmgSpec(_Model):
 
     kind: Literal["steps"] = "steps"
     steps: list[tuple[FiniteFloat, FiniteFloat]] = Field(
-        default_factory=lambda: [(0.0, 0.0)], min_length=1
+        default_factory=lambda: [(0.0, 0.0)], min_length=1, max_length=MAX_EMG_STEPS
     )
 
     @field_validator("steps")
@@ -166,7 +173,7 @@ class Scenario(_Model):
     setpoint: SetpointSpec = SetpointSpec()
     feedback: FeedbackSpec = FeedbackSpec()
     seed: int = 0
-    name: str = ""
+    name: str = Field(default="", max_length=MAX_NAME_CHARS)
     pace: Literal["fast", "realtime"] = "fast"
 
     @property

@@ -677,6 +677,8 @@ class LiveRun:
                     )
                     last_progress = now
                 if done and (self.n_target is None or next_seq - self.seq_start >= self.n_target):
+                    if self.steps is None:  # a recording that reached its maximum duration
+                        self._note_max_duration()
                     break
                 if self._stop.is_set():
                     break
@@ -708,6 +710,20 @@ class LiveRun:
             self._finish()
             if self.on_exit is not None:
                 self.on_exit(self.trial_id)
+
+    def _note_max_duration(self) -> None:
+        """Store why a recording ended by itself (its ``max_duration_s``, capped by the
+        server's ``max_recording_s``)."""
+        try:
+            self.store.add_event(
+                self.trial_id,
+                self.recorded / self.rate_hz,
+                "max_duration",
+                {"kind": "max_duration", "max_duration_s": self.duration_s,
+                 "message": f"the recording reached its maximum duration ({self.duration_s:g} s)"},
+            )  # fmt: skip
+        except Exception:
+            log.exception("could not store the end of recording %s", self.trial_id)
 
     def _forward(self, next_seq: int) -> int:
         """Send every new ring sample (up to the trial's end) to the writer; returns next seq."""
@@ -773,7 +789,10 @@ class LiveRun:
                 metrics = compute_metrics(self.protocol, cols)
         except Exception:
             log.exception("metrics of trial %s failed", self.trial_id)
-        if status == "done" and self.n_target is not None and self.recorded < self.n_target:
+        # A recording's Stop ends it "done" before its maximum duration; a scripted trial must
+        # have recorded all of its samples.
+        short = self.n_target is not None and self.recorded < self.n_target
+        if status == "done" and short and self.steps is not None:
             status, reason = "failed", f"recorded {self.recorded} of {self.n_target} samples"
         try:
             self.store.finish_trial(self.trial_id, status, metrics=metrics, error=reason)

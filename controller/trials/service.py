@@ -9,7 +9,14 @@ one started); both idempotent. ``loop`` is the console's running ``ControlLoop``
 
 Errors: :class:`TrialNotFound` (HTTP 404), :class:`TrialConflict` (409: a second live trial,
 no live session, deleting a running trial), ``pydantic.ValidationError`` /
-:class:`TrialRequestError` (422, naming the field).
+:class:`TrialRequestError` (422, naming the field), :class:`TrialQueueFull` (429).
+
+Bounds (:class:`TrialLimits`, from the server's settings): the document model bounds what is
+intrinsic (``duration_s`` <= 3600 s, ``rate_hz`` <= 10 kHz, names <= 200 characters, at most
+10 000 EMG steps); the service bounds what a deployment can afford: samples per trial
+(``duration_s`` x rate: the document's ``rate_hz`` for a fast trial, the loop's for a live
+one), the longest live trial or recording (a recording without ``max_duration_s`` gets the
+longest and stops by itself there), and the fast trials waiting to run.
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ import math
 import threading
 import time
 from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -55,7 +63,9 @@ that transient (and what the allocator keeps of it, per thread) near 2 MiB."""
 __all__ = [
     "RecordingRequest",
     "TrialConflict",
+    "TrialLimits",
     "TrialNotFound",
+    "TrialQueueFull",
     "TrialRequestError",
     "TrialService",
 ]
@@ -72,6 +82,34 @@ class TrialRequestError(ValueError):
         super().__init__(f"{field}: {message}")
         self.field = field
         self.message = message
+
+
+class TrialQueueFull(RuntimeError):
+    """Too many fast trials are waiting to run (HTTP 429)."""
+
+
+@dataclass(frozen=True, slots=True)
+class TrialLimits:
+    """What one deployment lets a request make the service hold or do (``None``: no bound).
+
+    The defaults are ``server.settings.Settings``' (``max_trial_samples``,
+    ``max_recording_s``, ``max_queued_trials``).
+    """
+
+    max_samples: int | None = 20_000_000
+    """Most samples in one trial (``duration_s`` x rate)."""
+    max_recording_s: float | None = 3600.0
+    """Longest live trial or recording, s; a recording without ``max_duration_s`` gets it."""
+    max_queued: int | None = 8
+    """Most fast trials waiting to run (the running one not counted)."""
+
+    @classmethod
+    def from_settings(cls, settings: Any) -> TrialLimits:
+        return cls(
+            max_samples=int(settings.max_trial_samples),
+            max_recording_s=float(settings.max_recording_s),
+            max_queued=int(settings.max_queued_trials),
+        )
 
 
 class RecordingRequest(BaseModel):
@@ -101,6 +139,8 @@ class TrialService:
         Start the fast worker in the background at :meth:`start` (compiling the simulator),
         so the first fast trial does not wait for it. Off by default: the worker then
         starts with the first fast trial, and a console that runs none never pays for it.
+    limits : TrialLimits
+        Samples per trial, the longest live trial, the fast queue (see the module docstring).
     """
 
     def __init__(
@@ -111,14 +151,17 @@ class TrialService:
         fast_mode: str = "process",
         flush_interval_s: float = 0.25,
         warm_fast_worker: bool = False,
+        limits: TrialLimits | None = None,
     ) -> None:
         self.store = store
+        self.limits = limits if limits is not None else TrialLimits()
         self.loop = loop
         self.writer = SampleWriter(store, flush_interval_s=flush_interval_s)
         self.fast = FastRunner(store, mode=fast_mode)
         self.warm_fast_worker = warm_fast_worker
         self._live: dict[str, LiveRun] = {}
         self._lock = threading.Lock()
+        self._queue_lock = threading.Lock()
         self._started = False
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -168,8 +211,12 @@ class TrialService:
         ------
         pydantic.ValidationError
             An invalid document (the errors name the field).
+        TrialRequestError
+            The trial exceeds a bound of :attr:`limits` (samples, live duration).
         TrialConflict
             A live trial is already running, or there is no live session for one.
+        TrialQueueFull
+            ``limits.max_queued`` fast trials are already waiting.
         """
         from controller.sim import Scenario
 
@@ -183,10 +230,14 @@ class TrialService:
         protocol = scenario.model_dump(mode="json")
         name = scenario.name or None
         if scenario.pace == "fast":
+            self._check_samples("duration_s", scenario.duration_s, scenario.rate_hz, "rate_hz")
             snapshot = scenario_snapshot(scenario)
-            tid = self.store.create_trial(protocol, pace="fast", name=name, snapshot=snapshot)
-            self._submit_fast(tid, protocol)
+            with self._queue_lock:
+                self._check_queue()
+                tid = self.store.create_trial(protocol, pace="fast", name=name, snapshot=snapshot)
+                self._submit_fast(tid, protocol)
             return self.store.get_trial(tid)
+        self._check_live_duration("duration_s", scenario.duration_s)
         return self._start_live(
             protocol,
             name=name,
@@ -194,6 +245,55 @@ class TrialService:
             steps=[(float(t), float(e)) for t, e in scenario.emg.steps],
             duration_s=scenario.duration_s,
         )
+
+    # -- bounds ------------------------------------------------------------------------------
+
+    def _check_samples(self, field: str, duration_s: float, rate_hz: float, rate: str) -> None:
+        cap = self.limits.max_samples
+        n = max(1, round(duration_s * rate_hz))
+        if cap is not None and n > cap:
+            raise TrialRequestError(
+                field,
+                f"{duration_s:g} s at {rate_hz:g} Hz ({rate}) is {n} samples; a trial may have "
+                f"at most {cap} (max_trial_samples)",
+            )
+
+    def _loop_rate_hz(self) -> float | None:
+        """The live loop's rate (as :class:`LiveLink` finds it), ``None`` without a loop."""
+        if self.loop is None:
+            return None
+        inner = getattr(self.loop, "loop", None)
+        loop = inner if inner is not None and hasattr(inner, "ring") else self.loop
+        rate = getattr(loop, "rate_hz", None)
+        return float(rate) if isinstance(rate, int | float) and rate > 0 else None
+
+    def _check_live_duration(self, field: str, duration_s: float) -> None:
+        longest = self.limits.max_recording_s
+        if longest is not None and duration_s > longest:
+            raise TrialRequestError(
+                field, f"a live trial may last at most {longest:g} s (max_recording_s)"
+            )
+        rate = self._loop_rate_hz()
+        if rate is not None:
+            self._check_samples(field, duration_s, rate, "the loop's rate")
+
+    def _check_queue(self) -> None:
+        """Refuse a fast trial when ``limits.max_queued`` are already waiting (holds
+        ``_queue_lock``, so that concurrent requests cannot all pass)."""
+        cap = self.limits.max_queued
+        if cap is None:
+            return
+        waiting = 0
+        for tid in self.fast.pending():
+            try:
+                waiting += self.store.get_trial(tid).status == "queued"
+            except TrialNotFound:
+                continue
+        if waiting >= cap:
+            raise TrialQueueFull(
+                f"{waiting} fast trials are already waiting to run (max_queued_trials = {cap}); "
+                "wait for some to finish, or abort them, and try again"
+            )
 
     def _submit_fast(self, trial_id: str, protocol: dict[str, Any]) -> None:
         """Hand a created trial to the fast runner; a trial it cannot take does not stay
@@ -210,6 +310,11 @@ class TrialService:
             self.store.finish_trial(trial_id, "failed", error=reason)
 
     def _create_recording(self, request: RecordingRequest) -> TrialRecord:
+        if request.max_duration_s is None:
+            if self.limits.max_recording_s is not None:
+                request = request.model_copy(update={"max_duration_s": self.limits.max_recording_s})
+        else:
+            self._check_live_duration("max_duration_s", request.max_duration_s)
         protocol = request.model_dump(mode="json")
         return self._start_live(
             protocol,

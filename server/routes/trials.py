@@ -17,8 +17,10 @@ Endpoints (JSON unless said otherwise):
 
 - ``POST /api/trials``: a trial document (DESIGN.md §7 plus ``pace`` ``fast`` | ``realtime``)
   or ``{"kind": "recording", "name": ..., "max_duration_s": ...}`` (a recording of the live
-  session). 201 with ``Location`` and the trial; 422 naming the field; 409 when a live
-  trial already runs or there is no live session.
+  session; without ``max_duration_s`` it stops by itself after ``max_recording_s``). 201 with
+  ``Location`` and the trial; 422 naming the field (also beyond ``max_trial_samples`` or
+  ``max_recording_s``); 409 when a live trial already runs or there is no live session; 429
+  when ``max_queued_trials`` fast trials already wait.
 - ``GET /api/trials?name=&status=&limit=&offset=``: ``{"trials": [...]}`` newest first.
 - ``GET /api/trials/{id}``: status, progress, protocol, snapshot, metrics, markers, events.
 - ``GET /api/trials/{id}/samples``: CSV (the columns of ``myohand simulate``), streamed;
@@ -46,7 +48,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from controller.trials.service import (
     TrialConflict,
+    TrialLimits,
     TrialNotFound,
+    TrialQueueFull,
     TrialRequestError,
     TrialService,
 )
@@ -59,10 +63,18 @@ logger = logging.getLogger(__name__)
 class TrialsComponent:
     """The trial store and service as one app service (``start``/``stop``/``stats``)."""
 
-    def __init__(self, data_dir: Path, console: Any, *, fast_mode: str = "process") -> None:
+    def __init__(
+        self,
+        data_dir: Path,
+        console: Any,
+        *,
+        fast_mode: str = "process",
+        limits: TrialLimits | None = None,
+    ) -> None:
         self.data_dir = Path(data_dir)
         self.console = console
         self.fast_mode = fast_mode
+        self.limits = limits
         self.store: TrialStore | None = None
         self.service: TrialService | None = None
 
@@ -72,7 +84,9 @@ class TrialsComponent:
         self.store = TrialStore(self.data_dir)
         if self.store.recovered:
             logger.warning("trials interrupted by the last shutdown: %s", self.store.recovered)
-        self.service = TrialService(self.store, self.console, fast_mode=self.fast_mode)
+        self.service = TrialService(
+            self.store, self.console, fast_mode=self.fast_mode, limits=self.limits
+        )
         self.service.start()
 
     def stop(self) -> None:
@@ -96,8 +110,11 @@ class TrialsComponent:
 
 def make_service(ctx: Any) -> TrialsComponent:
     """The ``server.app`` service factory: store in ``ctx.settings.data_dir``, live trials on
-    ``ctx.console``."""
-    return TrialsComponent(Path(ctx.settings.data_dir), ctx.console)
+    ``ctx.console``, the bounds of ``ctx.settings`` (``max_trial_samples``,
+    ``max_recording_s``, ``max_queued_trials``)."""
+    return TrialsComponent(
+        Path(ctx.settings.data_dir), ctx.console, limits=TrialLimits.from_settings(ctx.settings)
+    )
 
 
 def get_trials(request: Request) -> TrialService:
@@ -199,6 +216,10 @@ def create_trial(
         return _request_error(exc)
     except TrialConflict as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    except TrialQueueFull as exc:
+        raise HTTPException(
+            status.HTTP_429_TOO_MANY_REQUESTS, str(exc), headers={"Retry-After": "1"}
+        ) from exc
     response.headers["Location"] = f"/api/trials/{record.id}"
     return record.as_dict()
 

@@ -18,7 +18,7 @@ from controller.devices.emg.slider import SliderEmg
 from controller.devices.simulated import SimulatedHand
 from controller.runtime.console import Console
 from controller.sim import PRESETS, SAMPLE_COLUMNS, read_csv, samples_to_csv_text, simulate
-from controller.trials.service import TrialService
+from controller.trials.service import TrialLimits, TrialService
 from controller.trials.store import TrialStore
 from server.routes import trials as trials_routes
 
@@ -34,9 +34,12 @@ def console() -> Iterator[Console]:
 class _App:
     """An app with only the trials router, and a way to restart it on the same data dir."""
 
-    def __init__(self, data_dir: Path, console: Console | None) -> None:
+    def __init__(
+        self, data_dir: Path, console: Console | None, limits: TrialLimits | None = None
+    ) -> None:
         self.data_dir = data_dir
         self.console = console
+        self.limits = limits
         self.store: TrialStore | None = None
         self.service: TrialService | None = None
         self.client: TestClient | None = None
@@ -44,7 +47,7 @@ class _App:
     def start(self) -> TestClient:
         self.store = TrialStore(self.data_dir)
         self.service = TrialService(self.store, self.console, fast_mode="thread",
-                                    flush_interval_s=0.1)  # fmt: skip
+                                    flush_interval_s=0.1, limits=self.limits)  # fmt: skip
         self.service.start()
         app = FastAPI()
         app.state.trials = self.service
@@ -218,26 +221,30 @@ def test_no_service_is_503() -> None:
 
 
 def test_state_changes_pass_the_gate_and_documents_may_be_large(app: _App) -> None:
-    from types import SimpleNamespace
-
     from server.security import install_security
+    from server.settings import Settings
 
     gated = FastAPI()
     gated.state.trials = app.service
     gated.include_router(trials_routes.router)
-    install_security(gated, SimpleNamespace(token="s3cret"))
+    install_security(gated, Settings(token="s3cret", port=8000, viser_port=0))
     doc = {"duration_s": 0.1, "pace": "fast"}
     auth = {"Authorization": "Bearer s3cret"}
-    with TestClient(gated, client=("127.0.0.1", 50000)) as client:
+    with TestClient(gated, base_url="http://127.0.0.1:8000", client=("127.0.0.1", 50000)) as client:
         assert client.post("/api/trials", json=doc).status_code == 401
-        assert client.get("/api/trials").status_code == 200  # reading stays open
+        assert client.get("/api/trials").status_code == 401  # reading needs it too
+        assert client.get("/api/trials", headers=auth).status_code == 200
         ok = client.post("/api/trials", json=doc, headers=auth)
         assert ok.status_code == 201
         assert client.delete(f"/api/trials/{ok.json()['id']}").status_code == 401
-        # A trial document may be up to 1 MiB (other bodies 64 KiB): 200 kB passes the gate.
-        big = client.post("/api/trials", json={**doc, "name": "n" * 200_000}, headers=auth)
+        # A trial document may be up to 1 MiB (other bodies 64 KiB): 200 kB of EMG steps
+        # (names are at most 200 characters) pass the gate.
+        steps = [[round(i * 0.001234567891, 12), 0.123456789] for i in range(8_000)]
+        big_doc = {**doc, "emg": {"kind": "steps", "steps": steps}}
+        assert len(json.dumps(big_doc)) > 200_000
+        big = client.post("/api/trials", json=big_doc, headers=auth)
         assert big.status_code == 201, big.text[:200]
-        assert big.json()["name"] == "n" * 200_000
+        assert len(big.json()["protocol"]["emg"]["steps"]) == 8_000
         huge = client.post("/api/trials", json={**doc, "name": "n" * (1 << 20)}, headers=auth)
         assert huge.status_code == 413
 
@@ -280,3 +287,112 @@ class _Unclosed:
 
     def __exit__(self, *exc: object) -> None:
         return None
+
+
+# -- bounds (issue 11, item 7) -------------------------------------------------------------------
+
+
+def _field_error(r: Any) -> tuple[list[Any], str]:
+    assert r.status_code == 422, r.text[:300]
+    body = r.json()
+    return body["detail"][0]["loc"], body["message"]
+
+
+def test_document_bounds_name_the_field(app: _App) -> None:
+    client = app.client
+    assert client is not None
+    # samples: 3600 s at 10 kHz = 36 M > the default 20 M
+    loc, msg = _field_error(
+        client.post("/api/trials", json={"duration_s": 3600, "rate_hz": 10000, "pace": "fast"})
+    )
+    assert loc == ["body", "duration_s"] and "36000000 samples" in msg
+    assert "at most 20000000 (max_trial_samples)" in msg
+    # names: at most 200 characters (trials, recordings, markers)
+    loc, msg = _field_error(client.post("/api/trials", json={"duration_s": 1, "name": "n" * 201}))
+    assert loc == ["body", "name"] and "200" in msg
+    loc, _ = _field_error(client.post("/api/trials", json={"kind": "recording", "name": "n" * 201}))
+    assert loc == ["body", "name"]
+    # EMG steps: at most 10 000
+    steps = [[i * 0.01, 0.5] for i in range(10_001)]
+    loc, msg = _field_error(
+        client.post("/api/trials", json={"duration_s": 1, "emg": {"kind": "steps", "steps": steps}})
+    )
+    assert loc == ["body", "emg", "steps"] and "10000" in msg
+    # a live trial or recording longer than max_recording_s (default 1 h)
+    loc, msg = _field_error(
+        client.post("/api/trials", json={"kind": "recording", "max_duration_s": 3601})
+    )
+    assert loc == ["body", "max_duration_s"] and "max_recording_s" in msg
+    assert client.get("/api/trials").json()["trials"] == []  # nothing was created
+    ok = client.post("/api/trials", json={"duration_s": 1, "name": "n" * 200, "pace": "fast"})
+    assert ok.status_code == 201 and ok.json()["name"] == "n" * 200
+    assert _wait(client, ok.json()["id"])["status"] == "done"
+    label = client.post(f"/api/trials/{ok.json()['id']}/markers", json={"label": "x" * 201})
+    assert label.status_code == 422
+
+
+def test_deployment_limits_come_from_the_service(tmp_path: Path, console: Console) -> None:
+    a = _App(tmp_path / "data", console, TrialLimits(max_samples=50_000, max_recording_s=2.0))
+    client = a.start()
+    try:
+        loc, msg = _field_error(
+            client.post("/api/trials", json={"duration_s": 6, "rate_hz": 10000, "pace": "fast"})
+        )
+        assert loc == ["body", "duration_s"] and "60000 samples" in msg
+        # a realtime trial counts at the loop's rate (1 kHz here) and is a live trial
+        loc, msg = _field_error(
+            client.post("/api/trials", json={"duration_s": 3, "pace": "realtime"})
+        )
+        assert loc == ["body", "duration_s"] and "at most 2 s (max_recording_s)" in msg
+        assert client.post("/api/trials", json={"duration_s": 5, "pace": "fast"}).status_code == 201
+    finally:
+        a.stop()
+
+
+def test_a_recording_without_max_duration_stops_at_max_recording_s(
+    tmp_path: Path, console: Console
+) -> None:
+    a = _App(tmp_path / "data", console, TrialLimits(max_recording_s=0.5))
+    client = a.start()
+    try:
+        r = client.post("/api/trials", json={"kind": "recording", "name": "forever?"})
+        assert r.status_code == 201, r.text
+        assert r.json()["protocol"]["max_duration_s"] == 0.5
+        body = _wait(client, r.json()["id"], timeout_s=20)
+        assert body["status"] == "done" and body["n_samples"] == 500  # 0.5 s at 1 kHz
+        assert [e["kind"] for e in body["events"]] == ["max_duration"]
+        loc, _ = _field_error(
+            client.post("/api/trials", json={"kind": "recording", "max_duration_s": 0.6})
+        )
+        assert loc == ["body", "max_duration_s"]
+    finally:
+        a.stop()
+
+
+def test_queued_trials_are_bounded(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import threading
+
+    from controller.trials import runner
+
+    release = threading.Event()
+
+    def held(data_dir: str, trial_id: str, document: Any) -> int:  # the worker is busy
+        release.wait(30)
+        return 0
+
+    monkeypatch.setattr(runner, "execute_fast_trial", held)
+    a = _App(tmp_path / "data", None, TrialLimits(max_queued=2))
+    client = a.start()
+    doc = {"duration_s": 1.0, "pace": "fast"}
+    try:
+        answers = [client.post("/api/trials", json=doc) for _ in range(6)]  # bounded flood
+        assert [r.status_code for r in answers] == [201, 201, 429, 429, 429, 429]
+        assert all(r.headers["retry-after"] == "1" for r in answers[2:])
+        assert "2 fast trials are already waiting" in answers[2].json()["detail"]
+        assert "max_queued_trials = 2" in answers[2].json()["detail"]
+        assert len(client.get("/api/trials").json()["trials"]) == 2  # none stored
+        client.post(f"/api/trials/{answers[0].json()['id']}/abort")
+        assert client.post("/api/trials", json=doc).status_code == 201  # room again
+    finally:
+        release.set()
+        a.stop()
