@@ -13,6 +13,7 @@ cannot open the internal port.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import socket
 import sys
@@ -219,6 +220,18 @@ def attack_messages(uuid: str) -> list[bytes]:
     ]
 
 
+def attack(attacker: ClientConnection, bystander: ClientConnection, uuid: str) -> list[Any]:
+    """Send :func:`attack_messages` 40 times, 50 ms apart (the feeder rewrites the readout at
+    40 Hz and viser coalesces updates, so a single one may never be broadcast); return what
+    the bystander received meanwhile."""
+    seen: list[dict[str, Any]] = []
+    for _ in range(40):
+        for raw in attack_messages(uuid):
+            attacker.send(raw)
+        seen += receive_messages(bystander, 0.05)
+    return seen
+
+
 def saw_evil(messages: list[dict[str, Any]], uuid: str) -> bool:
     return any(
         m["type"] == "GuiUpdateMessage"
@@ -373,12 +386,11 @@ def test_gui_updates_and_share_requests_do_not_reach_viser(served: Served) -> No
     ):
         uuid = gui_numbers(receive_messages(attacker, 3.0))["grip (N·mm)"]
         receive_messages(bystander, 1.0)  # its replay
-        for raw in attack_messages(uuid):
-            attacker.send(raw)
+        seen = attack(attacker, bystander, uuid)
         attacker.send(msgspec.msgpack.encode({"type": "FileTransferStartUpload"}))
         attacker.send(b"\xc1 not msgpack")
         attacker.ping().wait(5)  # the gate has read everything before the pong
-        assert not saw_evil(receive_messages(bystander, 2.0), uuid)
+        assert not saw_evil(seen + receive_messages(bystander, 1.0), uuid)
         dropped = served.scene_stats()["gate"]["dropped_types"]
         for kind in ("GuiUpdateMessage", "ShareUrlRequest", "ShareUrlDisconnect", "malformed"):
             assert dropped.get(kind, 0) >= 1, dropped
@@ -389,6 +401,37 @@ def test_gui_updates_and_share_requests_do_not_reach_viser(served: Served) -> No
         assert number["value"] != EVIL_VALUE and number["props"]["disabled"] is True
     log = served.log.read_text()
     assert "share URL" not in log and "Share URL" not in log
+
+
+def test_a_camera_flood_is_thinned_to_the_rate_limit(served: Served) -> None:
+    before = served.scene_stats()["gate"]
+    with viewer(served.view_port, origin=served.origin) as ws:
+        started = time.monotonic()
+        for _ in range(2000):
+            ws.send(camera_message())
+        ws.ping().wait(10)
+        elapsed = time.monotonic() - started
+    after = served.scene_stats()["gate"]
+    forwarded = after["forwarded"] - before["forwarded"]
+    # A burst of 2 × 120 plus 120 per second passes; the rest is dropped, not queued.
+    assert forwarded <= 241 + 120 * (elapsed + 1.0), (forwarded, elapsed)
+    assert after["dropped_types"].get("rate", 0) - before["dropped_types"].get("rate", 0) > 0
+
+
+def test_viewers_beyond_the_cap_are_closed_with_1013(served: Served) -> None:
+    deadline = time.monotonic() + 10
+    while served.scene_stats()["gate"]["viewers"] > 0:  # earlier tests' sockets wound down
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    with contextlib.ExitStack() as stack:
+        for _ in range(16):
+            stack.enter_context(viewer(served.view_port, origin=served.origin, hello=False))
+        with viewer(served.view_port, origin=served.origin, hello=False) as extra:
+            with pytest.raises(ConnectionClosed) as info:
+                while True:
+                    extra.recv(timeout=10)
+            assert info.value.rcvd is not None and info.value.rcvd.code == 1013
+    assert served.scene_stats()["gate"]["refused_full"] >= 1
 
 
 def test_the_same_messages_straight_to_the_internal_port_show_what_the_gate_stops(
@@ -404,9 +447,7 @@ def test_the_same_messages_straight_to_the_internal_port_show_what_the_gate_stop
     ):
         uuid = gui_numbers(receive_messages(local, 3.0))["grip (N·mm)"]
         receive_messages(bystander, 1.0)
-        for raw in attack_messages(uuid):
-            local.send(raw)
-        assert saw_evil(receive_messages(bystander, 3.0), uuid)
+        assert saw_evil(attack(local, bystander, uuid), uuid)
     deadline = time.monotonic() + 10
     while "refused a request to open a public share URL" not in served.log.read_text():
         assert time.monotonic() < deadline, served.log.read_text()[-2000:]
