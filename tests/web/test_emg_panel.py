@@ -32,7 +32,7 @@ from typing import Any
 
 import pytest
 from playwright.sync_api import Browser, Page, expect
-from web_page_tools import ConsoleLog, get_json, number, wait_number
+from web_page_tools import ConsoleLog, get_json, number, running_server, wait_number
 
 from controller.devices.emg.serial_emg import format_line
 
@@ -78,6 +78,25 @@ class SineFeeder(threading.Thread):
     def stop(self) -> None:
         self._halt.set()
         self.join(timeout=5.0)
+
+
+@pytest.fixture(scope="module")
+def script_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The console's EMG script folder (``script:`` from the page reads only there)."""
+    return tmp_path_factory.mktemp("emg-scripts").resolve()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory, script_dir: Path) -> Iterator[str]:
+    """The console of these tests: scripts from ``script_dir``; and the test setting that lets
+    the API open any serial port, since this test's device is a pseudo-terminal (/dev/pts/N),
+    which the API refuses by default (it takes /dev/tty*, /dev/serial/*, COMn)."""
+    env = {
+        "MYOHAND_EMG_SCRIPT_DIR": str(script_dir),
+        "MYOHAND_ALLOW_SERIAL_URL_HANDLERS": "true",
+    }
+    with running_server(tmp_path_factory.mktemp("data"), env=env) as base:
+        yield base
 
 
 @pytest.fixture
@@ -147,7 +166,7 @@ def _check_delay(page: Page, server: str) -> None:
 
 
 def test_emg_source_and_calibration(
-    server: str, browser: Browser, tmp_path: Path, serial_emg: tuple[str, SineFeeder]
+    server: str, browser: Browser, script_dir: Path, serial_emg: tuple[str, SineFeeder]
 ) -> None:
     context = browser.new_context(viewport={"width": 1440, "height": 1000})
     page = context.new_page()
@@ -175,7 +194,7 @@ def test_emg_source_and_calibration(
         assert len(log.take_expected("status of 422")) == 1
 
         # A script file: E comes from it, the slider is read-only and follows.
-        script = tmp_path / "hold.json"
+        script = script_dir / "hold.json"
         script.write_text(json.dumps({"steps": [[0.0, SCRIPT_LEVEL]]}))
         _use_source(page, f"script:{script}")
         assert _active(server)["kind"] == "script"
