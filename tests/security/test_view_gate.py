@@ -535,6 +535,8 @@ def test_the_embedded_view_renders_and_a_page_cannot_reach_the_internal_port(
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
             page = browser.new_page()
+            console: list[str] = []
+            page.on("console", lambda m: console.append(m.text))
             # The page keeps the token in sessionStorage (api.js); set it before its scripts.
             page.add_init_script(f"sessionStorage.setItem('myohand.token', {json.dumps(s.token)});")
             clients_before = s.scene_stats()["clients"]
@@ -553,9 +555,12 @@ def test_the_embedded_view_renders_and_a_page_cannot_reach_the_internal_port(
                 time.sleep(0.2)
             view_frame = next(f for f in page.frames if f.url.startswith(s.view))
             assert "ticket" not in view_frame.url  # redirected to "/"; the ticket is spent
-            # A page (any origin: this one is the console's own) cannot open the internal
-            # port, though viser listens there: the browser refuses the port itself.
-            outcome = page.evaluate(
+            # A page served from this machine (as a rebinding page is) cannot open the
+            # internal port, though viser listens there: the browser refuses the port itself
+            # (ERR_UNSAFE_PORT). Tried from the view's own frame, which no connect-src limits
+            # (the console page's CSP would refuse it anyway); the same frame's websocket to
+            # the gate is open (the view renders).
+            outcome = view_frame.evaluate(
                 """([port, protocol]) => new Promise((resolve) => {
                     let ws;
                     try { ws = new WebSocket(`ws://127.0.0.1:${port}/`, [protocol]); }
@@ -567,11 +572,15 @@ def test_the_embedded_view_renders_and_a_page_cannot_reach_the_internal_port(
                 [s.internal_port, SUBPROTOCOL],
             )
             assert outcome in ("error", "threw SecurityError"), outcome
-            fetched = page.evaluate(
+            fetched = view_frame.evaluate(
                 """(port) => fetch(`http://127.0.0.1:${port}/`, {mode: 'no-cors'})
                     .then(() => 'fetched', (e) => 'failed ' + e.name)""",
                 s.internal_port,
             )
             assert fetched.startswith("failed"), fetched
+            deadline = time.monotonic() + 5
+            while sum("ERR_UNSAFE_PORT" in m for m in console) < 2:
+                assert time.monotonic() < deadline, console
+                time.sleep(0.1)
         finally:
             browser.close()
