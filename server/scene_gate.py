@@ -49,7 +49,6 @@ import uvicorn
 import viser
 import websockets
 import websockets.asyncio.client
-from starlette.middleware.gzip import GZipMiddleware
 from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from starlette.websockets import WebSocket, WebSocketDisconnect
@@ -213,9 +212,9 @@ class ViewGateApp:
             (b"x-content-type-options", b"nosniff"),
             (b"referrer-policy", b"no-referrer"),
         ]
-        self._static: ASGIApp = GZipMiddleware(
-            StaticFiles(directory=VIEWER_BUILD_DIR, html=True), minimum_size=1024
-        )
+        # Not gzipped: viser's page is one 0.8 MB file that is compressed inside already
+        # (gzip saves 18 %) and compressing it would hold the gate's loop ~40 ms per load.
+        self._static: ASGIApp = StaticFiles(directory=VIEWER_BUILD_DIR, html=True)
         self.viewers = 0
         self.counts: dict[str, int] = {
             "refused_host": 0,

@@ -301,8 +301,6 @@ def test_the_page_is_served_with_the_gates_headers(served: Served) -> None:
     assert r.headers["x-content-type-options"] == "nosniff"
     assert r.headers["referrer-policy"] == "no-referrer"
     assert httpx.head(f"{served.view}/", timeout=10).status_code == 200
-    gz = httpx.get(f"{served.view}/", headers={"Accept-Encoding": "gzip"}, timeout=10)
-    assert gz.headers.get("content-encoding") == "gzip" and gz.text == r.text
     refused = httpx.post(f"{served.view}/", content=b"x", timeout=10)
     assert refused.status_code == 405
     assert refused.headers["x-content-type-options"] == "nosniff"
