@@ -28,11 +28,14 @@ export function describeDetail(body, fallback) {
 
 const TOKEN_KEY = "myohand.token";
 const CLIENT_ID_KEY = "myohand.client_id";
+// The lease id outlives a reload of the tab (sessionStorage is per tab and per origin), so a
+// reloaded page presents it and keeps the lease; knowing the client id alone gets nothing.
+const LEASE_KEY = "myohand.lease";
 export const LEASE_HEADER = "X-Myohand-Lease";
 // Server refusals (server.security) that mean "you are not the operator" (body `code`).
 const LEASE_REFUSAL_CODES = new Set(["observer", "lease_held", "lease_lost"]);
 
-let leaseId = "";
+let leaseId = sessionStorage.getItem(LEASE_KEY) || "";
 
 /** The operator lease this page holds ("" for none); sent on every request (see request()). */
 export function getLease() {
@@ -41,6 +44,8 @@ export function getLease() {
 
 export function setLease(id) {
   leaseId = id || "";
+  if (leaseId) sessionStorage.setItem(LEASE_KEY, leaseId);
+  else sessionStorage.removeItem(LEASE_KEY);
 }
 
 /** The operator token (a server started with MYOHAND_TOKEN wants it on every state change). */
@@ -132,8 +137,10 @@ export function clientId() {
 }
 
 /**
- * The operator lease (server.security; docs/RELIABILITY.md §1): take, take over, renew every
- * ttl/3, release. Emits "change" (detail: the state) on every change of who operates.
+ * The operator lease (server.security.leases; docs/SECURITY.md): take it while it is free,
+ * ask its holder to hand it over, answer such a request, renew every ttl/3, release. Emits
+ * "change" (detail: the state) on every change of who operates, and "handover-request"
+ * (detail: the request event) when someone asks this page, the operator, for the lease.
  *
  * state: { role: "operator" | "observer", holder: client id or null, leaseMode, message }
  */
@@ -143,6 +150,7 @@ export class OperatorLease extends EventTarget {
     this.clientId = id;
     this.state = { role: "observer", holder: null, leaseMode: null, message: "" };
     this.renewTimer = null;
+    this.handoverTimeoutS = 5;
   }
 
   get isOperator() {
@@ -154,22 +162,35 @@ export class OperatorLease extends EventTarget {
     this.dispatchEvent(new CustomEvent("change", { detail: this.state }));
   }
 
-  /** Take the free lease (force: take it over from its holder). Answers the lease reply. */
-  async take({ force = false } = {}) {
-    const path = force ? "/api/operator/takeover" : "/api/operator/lease";
-    const reply = await postJson(path, { client_id: this.clientId });
+  /** Take the free lease (409 while someone holds it). Answers the lease reply. */
+  async take() {
+    const reply = await postJson("/api/operator/lease", { client_id: this.clientId });
     this.granted(reply);
     return reply;
   }
 
-  granted(reply) {
+  /** Ask the holder to hand the lease over; resolves when they accept (or it was free),
+   * throws the refusal (409) when they refuse or do not answer in time. */
+  async askHandover() {
+    const timeoutMs = (this.handoverTimeoutS + 3) * 1000;
+    const reply = await postJson("/api/operator/handover", { client_id: this.clientId }, { timeoutMs });
+    this.granted(reply);
+    return reply;
+  }
+
+  /** The operator's answer to a hand-over request. */
+  async answerHandover(requestId, accept) {
+    await postJson(`/api/operator/handover/${encodeURIComponent(requestId)}`, { accept });
+  }
+
+  granted(reply, message) {
     setLease(reply.lease_id);
     const ttlS = Number(reply.ttl_s) || Number(reply.expires_s) || 15;
     clearInterval(this.renewTimer);
     // A third of the lifetime: two renewals may be lost before the lease expires.
     this.renewTimer = setInterval(() => this.renew(), Math.max(250, (ttlS * 1000) / 3));
-    const from = reply.previous_client_id ? ` (taken over from ${reply.previous_client_id})` : "";
-    this.update({ role: "operator", holder: reply.client_id, message: `You are the operator${from}.` });
+    const from = reply.previous_client_id ? ` (from ${reply.previous_client_id})` : "";
+    this.update({ role: "operator", holder: reply.client_id, message: message ?? `You are the operator${from}.` });
   }
 
   async renew() {
@@ -192,7 +213,7 @@ export class OperatorLease extends EventTarget {
     }
   }
 
-  /** Forget the lease (lost, refused or taken over) and show why. */
+  /** Forget the lease (lost, refused or handed over) and show why. */
   drop(message) {
     clearInterval(this.renewTimer);
     this.renewTimer = null;
@@ -202,27 +223,46 @@ export class OperatorLease extends EventTarget {
     this.refresh();
   }
 
-  /** Re-read who operates (GET /api/operator); a lease the server no longer has is dropped. */
+  /** Re-read who operates (GET /api/operator). A lease the server no longer has is dropped;
+   * the one this tab held before a reload is resumed. Answers the document (or null). */
   async refresh() {
     let doc;
     try {
       doc = await getJson("/api/operator", { timeoutMs: 1500 });
     } catch {
-      return; // unreachable: the link badge says so
+      return null; // unreachable: the link badge says so
     }
-    if (!doc || typeof doc !== "object") return;
+    if (!doc || typeof doc !== "object") return null;
+    if (Number(doc.handover_timeout_s) > 0) this.handoverTimeoutS = Number(doc.handover_timeout_s);
     const holder = doc.held ? doc.client_id : null;
     if (this.isOperator && doc.you !== "operator") {
       this.drop(holder ? `The operator lease is now held by ${holder}.` : "The operator lease expired.");
-      return;
+      return doc;
+    }
+    if (!this.isOperator && doc.you === "operator" && getLease()) {
+      // This tab's lease, kept across a reload.
+      this.granted({ lease_id: getLease(), client_id: doc.client_id, ttl_s: doc.ttl_s }, "You are the operator.");
+      return doc;
     }
     if (holder !== this.state.holder || doc.lease_mode !== this.state.leaseMode) {
       this.update({ holder, leaseMode: doc.lease_mode ?? null });
     }
+    return doc;
   }
 
-  /** A `lease` event from the websocket: someone else holding it now means this page lost it. */
+  /** A `lease` event from the websocket (server.security.leases publishes every change). */
   onEvent(ev) {
+    switch (ev.change) {
+      case "handover_request":
+        if (this.isOperator) this.dispatchEvent(new CustomEvent("handover-request", { detail: ev }));
+        return;
+      case "handover_refused":
+      case "handover_expired":
+        this.dispatchEvent(new CustomEvent("handover-closed", { detail: ev }));
+        return;
+      default:
+        break;
+    }
     const holder = ev.client_id ?? null;
     if (this.isOperator && holder !== this.clientId) {
       this.drop(ev.message || `The operator lease is now held by ${holder}.`);

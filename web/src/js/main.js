@@ -21,12 +21,6 @@ const $ = (id) => document.getElementById(id);
 // A websocket `error` frame that is the lease gate's refusal (server.security's reasons).
 const LEASE_REFUSAL_RE = /operator lease|observers cannot change state/;
 
-/** Whether this page is served from this machine (lease_mode "remote" lets it act unleased). */
-function servedFromLoopback() {
-  const h = location.hostname;
-  return h === "localhost" || h === "[::1]" || h === "::1" || /^127\./.test(h);
-}
-
 /** One telemetry sample as the page shows it (grip = −xi_hat, target = −alpha). */
 function sampleAt(frame, i) {
   const xiTrue = frame.xi_true_nmm ? frame.xi_true_nmm[i] : null;
@@ -94,6 +88,9 @@ class Console {
 
     this.operator = new OperatorLease();
     this.operator.addEventListener("change", (ev) => this.showOperator(ev.detail));
+    this.operator.addEventListener("handover-request", (ev) => this.showHandoverRequest(ev.detail));
+    this.operator.addEventListener("handover-closed", (ev) => this.closeHandoverRequest(ev.detail));
+    this.handover = null; // the hand-over request on screen: { id, timer }
 
     this.socket = new TelemetryClient({
       onFrame: (type, frame) => this.onFrame(type, frame),
@@ -109,6 +106,7 @@ class Console {
     setInterval(() => this.pollHealth(), HEALTH_PERIOD_MS);
     setInterval(() => this.updateRate(), 1000);
     await this.loadInitialState();
+    await this.takeControlIfFree();
     this.controller.load();
     // Optional parts of the API (trials, EMG sources) are offered when the server has them.
     let paths = {};
@@ -341,10 +339,8 @@ class Console {
     } else if (other) {
       text = `held by ${other}`;
       kind = "badge-bad";
-    } else if (state.leaseMode === "never" || (state.leaseMode === "remote" && servedFromLoopback())) {
-      // Nobody holds the lease and the server lets this page act without one.
-      text = "free (no lease needed here)";
-      kind = "badge-ok";
+    } else if (state.holder === null) {
+      text = "free";
     }
     el.textContent = text;
     el.className = `badge ${kind}`;
@@ -354,7 +350,7 @@ class Console {
       state.role === "operator"
         ? "Give the operator lease back (E-STOP keeps working)"
         : other
-          ? `Take the operator lease over from ${other}`
+          ? `Ask ${other} to hand the operator lease over`
           : "Take the operator lease";
     const msg = $("operator-msg");
     msg.textContent = state.message || "";
@@ -370,6 +366,19 @@ class Console {
     if (this.latest && Number.isFinite(this.latest.emg)) this.setSliderDisplay(this.latest.emg);
   }
 
+  /** A page never acts without the lease (server.security): it takes a free one at start. */
+  async takeControlIfFree() {
+    const doc = await this.operator.refresh();
+    if (!doc || doc.held || this.operator.isOperator) return;
+    try {
+      await this.operator.take();
+      this.socket.presentLease();
+    } catch (err) {
+      // Someone else was quicker, or the server needs the token first: stay an observer.
+      if (!(err instanceof ApiError)) throw err;
+    }
+  }
+
   async takeControl() {
     const op = this.operator;
     if (op.isOperator) {
@@ -380,22 +389,56 @@ class Console {
     const holder = op.state.holder && op.state.holder !== op.clientId ? op.state.holder : null;
     try {
       if (holder) {
-        if (!window.confirm(`The operator lease is held by ${holder}. Take control from them?`)) return;
-        await op.take({ force: true });
+        op.update({ message: `Asking ${holder} to hand control over (they have ${op.handoverTimeoutS} s to answer)…` });
+        await op.askHandover();
       } else {
         try {
           await op.take();
         } catch (err) {
-          // Someone took it between the read and the request: offer the take-over.
+          // Someone took it between the read and the request: ask them instead.
           if (!(err instanceof ApiError && err.status === 409)) throw err;
-          if (!window.confirm(`${err.message}\n\nTake control from them?`)) return;
-          await op.take({ force: true });
+          op.update({ message: `${err.message} — asking them to hand it over…` });
+          await op.askHandover();
         }
       }
       this.socket.presentLease(); // the socket's commands now carry the lease too
       this.showCommandError("");
     } catch (err) {
       op.update({ message: `Take control: ${err.message}` });
+    }
+  }
+
+  /** Someone asks this page, the operator, for the lease: Accept / Refuse, no answer = refused. */
+  showHandoverRequest(ev) {
+    this.closeHandoverRequest();
+    const box = $("handover");
+    const who = ev.peer ? `${ev.requester} (${ev.peer})` : ev.requester;
+    $("handover-text").textContent = `${who} asks to take control of the hand.`;
+    let left = Math.max(1, Math.round(Number(ev.timeout_s) || 5));
+    const tick = () => {
+      $("handover-left").textContent = `Refused automatically in ${left} s.`;
+      if (left-- <= 0) this.closeHandoverRequest();
+    };
+    tick();
+    this.handover = { id: ev.request_id, timer: setInterval(tick, 1000) };
+    box.hidden = false;
+    $("handover-refuse").focus();
+  }
+
+  closeHandoverRequest() {
+    if (this.handover) clearInterval(this.handover.timer);
+    this.handover = null;
+    $("handover").hidden = true;
+  }
+
+  async answerHandover(accept) {
+    const pending = this.handover;
+    this.closeHandoverRequest();
+    if (!pending) return;
+    try {
+      await this.operator.answerHandover(pending.id, accept);
+    } catch (err) {
+      this.operator.update({ message: `Hand-over: ${err.message}` });
     }
   }
 
@@ -534,6 +577,8 @@ class Console {
     });
 
     $("operator-take").addEventListener("click", () => this.takeControl());
+    $("handover-accept").addEventListener("click", () => this.answerHandover(true));
+    $("handover-refuse").addEventListener("click", () => this.answerHandover(false));
     document.addEventListener("myohand:lease-refused", (ev) => this.onLeaseRefused(ev.detail.reason));
 
     document.addEventListener("myohand:unauthorized", () => {
@@ -546,6 +591,12 @@ class Console {
       $("token-form").hidden = true;
       this.showCommandError("");
       this.socket.reconnectNow(); // the socket presents the token when it connects
+      // Everything read before the token was refused: read it again, and take a free lease.
+      this.pollHealth()
+        .then(() => this.loadInitialState())
+        .then(() => this.takeControlIfFree())
+        .then(() => this.controller.load())
+        .catch(() => {});
     });
 
     const toneBtn = $("tone-toggle");

@@ -4,6 +4,7 @@ import { getLease, getToken } from "./api.js";
 // frames by type and sends commands. Commands sent while disconnected are not queued:
 // a stale EMG level or e-stop replayed later would be wrong, so callers fall back to REST.
 
+const WS_PROTOCOL = "myohand";
 const BACKOFF_MIN_MS = 250;
 const BACKOFF_MAX_MS = 8000;
 
@@ -23,9 +24,17 @@ export class TelemetryClient {
 
   url() {
     const scheme = location.protocol === "https:" ? "wss:" : "ws:";
+    return `${scheme}//${location.host}/ws/telemetry`;
+  }
+
+  /** The subprotocols offered: "myohand", and the token as "myohand.token.<base64url>" (a
+   * browser's websocket cannot send headers, and a URL ends up in logs). */
+  protocols() {
     const token = getToken();
-    const query = token ? `?token=${encodeURIComponent(token)}` : "";
-    return `${scheme}//${location.host}/ws/telemetry${query}`;
+    if (!token) return [WS_PROTOCOL];
+    const bytes = new TextEncoder().encode(token);
+    const b64 = btoa(String.fromCharCode(...bytes)).replace(/\+/g, "-").replace(/\//g, "_").replace(/=+$/, "");
+    return [WS_PROTOCOL, `${WS_PROTOCOL}.token.${b64}`];
   }
 
   /** Drop the connection and connect again now (e.g. with a new token). */
@@ -56,7 +65,7 @@ export class TelemetryClient {
     this.handlers.onState("connecting");
     let ws;
     try {
-      ws = new WebSocket(this.url());
+      ws = new WebSocket(this.url(), this.protocols());
     } catch (err) {
       this.scheduleRetry();
       return;
