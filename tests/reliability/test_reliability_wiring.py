@@ -24,10 +24,13 @@ def test_contract_flow_lease_and_metrics_on_the_console(
     # A shared, loaded machine can stall any thread for 50 ms: a watchdog trip latched first
     # would hide the e-stop's (first cause wins); the watchdog is tested in
     # tests/controller/runtime. One lifespan: the remote client shares the running app.
-    app = build_console_app(tmp_path, watchdog_s=2.0)
-    with TestClient(app, client=LOCAL) as local:
-        remote = TestClient(app, client=REMOTE)  # not entered: no second lifespan
-        # The contract checks: loopback, no token, no lease.
+    # A token, so that the administrator's override exists; "testserver" is the Host of
+    # Starlette's test client.
+    app = build_console_app(tmp_path, watchdog_s=2.0, token="t0k", allowed_hosts=("testserver",))
+    auth = {"Authorization": "Bearer t0k"}
+    with TestClient(app, client=LOCAL, headers=auth) as local:
+        remote = TestClient(app, client=REMOTE, headers=auth)  # not entered: no second lifespan
+        # A script on loopback with the token and no lease held acts as the operator.
         assert local.put("/api/emg", json={"level": 1.0}).status_code == 204
         # A remote client watches but may not command until it holds the lease.
         assert remote.get("/api/state").status_code == 200
@@ -39,16 +42,17 @@ def test_contract_flow_lease_and_metrics_on_the_console(
         assert local.put("/api/emg", json={"level": 1.0}).status_code == 409
         assert local.post("/api/estop").status_code == 200  # anyone may stop
         assert remote.post("/api/reset", headers=headers).status_code == 200
-        # The take-over reaches the console's event bus (and so every websocket client).
+        # The administrator's override reaches the console's event bus (and so every
+        # websocket client).
         assert local.post("/api/operator/takeover", json={"client_id": "bench"}).status_code == 200
         deadline = time.monotonic() + 5.0
         while time.monotonic() < deadline:
             events = local.get("/api/state").json()["events"]
-            if any(e.get("cause") == "lease" and e.get("change") == "takeover" for e in events):
+            if any(e.get("cause") == "lease" and e.get("change") == "override" for e in events):
                 break
             time.sleep(0.05)
         else:
-            raise AssertionError("no lease take-over event on the console's bus")
+            raise AssertionError("no lease override event on the console's bus")
         time.sleep(0.2)
         text = local.get("/metrics").text
         remote.close()

@@ -105,6 +105,9 @@ def make_settings(tmp_path: Path, **overrides: Any) -> Settings:
         # A shared, loaded test machine can stall any thread for 50 ms; the watchdog itself
         # is tested in tests/controller/runtime.
         "watchdog_s": 2.0,
+        # Starlette's TestClient sends "Host: testserver" (tests/security checks the real
+        # allow-list against a running myohand serve).
+        "allowed_hosts": ("testserver",),
     }
     values.update(overrides)
     return Settings(**values)

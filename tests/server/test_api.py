@@ -157,7 +157,7 @@ def test_openapi_and_missing_page(live: LiveServer) -> None:
     assert r.status_code == 503 and "make web" in r.text and "<html" in r.text
 
 
-def test_token_guards_state_changes_but_not_reads(
+def test_token_guards_every_request_but_health_the_page_and_estop(
     tmp_path: Path, server: Any, settings_for: Any
 ) -> None:
     web = tmp_path / "web"
@@ -165,13 +165,15 @@ def test_token_guards_state_changes_but_not_reads(
     (web / "index.html").write_text("<!doctype html><html><body>page</body></html>")
     with server(settings_for(token="s3cret", web_dir=web)) as srv:
         assert httpx.get(srv.base + "/api/health").status_code == 200
-        assert httpx.get(srv.base + "/api/design").status_code == 200
+        assert httpx.get(srv.base + "/api/design").status_code == 401
         assert "page" in httpx.get(srv.base + "/").text
         assert httpx.put(srv.base + "/api/emg", json={"level": 0.5}).status_code == 401
-        assert httpx.post(srv.base + "/api/estop").status_code == 401
+        assert httpx.post(srv.base + "/api/estop").status_code == 200  # stopping is everyone's
         wrong = {"authorization": "Bearer nope"}
         assert httpx.post(srv.base + "/api/release", headers=wrong).status_code == 401
         ok = {"authorization": "Bearer s3cret"}
+        assert httpx.get(srv.base + "/api/design", headers=ok).status_code == 200
+        assert httpx.post(srv.base + "/api/reset", headers=ok).status_code == 200
         assert httpx.put(srv.base + "/api/emg", json={"level": 0.5}, headers=ok).status_code == 204
         r = httpx.put(
             srv.base + "/api/controller", json={"epsilon": 0.004, "rho": 0.02}, headers=wrong

@@ -59,7 +59,15 @@ def test_text_format_and_bad_arguments(restore_root: None) -> None:
 def test_uvicorn_loggers_propagate_in_json_mode() -> None:
     from uvicorn.config import LOGGING_CONFIG
 
-    assert uvicorn_log_config("text") == LOGGING_CONFIG
+    text = uvicorn_log_config("text")
+    assert text["loggers"] == LOGGING_CONFIG["loggers"]
+    # uvicorn's own handlers, each with the filter that blanks secrets (server.security.redact)
+    assert set(text["handlers"]) == set(LOGGING_CONFIG["handlers"])
+    assert all(h["filters"] == ["redact"] for h in text["handlers"].values())
+    logging.config.dictConfig(text)
+    access = logging.getLogger("uvicorn.access").handlers[0]
+    record = logging.LogRecord("uvicorn.access", 20, "x", 1, "%s", ("/ws?token=sekrit",), None)
+    assert all(f.filter(record) for f in access.filters) and "sekrit" not in record.getMessage()
     config = uvicorn_log_config("json")
     assert all(v["propagate"] and not v["handlers"] for v in config["loggers"].values())
     logging.config.dictConfig(config)  # a valid configuration

@@ -60,7 +60,9 @@ def nearest_row(csv: dict[str, np.ndarray], t_s: float) -> int:
 def app_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[TestClient, str]]:
     """The console app without a 3D view, and one finished fast trial in its store."""
     data = tmp_path_factory.mktemp("scene-replay")
-    settings = Settings(viser_port=0, data_dir=data / "data", web_dir=data / "no-web")
+    settings = Settings(
+        allowed_hosts=("testserver",), viser_port=0, data_dir=data / "data", web_dir=data / "no-web"
+    )
     with TestClient(create_app(settings), client=CLIENT) as client:
         r = client.post("/api/trials", json=TRIAL_DOC)
         assert r.status_code == 201, r.text
@@ -172,7 +174,12 @@ def test_a_remote_observer_cannot_switch_the_view(app_client: tuple[TestClient, 
 
 def test_the_viser_scene_draws_the_replayed_sample(tmp_path: Path) -> None:
     viser_port = free_port()
-    settings = Settings(viser_port=viser_port, data_dir=tmp_path / "data", web_dir=tmp_path / "w")
+    settings = Settings(
+        allowed_hosts=("testserver",),
+        viser_port=viser_port,
+        data_dir=tmp_path / "data",
+        web_dir=tmp_path / "w",
+    )
     with TestClient(create_app(settings), client=CLIENT) as client:
         tid = client.post("/api/trials", json=TRIAL_DOC).json()["id"]
         assert wait_done(client, tid)["status"] == "done"

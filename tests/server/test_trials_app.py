@@ -13,7 +13,7 @@ from server.settings import Settings
 
 
 def test_realtime_trial_records_every_sample_while_the_page_streams(tmp_path: Path) -> None:
-    settings = Settings(viser_port=0, data_dir=tmp_path / "data")
+    settings = Settings(allowed_hosts=("testserver",), viser_port=0, data_dir=tmp_path / "data")
     # The console's own component list carries the trials service (one line).
     (trials,) = (c for c in COMPONENTS if c.name == "trials")
     assert trials.router is trials_routes.router and trials.service is trials_routes.make_service

@@ -15,9 +15,10 @@ import httpx
 import numpy as np
 import pytest
 from websockets.asyncio.client import connect
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from controller.sim.samples import SAMPLE_COLUMNS
+from server.security import token_subprotocol
 from server.ws import _Client, _multiples_between, encode_body
 
 LiveServer = Any  # conftest.LiveServer
@@ -203,13 +204,16 @@ async def test_foreign_origin_is_refused(live: LiveServer) -> None:
         await _next_frame(ws, "samples")
 
 
-async def test_commands_need_the_token_when_one_is_set(server: Any, settings_for: Any) -> None:
+async def test_the_socket_needs_the_token_when_one_is_set(server: Any, settings_for: Any) -> None:
     with server(settings_for(token="tok")) as srv:
-        async with connect(srv.ws_url) as ws:
-            await _next_frame(ws, "samples")  # watching needs no token
-            await ws.send(json.dumps({"type": "emg", "level": 1.0}))
-            assert "token" in (await _next_frame(ws, "error"))["message"]
-        async with connect(srv.ws_url + "?token=tok") as ws:
+        with pytest.raises(InvalidStatus) as refused:  # watching shows the grip: token too
+            async with connect(srv.ws_url):
+                pass
+        assert refused.value.response.status_code == 401
+        async with connect(srv.ws_url, subprotocols=["myohand", token_subprotocol("tok")]) as ws:  # type: ignore[list-item]
+            assert ws.subprotocol == "myohand"
+            await _next_frame(ws, "samples")
+        async with connect(srv.ws_url + "?token=tok") as ws:  # older clients
             await ws.send(json.dumps({"type": "emg", "level": 1.0}))
             deadline = time.monotonic() + 3.0
             while srv.console.emg.slider.level != 1.0 and time.monotonic() < deadline:
