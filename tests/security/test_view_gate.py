@@ -521,6 +521,7 @@ def test_a_ticket_becomes_a_cookie_once_and_the_cookie_opens_the_view(
 
 
 @pytest.mark.browser
+@pytest.mark.timeout(400)  # software WebGL on a shared 2-core machine
 def test_the_embedded_view_renders_and_a_page_cannot_reach_the_internal_port(
     served_token: Served,
 ) -> None:
@@ -553,11 +554,15 @@ def test_the_embedded_view_renders_and_a_page_cannot_reach_the_internal_port(
                 time.sleep(0.2)
             view_frame = next(f for f in page.frames if f.url.startswith(s.view))
             assert "ticket" not in view_frame.url  # redirected to "/"; the ticket is spent
+            page.close()  # its software-rendered WebGL would slow what follows
             # A page served from this machine (as a rebinding page is) cannot open the
             # internal port, though viser listens there: the browser refuses the port itself
-            # (ERR_UNSAFE_PORT). Tried from the view's own frame, which no connect-src limits
-            # (the console page's CSP would refuse it anyway); the same frame's websocket to
-            # the gate is open (the view renders).
+            # (ERR_UNSAFE_PORT). Tried from a plain page of the view's origin (the gate's 401
+            # page: loopback, no connect-src; the console page's CSP would refuse it anyway).
+            probe = browser.new_page()
+            probe.on("console", lambda m: console.append(m.text))
+            assert probe.goto(f"{s.view}/probe") is not None
+            view_frame = probe.main_frame
             outcome = view_frame.evaluate(
                 """([port, protocol]) => new Promise((resolve) => {
                     let ws;
