@@ -37,6 +37,7 @@ from server.security.hosts import HostPolicy, is_loopback_host
 from server.security.leases import LeaseManager, Refusal
 from server.security.limits import ConnectionCaps, ConnectionLimiter
 from server.security.ratelimit import RateLimit, RateLimiter
+from server.security.tickets import ViewTickets
 from server.security.token import same_secret
 
 logger = logging.getLogger(__name__)
@@ -172,6 +173,8 @@ class Security:
         )
         self.limiter = RateLimiter(policy.commands, clock=clock)
         self.connections = ConnectionLimiter(policy.connections)
+        self.view_tickets = ViewTickets()
+        """The 3D view's one-time tickets and sessions (``server.scene_gate``)."""
         self.refusals: dict[str, int] = {}
         self._clock = clock
         self._logged_s: dict[str, float] = {}

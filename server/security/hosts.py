@@ -182,11 +182,16 @@ class HostPolicy:
         return self._origins_cached
 
     def origins_for_port(self, port: int) -> tuple[str, ...]:
-        """The allowed origins of the console's pages served on ``port`` (e.g. the API's, for
-        the 3D view's ``frame-ancestors``)."""
+        """The allowed origins of the console's pages served on ``port``, as
+        Content-Security-Policy sources (``frame-src`` / ``frame-ancestors``).
+
+        CSP has no syntax for IPv6 literals (Chromium rejects ``http://[::1]:8080`` as an
+        invalid source), so those are left out: a page opened at ``[::1]`` does not embed
+        the 3D view; ``localhost`` and ``127.0.0.1`` do.
+        """
         out: list[str] = []
         for name, p in sorted(self._pairs_cached):
-            if p == port:
+            if p == port and not name.startswith("["):
                 out += [_origin("http", name, p), _origin("https", name, p)]
         return tuple(out)
 

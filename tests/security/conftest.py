@@ -53,12 +53,30 @@ class Console:
         return self.log.read_text(errors="replace")
 
 
+RATE_PER_S = 20
+RATE_BURST = 60
+"""Command rate of these consoles: low enough that a flood meets 429 on a slow machine too."""
+
+
 def _start(tmp: Path, *args: str, token: str | None = None) -> Iterator[Console]:
     data = tmp / "data"
     log = tmp / "serve.log"
     extra = [*args, *(["--token", token] if token else [])]
+    env = {
+        **os.environ,
+        "PYTHONUNBUFFERED": "1",  # the access log reaches the file at once
+        "MYOHAND_COMMANDS_PER_S": str(RATE_PER_S),
+        "MYOHAND_COMMANDS_BURST": str(RATE_BURST),
+    }
     proc, base = spawn_serve(
-        data, log, viser=True, new_session=True, args=extra, log_level="info", env=os.environ
+        data,
+        log,
+        viser=True,
+        new_session=True,
+        args=extra,
+        log_level="info",
+        env=env,
+        timeout_s=120.0,
     )
     try:
         yield Console(base=base, proc=proc, log=log, data_dir=data, token=token)

@@ -1,40 +1,40 @@
 """The operator page and the operator lease, in a real browser against the real server.
 
-The server runs with ``MYOHAND_LEASE_MODE=always`` (``server.security``): even the page on
-loopback is an observer until it takes the lease. The test walks the operator's path: the
-header shows "observer" and a slider command is refused (the reason on the page, alpha
-unchanged in ``GET /api/state``); Take control makes the page the operator and the slider sets
-alpha to -150 N·mm (eq. 37, E = 1); a second client takes the lease over, the page shows
-"held by ..." and its next slider command is refused; E-STOP from the page still zeroes the
-torque (stopping is never gated by the lease). No console or page errors are allowed.
+A page is never the implicit operator (server.security): it takes the free lease when it
+loads. The test walks two operators' path: page A takes the lease and its slider sets alpha
+to -150 N·mm (eq. 37, E = 1); page B, opened next, is an observer ("held by ...") whose slider
+is refused; B asks for control, A's page shows who asks (client id and address), A keeps it —
+B is told it was refused; B asks again, A hands over — B is the operator, A's slider is now
+refused; E-STOP from the observer A still zeroes the torque, and its Reset is refused. A
+screenshot of the hand-over request goes to docs/handover.png. No console or page errors
+are allowed.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import httpx
 import pytest
-from playwright.sync_api import Browser, expect
+from playwright.sync_api import Browser, Page, expect
 from web_page_tools import ConsoleLog, running_server
 from web_page_tools import wait_number as _wait_number
 
-pytestmark = [pytest.mark.browser, pytest.mark.timeout(90)]
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(120)]
 
 # eq. 37 with the paper's gain -50 N·mm and offset -100 N·mm: E = 0 gives alpha = -100 N·mm,
 # E = 1 gives alpha = -150 N·mm.
 ALPHA_AT_LEVEL_0_NMM = -100.0
 ALPHA_AT_LEVEL_1_NMM = -150.0
-SECOND_CLIENT = "bench-2"
+SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "handover.png"
 
 
 @pytest.fixture(scope="module")
 def lease_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """Base URL of a ``myohand serve`` whose every client needs the lease to change state."""
-    with running_server(
-        tmp_path_factory.mktemp("lease-data"), env={"MYOHAND_LEASE_MODE": "always"}
-    ) as base:
+    """Base URL of a default ``myohand serve`` (lease mode ``remote``)."""
+    with running_server(tmp_path_factory.mktemp("lease-data")) as base:
         yield base
 
 
@@ -45,77 +45,91 @@ def _sample(base: str) -> dict[str, Any]:
     return sample
 
 
-def test_page_takes_and_loses_the_operator_lease(lease_server: str, browser: Browser) -> None:
-    base = lease_server
+def _open(browser: Browser, base: str) -> tuple[Any, Page, ConsoleLog]:
     context = browser.new_context(viewport={"width": 1440, "height": 1000})
     page = context.new_page()
     log = ConsoleLog(page)
-    operator_state = page.locator("#operator-state")
-    operator_msg = page.locator("#operator-msg")
+    page.goto(base + "/")
+    expect(page.locator("#conn-state")).to_have_text("connected", timeout=15_000)
+    return context, page, log
+
+
+def _slide_to(page: Page, key: str, presses: int = 1) -> None:
     slider = page.locator("#emg-slider")
+    slider.focus()
+    for _ in range(presses):
+        page.keyboard.press(key)
+
+
+def test_two_pages_hand_the_lease_over(lease_server: str, browser: Browser) -> None:
+    base = lease_server
+    ctx_a, a, log_a = _open(browser, base)
+    ctx_b: Any = None
     try:
-        page.goto(base + "/")
-        expect(page.locator("#conn-state")).to_have_text("connected", timeout=15_000)
-        expect(operator_state).to_have_text("observer")
-        assert httpx.get(f"{base}/api/operator", timeout=5.0).json()["held"] is False
+        # A, the first page, takes the free lease by itself and drives alpha.
+        expect(a.locator("#operator-state")).to_have_text("operator (you)", timeout=10_000)
+        holder = httpx.get(f"{base}/api/operator", timeout=5.0).json()["client_id"]
+        assert holder.startswith("page-")
+        _slide_to(a, "Home")
+        _slide_to(a, "PageUp", 5)
+        expect(a.locator("#emg-value")).to_have_text("1.00")
+        _wait_number(a, "#target-grip", f"Math.abs(v - {-ALPHA_AT_LEVEL_1_NMM}) < 0.05")
+        assert _sample(base)["alpha_nmm"] == pytest.approx(ALPHA_AT_LEVEL_1_NMM, abs=0.05)
 
-        # Observer: the slider command is refused with the server's reason, E stays 0.
-        _wait_number(page, "#target-grip", f"Math.abs(v - {-ALPHA_AT_LEVEL_0_NMM}) < 0.05")
-        slider.focus()
-        page.keyboard.press("PageUp")
-        expect(operator_msg).to_contain_text("observers cannot change state")
-        expect(page.locator("#emg-value")).to_have_text("0.00")  # the handle goes back
-        sample = _sample(base)
-        assert sample["emg"] == 0.0
-        assert sample["alpha_nmm"] == pytest.approx(ALPHA_AT_LEVEL_0_NMM, abs=0.05)
+        # B, opened next, is an observer; its slider is refused, alpha stays.
+        ctx_b, b, log_b = _open(browser, base)
+        expect(b.locator("#operator-state")).to_have_text(f"held by {holder}", timeout=10_000)
+        _slide_to(b, "Home")
+        expect(b.locator("#operator-msg")).to_contain_text(f"held by '{holder}'")
+        assert _sample(base)["emg"] == pytest.approx(1.0)
+        b_id = b.evaluate("sessionStorage.getItem('myohand.client_id')")
 
-        # Take control: the page holds the lease and the slider drives alpha.
-        page.locator("#operator-take").click()
-        expect(operator_state).to_have_text("operator (you)")
-        expect(page.locator("#operator-take")).to_have_text("Release control")
-        operator = httpx.get(f"{base}/api/operator", timeout=5.0).json()
-        assert operator["held"] is True
-        page_client = operator["client_id"]
-        assert page_client.startswith("page-")
-        slider.focus()
-        page.keyboard.press("Home")
-        for _ in range(5):
-            page.keyboard.press("PageUp")
-        expect(page.locator("#emg-value")).to_have_text("1.00")
-        _wait_number(page, "#target-grip", f"Math.abs(v - {-ALPHA_AT_LEVEL_1_NMM}) < 0.05")
-        sample = _sample(base)
-        assert sample["emg"] == pytest.approx(1.0)
-        assert sample["alpha_nmm"] == pytest.approx(ALPHA_AT_LEVEL_1_NMM, abs=0.05)
-
-        # A second client takes over: the page learns it from the `lease` event.
-        r = httpx.post(
-            f"{base}/api/operator/takeover", json={"client_id": SECOND_CLIENT}, timeout=5.0
+        # B asks; A's page shows who asks and from where; A keeps control.
+        b.locator("#operator-take").click()
+        expect(b.locator("#operator-msg")).to_contain_text(f"Asking {holder}")
+        dialog = a.locator("#handover")
+        expect(dialog).to_be_visible(timeout=5_000)
+        expect(a.locator("#handover-text")).to_have_text(
+            f"{b_id} (127.0.0.1) asks to take control of the hand."
         )
-        r.raise_for_status()
-        assert r.json()["previous_client_id"] == page_client
-        expect(operator_state).to_have_text(f"held by {SECOND_CLIENT}")
-        expect(operator_msg).to_contain_text(f"{SECOND_CLIENT} took over")
-        expect(page.locator("#operator-take")).to_have_text("Take control")
+        expect(a.locator("#handover-left")).to_contain_text("Refused automatically in")
+        a.screenshot(path=str(SCREENSHOT), clip={"x": 0, "y": 0, "width": 1440, "height": 260})
+        a.locator("#handover-refuse").click()
+        expect(dialog).to_be_hidden()
+        expect(b.locator("#operator-msg")).to_contain_text("refused to hand the lease over")
+        expect(a.locator("#operator-state")).to_have_text("operator (you)")
+        expect(b.locator("#operator-state")).to_have_text(f"held by {holder}")
 
-        # Its next slider command is refused: E and alpha stay where the page left them.
-        slider.focus()
-        page.keyboard.press("Home")
-        expect(operator_msg).to_contain_text(f"taken over by '{SECOND_CLIENT}'")
-        expect(page.locator("#emg-value")).to_have_text("1.00")
-        sample = _sample(base)
-        assert sample["emg"] == pytest.approx(1.0)
-        assert sample["alpha_nmm"] == pytest.approx(ALPHA_AT_LEVEL_1_NMM, abs=0.05)
+        # B asks again; A hands over: B operates, A is an observer.
+        b.locator("#operator-take").click()
+        expect(dialog).to_be_visible(timeout=5_000)
+        a.locator("#handover-accept").click()
+        expect(b.locator("#operator-state")).to_have_text("operator (you)", timeout=10_000)
+        expect(a.locator("#operator-state")).to_have_text(f"held by {b_id}", timeout=10_000)
+        assert httpx.get(f"{base}/api/operator", timeout=5.0).json()["client_id"] == b_id
+        _slide_to(b, "Home")
+        expect(b.locator("#emg-value")).to_have_text("0.00")
+        _wait_number(b, "#target-grip", f"Math.abs(v - {-ALPHA_AT_LEVEL_0_NMM}) < 0.05")
+        _slide_to(a, "PageUp")
+        expect(a.locator("#operator-msg")).to_contain_text(f"held by '{b_id}'")
+        assert _sample(base)["emg"] == 0.0
 
-        # E-STOP needs no lease: the torque goes to zero on the page and in the server.
-        page.locator("#estop").click()
-        _wait_number(page, "#torque", "v === 0")
+        # E-STOP needs no lease; Reset does.
+        a.locator("#estop").click()
+        _wait_number(a, "#torque", "v === 0")
         state = httpx.get(f"{base}/api/state", timeout=5.0).json()
-        assert state["sample"]["torque_nmm"] == 0.0
-        assert state["safety"]["tripped"] is True
-        assert httpx.get(f"{base}/api/operator", timeout=5.0).json()["client_id"] == SECOND_CLIENT
+        assert state["sample"]["torque_nmm"] == 0.0 and state["safety"]["tripped"] is True
+        a.locator("#reset").click()
+        expect(a.locator("#operator-msg")).to_contain_text(f"held by '{b_id}'")
+        assert httpx.get(f"{base}/api/state", timeout=5.0).json()["safety"]["tripped"] is True
+        b.locator("#reset").click()
+        expect(b.locator("#safety-state")).not_to_have_text("E-STOP", timeout=10_000)
 
-        # A renewal racing the take-over may be refused (Chromium logs that 409); nothing else.
-        log.take_expected("/api/operator/lease)")
-        assert log.errors == []
+        # Refused commands are logged by Chromium as failed requests (409); nothing else.
+        for log in (log_a, log_b):
+            log.take_expected("409")
+        assert log_a.errors == [] and log_b.errors == []
     finally:
-        context.close()
+        ctx_a.close()
+        if ctx_b is not None:
+            ctx_b.close()

@@ -227,12 +227,16 @@ export class OperatorLease extends EventTarget {
    * the one this tab held before a reload is resumed. Answers the document (or null). */
   async refresh() {
     let doc;
+    const asked = getLease();
     try {
       doc = await getJson("/api/operator", { timeoutMs: 1500 });
     } catch {
       return null; // unreachable: the link badge says so
     }
     if (!doc || typeof doc !== "object") return null;
+    // A lease taken or given up while the question was out makes its answer stale (it was
+    // asked with the old lease id): dropping on it would drop the lease just taken.
+    if (asked !== getLease()) return doc;
     if (Number(doc.handover_timeout_s) > 0) this.handoverTimeoutS = Number(doc.handover_timeout_s);
     const holder = doc.held ? doc.client_id : null;
     if (this.isOperator && doc.you !== "operator") {

@@ -106,7 +106,11 @@ class Console {
     setInterval(() => this.pollHealth(), HEALTH_PERIOD_MS);
     setInterval(() => this.updateRate(), 1000);
     await this.loadInitialState();
-    await this.takeControlIfFree();
+    try {
+      await this.takeControlIfFree();
+    } catch (err) {
+      this.operator.update({ message: `Take control: ${err.message}` });
+    }
     this.controller.load();
     // Optional parts of the API (trials, EMG sources) are offered when the server has them.
     let paths = {};
