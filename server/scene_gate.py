@@ -49,6 +49,7 @@ import uvicorn
 import viser
 import websockets
 import websockets.asyncio.client
+from starlette.exceptions import HTTPException
 from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from starlette.websockets import WebSocket, WebSocketDisconnect
@@ -151,10 +152,10 @@ class _Bucket:
 
 
 def _header(scope: Scope, name: bytes) -> str | None:
-    for key, value in scope.get("headers", ()):
-        if key == name:
-            return bytes(value).decode("latin-1")
-    return None
+    values = [bytes(v).decode("latin-1") for k, v in scope.get("headers", ()) if k == name]
+    if name == b"host" and len(values) != 1:
+        return None  # two Host headers name no console (the API's gate reads them alike)
+    return values[0] if values else None
 
 
 def _session_cookie(scope: Scope) -> str | None:
@@ -215,6 +216,7 @@ class ViewGateApp:
         # Not gzipped: viser's page is one 0.8 MB file that is compressed inside already
         # (gzip saves 18 %) and compressing it would hold the gate's loop ~40 ms per load.
         self._static: ASGIApp = StaticFiles(directory=VIEWER_BUILD_DIR, html=True)
+        self._logged_s: dict[str, float] = {}
         self.viewers = 0
         self.counts: dict[str, int] = {
             "refused_host": 0,
@@ -266,7 +268,7 @@ class ViewGateApp:
     async def _http(self, scope: Scope, receive: Receive, send: Send) -> None:
         refusal = self._refusal(scope)
         if refusal is not None:
-            logger.warning("3D view: refused %s %s: %s", scope["method"], scope["path"], refusal[1])
+            self._log_refusal(refusal[1])
             await _plain(send, *refusal)
             return
         if scope["method"] not in ("GET", "HEAD"):
@@ -281,7 +283,17 @@ class ViewGateApp:
                 send, 401, "the 3D view needs a session: open it from the console page (ticket)"
             )
             return
-        await self._static(scope, receive, send)
+        try:
+            await self._static(scope, receive, send)
+        except HTTPException as exc:  # no such file: a plain answer, not a traceback
+            await _plain(send, exc.status_code, str(exc.detail))
+
+    def _log_refusal(self, reason: str) -> None:
+        """One warning a second at most per reason (a page can make thousands of requests)."""
+        now = time.monotonic()
+        if now - self._logged_s.get(reason, -1e9) >= 1.0:
+            self._logged_s[reason] = now
+            logger.warning("3D view: refused: %s", reason)
 
     async def _redeem(self, ticket: str, send: Send) -> None:
         session = self._tickets.redeem(ticket)
@@ -302,7 +314,7 @@ class ViewGateApp:
         if refusal is None and not self._session_ok(scope):
             refusal = (401, "no view session")
         if refusal is not None:
-            logger.warning("3D view: refused a websocket: %s", refusal[1])
+            self._log_refusal(refusal[1])
             await ws.close(1008)  # before accept: the handshake is answered 403
             return
         offered = [p for p in scope.get("subprotocols", ()) if p.startswith("viser-v")]
@@ -484,8 +496,11 @@ class ViewGate:
         self._port = int(sock.getsockname()[1])
         config = uvicorn.Config(
             self.app,
+            # The console's logging as it is: uvicorn would empty the shared "uvicorn.access"
+            # logger for access_log=False (the API's access log with it); the ticket in a
+            # first request's query is blanked by the handlers' filter (server.security.redact).
             log_config=None,
-            access_log=False,  # a ticket is in the first request's query
+            access_log=True,
             lifespan="off",
             ws="websockets-sansio",
             ws_max_size=self.app._max_message_bytes,

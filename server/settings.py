@@ -193,6 +193,16 @@ class Settings(BaseSettings):
             raise ValueError("must be finite")
         return value
 
+    @field_validator("allowed_origins")
+    @classmethod
+    def _no_wildcard(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        if "*" in value or "null" in (v.strip().lower() for v in value):
+            raise ValueError(
+                "'*' and 'null' would let any web page the operator visits drive the hand; "
+                "list the origins (scheme://host:port)"
+            )
+        return value
+
     @field_validator("hand")
     @classmethod
     def _hand_url(cls, value: str) -> str:

@@ -140,6 +140,9 @@ def run(args: argparse.Namespace) -> int:
         log_config=uvicorn_log_config(settings.log_format),
         ws_max_size=WS_MAX_SIZE_BYTES,
         lifespan="on",
+        # X-Forwarded-For would let any local program choose the address the rate and
+        # connection limits key on (docs/SECURITY.md): the peer is the socket's.
+        proxy_headers=False,
     )
     server = uvicorn.Server(config)
     try:

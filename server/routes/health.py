@@ -5,10 +5,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
 from server.deps import AppContext, ContextDep, jsonable
+from server.security.token import presented_token
 
 router = APIRouter(
     tags=["health"],
@@ -41,16 +42,23 @@ def security_section(ctx: AppContext) -> dict[str, Any]:
 
 
 @router.get("/api/health", summary="Loop, device, service and access health")
-def health(ctx: ContextDep) -> JSONResponse:
+def health(ctx: ContextDep, request: Request) -> JSONResponse:
     """``{"status": "ok", "loop", "hand", "emg", "clients", "safety", "security", "trials",
     "scene", ...}`` (one section per running service, by name).
 
     ``status`` is ``"ok"`` while the control loop runs (HTTP 200), else ``"stopped"`` (503).
     A latched safety trip does not make the server unhealthy; it shows under ``safety``.
     ``scene`` has the viser ``port`` (``None`` when the 3D view is off).
+
+    On a console with a token, a caller without it gets ``{"status"}`` only: the sections
+    show the live hand (torque, angle, EMG level), which is the operator's data.
     """
     console = ctx.console
     loop = console.loop.stats()
+    code = 200 if loop["running"] else 503
+    security = ctx.security
+    if security is not None and not security.token_ok(presented_token(request.headers)):
+        return JSONResponse({"status": "ok" if loop["running"] else "stopped"}, status_code=code)
     body: dict[str, Any] = {
         "status": "ok" if loop["running"] else "stopped",
         "loop": loop,
@@ -69,4 +77,4 @@ def health(ctx: ContextDep) -> JSONResponse:
     hub = ctx.services.get("telemetry")
     if hub is not None:
         body["clients"] = hub.client_count
-    return JSONResponse(jsonable(body), status_code=200 if loop["running"] else 503)
+    return JSONResponse(jsonable(body), status_code=code)

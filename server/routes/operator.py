@@ -8,6 +8,7 @@ paths: each route checks the lease itself).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Annotated, Any, Literal
 
@@ -170,7 +171,9 @@ def request_handover(request: Request, body: LeaseRequest) -> LeaseReply:
         pending = leases.request_handover(body.client_id, peer)
     except LeaseError as exc:
         if exc.refusal.code != "lease_free":
-            raise HTTPException(exc.refusal.status, exc.refusal.reason) from exc
+            wait = exc.refusal.retry_after_s
+            headers = {"Retry-After": str(max(1, math.ceil(wait)))} if wait else None
+            raise HTTPException(exc.refusal.status, exc.refusal.reason, headers=headers) from exc
         return _reply(security, _lease_call(lambda: leases.acquire(body.client_id)))
     outcome = leases.wait_handover(pending)
     if outcome == "accepted" and pending.lease is not None:

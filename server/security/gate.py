@@ -10,12 +10,13 @@ In the order the middleware applies them:
    ``GET /api/health`` and ``POST /api/estop`` needs it (``Authorization: Bearer``, or the
    websocket token subprotocol), else 401. Without a token, and only then, the console must
    listen on loopback (:func:`server.security.token.check_bind_allowed`).
-4. **Rate** of state changes per peer address (a client cannot mint new identities to
-   escape it), else 429 with ``Retry-After``.
-5. **Lease** for state changes (:mod:`server.security.leases`): the holder's
+4. **Lease** for state changes (:mod:`server.security.leases`): the holder's
    ``X-Myohand-Lease``; while nobody holds it, ``lease_mode`` ``remote`` lets a *script* on
    loopback (no ``Origin``) act implicitly — a browser page never does, it takes the lease.
    E-stop needs no lease (anyone who sees danger may stop the hand); reset does.
+5. **Rate** of the state changes that passed, and of wrong token guesses, per peer address
+   (all of loopback is one peer; lease ids are no key, so minting identities does not help),
+   else 429 with ``Retry-After``. E-stop is never rate limited.
 
 Everything runs on the event loop or FastAPI's thread pool; nothing here touches the control
 thread. Refusals are counted by reason (``/metrics``) and logged at most once a second each.
@@ -141,6 +142,14 @@ class SecurityPolicy:
         )
 
 
+def peer_key(client_host: str | None) -> str:
+    """The key of a peer for rate and connection limits: its address, and one key for all of
+    loopback (127.0.0.0/8 and ::1 are one machine; a local program picks any of them)."""
+    if client_host is None:
+        return "unknown"
+    return "loopback" if is_loopback_host(client_host) else f"addr:{client_host}"
+
+
 def needs_token(path: str) -> bool:
     """Whether a request to ``path`` must present the token (when one is configured).
 
@@ -228,10 +237,17 @@ class Security:
             )
         return None
 
-    def check_token(self, path: str, token: str | None) -> Refusal | None:
-        """The refusal for a request to ``path`` without the configured token."""
+    def check_token(
+        self, path: str, token: str | None, client_host: str | None = None
+    ) -> Refusal | None:
+        """The refusal for a request to ``path`` without the configured token.
+
+        Wrong guesses count against the peer's command rate: a flood of them meets 429.
+        """
         if not self.policy.token_required or not needs_token(path) or self.token_ok(token):
             return None
+        if self.limiter.check(peer_key(client_host)) > 0.0:
+            return self._rate_refusal(1.0)
         return self._refuse(
             Refusal(
                 status.HTTP_401_UNAUTHORIZED,
@@ -251,28 +267,37 @@ class Security:
         """The refusal for a state change (REST or websocket command) past the Host, Origin
         and token checks, or ``None``.
 
-        ``path`` is the REST path (``/api/estop`` and ``/api/operator/...`` skip the lease
-        check: the lease routes check it themselves); websocket commands pass
-        ``"ws:<type>"`` (``ws:estop`` skips it too).
+        E-stop (``/api/estop``, ``ws:estop``) is never refused here: neither the lease nor
+        the rate limit stands between anyone and stopping the hand. The lease is checked
+        before the rate, so requests refused for want of it do not use up the operator's
+        bucket (every local program shares the loopback one). ``/api/operator/...`` skips
+        the lease check (the lease routes check it themselves); websocket commands pass
+        ``"ws:<type>"``.
         """
-        wait_s = self.limiter.check(f"addr:{client_host}")
-        if wait_s > 0.0:
-            limit = self.policy.commands
-            return self._refuse(
-                Refusal(
-                    status.HTTP_429_TOO_MANY_REQUESTS,
-                    "rate_limited",
-                    f"too many commands: at most {limit.rate_per_s:g}/s "
-                    f"(bursts of {limit.burst}); retry in {wait_s:.3f} s",
-                    retry_after_s=wait_s,
-                )
-            )
-        if path.startswith(OPERATOR_PREFIX) or path in ESTOP_PATHS:
+        if path in ESTOP_PATHS:
             return None
-        refusal = self.leases.authorize(
-            lease_id, implicit=self.implicit_operator(client_host, origin)
+        if not path.startswith(OPERATOR_PREFIX):
+            refusal = self.leases.authorize(
+                lease_id, implicit=self.implicit_operator(client_host, origin)
+            )
+            if refusal is not None:
+                return self._refuse(refusal)
+        wait_s = self.limiter.check(peer_key(client_host))
+        if wait_s > 0.0:
+            return self._rate_refusal(wait_s)
+        return None
+
+    def _rate_refusal(self, wait_s: float) -> Refusal:
+        limit = self.policy.commands
+        return self._refuse(
+            Refusal(
+                status.HTTP_429_TOO_MANY_REQUESTS,
+                "rate_limited",
+                f"too many commands: at most {limit.rate_per_s:g}/s "
+                f"(bursts of {limit.burst}); retry in {wait_s:.3f} s",
+                retry_after_s=wait_s,
+            )
         )
-        return self._refuse(refusal) if refusal is not None else None
 
     def ws_command_error(
         self, kind: str, *, client_host: str | None, origin: str | None, lease_id: str | None

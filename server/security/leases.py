@@ -111,6 +111,9 @@ class LeaseManager:
         self._lock = threading.Lock()
         self._lease: Lease | None = None
         self._pending: HandoverRequest | None = None
+        # Peers whose last request was refused or not answered wait before asking again, so
+        # one requester cannot keep the holder's page asking (and the one slot taken).
+        self._cooldown_until: dict[str, float] = {}
         # Why recent leases ended, so a stale id gets a precise 409 (bounded).
         self._ended: OrderedDict[str, str] = OrderedDict()
         self.overrides = 0
@@ -241,11 +244,32 @@ class LeaseManager:
         """Ask the live holder to hand the lease to ``client_id``; publishes the request.
 
         Raises ``LeaseError``: 409 ``lease_free`` when nobody holds it (take it instead),
-        409 ``handover_pending`` while another request waits for its answer.
+        409 ``handover_pending`` while another request waits for its answer, 409
+        ``handover_name`` when ``client_id`` is the holder's own, 429 ``handover_cooldown``
+        for ``handover_timeout_s`` after this peer's last request was refused or unanswered.
         """
         now = self._clock()
         with self._lock:
             lease = self._live(now)
+            if lease is not None and lease.client_id == client_id:
+                raise LeaseError(
+                    Refusal(
+                        status.HTTP_409_CONFLICT,
+                        "handover_name",
+                        f"{client_id!r} is the holder's own name: ask under yours",
+                    )
+                )
+            wait_s = self._cooldown_until.get(peer, -1.0) - now
+            if lease is not None and wait_s > 0.0:
+                raise LeaseError(
+                    Refusal(
+                        status.HTTP_429_TOO_MANY_REQUESTS,
+                        "handover_cooldown",
+                        f"your last request was refused or not answered: ask again in "
+                        f"{wait_s:.1f} s",
+                        retry_after_s=wait_s,
+                    )
+                )
             if lease is None:
                 raise LeaseError(
                     Refusal(
@@ -304,6 +328,7 @@ class LeaseManager:
                     )
                 )
             if not accept:
+                self._cooldown(pending.peer, now)
                 self._resolve_pending("refused", None)
                 new = None
             else:
@@ -334,6 +359,7 @@ class LeaseManager:
         with self._lock:
             if request.outcome == "pending" and self._pending is request:
                 self._pending = None
+                self._cooldown(request.peer, self._clock())
                 request.outcome = "expired"
                 request.done.set()
                 expired = True
@@ -351,6 +377,12 @@ class LeaseManager:
         return request.outcome
 
     # -------------------------------------------------------------- internals (locked)
+    def _cooldown(self, peer: str, now: float) -> None:
+        self._cooldown_until[peer] = now + self.handover_timeout_s
+        if len(self._cooldown_until) > 256:  # bounded: forget the ones that are over
+            for key in [k for k, t in self._cooldown_until.items() if t <= now]:
+                del self._cooldown_until[key]
+
     def _pending_request(self, now: float) -> HandoverRequest | None:
         pending = self._pending
         if pending is not None and now >= pending.deadline_s:

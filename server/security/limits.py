@@ -88,7 +88,8 @@ class ConnectionLimiter:
             if self._total >= self.caps.total:
                 return f"too many telemetry connections ({self.caps.total} open)"
             if self._by_peer.get(peer, 0) >= self.caps.per_peer:
-                return f"too many connections from {peer} ({self.caps.per_peer} open)"
+                who = "this machine" if peer == "loopback" else peer.removeprefix("addr:")
+                return f"too many connections from {who} ({self.caps.per_peer} open)"
             self._by_peer[peer] = self._by_peer.get(peer, 0) + 1
             self._total += 1
             return None

@@ -20,7 +20,7 @@ from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from server.security.gate import LEASE_HEADER, SAFE_METHODS, Security
+from server.security.gate import LEASE_HEADER, SAFE_METHODS, Security, peer_key
 from server.security.leases import Refusal
 from server.security.limits import MAX_JSON_DEPTH, headers_problem, json_depth
 from server.security.token import WS_SUBPROTOCOL, offered_subprotocols, presented_token
@@ -31,7 +31,13 @@ DOCS_PATHS = ("/docs", "/redoc")
 
 
 def _headers(scope: Scope) -> dict[str, str]:
-    return {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", ())}
+    """The request's headers by lower-case name; ``host`` only when there is exactly one (a
+    request with two is refused as naming no console: the two ports must not each pick one)."""
+    raw = scope.get("headers", ())
+    out = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in raw}
+    if sum(1 for k, _ in raw if k.lower() == b"host") != 1:
+        out.pop("host", None)
+    return out
 
 
 def content_security_policy(frame_origins: Iterable[str]) -> str:
@@ -165,14 +171,15 @@ class SecurityMiddleware:
         headers = _headers(scope)
         path: str = scope["path"]
         refusal = security.check_host(headers.get("host"), headers.get("origin"))
+        client = scope.get("client")
+        client_host = client[0] if client else None
         if refusal is None:
             query_token = _query_value(scope, "token")
-            refusal = security.check_token(path, presented_token(headers, query_token))
+            refusal = security.check_token(path, presented_token(headers, query_token), client_host)
         if refusal is not None:
             await deny_websocket(scope, receive, send, refusal)
             return
-        client = scope.get("client")
-        peer = client[0] if client else "?"
+        peer = peer_key(client_host)
         full = security.connections.acquire(peer)
         if full is not None:
             security.count("connections")
@@ -195,14 +202,15 @@ class SecurityMiddleware:
         headers = _headers(scope)
         origin = headers.get("origin")
         refusal = security.check_host(headers.get("host"), origin)
+        client = scope.get("client")
+        client_host = client[0] if client else None
         if refusal is None:
-            refusal = security.check_token(path, presented_token(headers))
+            refusal = security.check_token(path, presented_token(headers), client_host)
         method = scope["method"].upper()
         if refusal is None and method not in SAFE_METHODS:
-            client = scope.get("client")
             refusal = security.check_command(
                 path=path,
-                client_host=client[0] if client else None,
+                client_host=client_host,
                 lease_id=headers.get(LEASE_HEADER) or None,
                 origin=origin,
             )

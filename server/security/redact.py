@@ -11,16 +11,14 @@ from __future__ import annotations
 
 import logging
 import re
+from urllib.parse import unquote_plus
 
 SECRET_PARAMS = ("token", "lease", "lease_id", "ticket", "access_token")
 """Query parameters whose values are secrets."""
 
 REDACTED = "[redacted]"
 
-_QUERY = re.compile(
-    r"(?P<key>[?&;](?:" + "|".join(SECRET_PARAMS) + r")=)(?P<value>[^&;#\s\"']*)",
-    re.IGNORECASE,
-)
+_QUERY = re.compile(r"(?P<key>[?&;](?P<name>[^=&;#\s\"'?]+)=)(?P<value>[^&;#\s\"']*)")
 _BEARER = re.compile(r"(?P<key>\bBearer\s+)(?P<value>[A-Za-z0-9._~+/=-]+)", re.IGNORECASE)
 _SUBPROTOCOL = re.compile(r"(?P<key>\bmyohand\.token\.)(?P<value>[A-Za-z0-9_-]+)")
 
@@ -29,9 +27,16 @@ def redact(text: str) -> str:
     """``text`` with every secret query value, bearer token and token subprotocol blanked."""
     if "=" not in text and "earer" not in text and "myohand.token." not in text:
         return text
-    for pattern in (_QUERY, _BEARER, _SUBPROTOCOL):
+    text = _QUERY.sub(_query_value, text)
+    for pattern in (_BEARER, _SUBPROTOCOL):
         text = pattern.sub(lambda m: m.group("key") + REDACTED, text)
     return text
+
+
+def _query_value(match: re.Match[str]) -> str:
+    # The server decodes parameter names (``?%74oken=`` is ``token``), so the filter does too.
+    name = unquote_plus(match.group("name")).lower()
+    return match.group("key") + REDACTED if name in SECRET_PARAMS else match.group(0)
 
 
 class RedactSecrets(logging.Filter):

@@ -23,6 +23,10 @@ TOKEN_SUBPROTOCOL_PREFIX = "myohand.token."
 """A subprotocol ``myohand.token.<base64url, no padding>`` carries the token."""
 
 
+MIN_TOKEN_CHARS = 16
+"""Shortest token accepted for listening beyond loopback (a peer may guess at ~1000/s)."""
+
+
 class BindRefused(ValueError):
     """The server was asked to listen beyond this machine without a token."""
 
@@ -41,6 +45,12 @@ def check_bind_allowed(host: str, token: str | None) -> None:
         raise BindRefused(
             f"refusing to listen on {host!r} (beyond this machine) without a token: set "
             "MYOHAND_TOKEN (or --token) so that only token holders can move the hand"
+        )
+    if len(token.strip()) < MIN_TOKEN_CHARS:
+        raise BindRefused(
+            f"refusing to listen on {host!r} with a token of {len(token.strip())} characters: "
+            f"use at least {MIN_TOKEN_CHARS} random ones, e.g. "
+            "python -c 'import secrets; print(secrets.token_urlsafe(18))'"
         )
 
 

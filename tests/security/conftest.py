@@ -53,6 +53,8 @@ class Console:
         return self.log.read_text(errors="replace")
 
 
+HANDOVER_TIMEOUT_S = 2.0
+"""How long these consoles wait for a hand-over answer (and a refused peer before asking again)."""
 RATE_PER_S = 20
 RATE_BURST = 60
 """Command rate of these consoles: low enough that a flood meets 429 on a slow machine too."""
@@ -67,6 +69,7 @@ def _start(tmp: Path, *args: str, token: str | None = None) -> Iterator[Console]
         "PYTHONUNBUFFERED": "1",  # the access log reaches the file at once
         "MYOHAND_COMMANDS_PER_S": str(RATE_PER_S),
         "MYOHAND_COMMANDS_BURST": str(RATE_BURST),
+        "MYOHAND_HANDOVER_TIMEOUT_S": str(HANDOVER_TIMEOUT_S),
     }
     proc, base = spawn_serve(
         data,

@@ -22,7 +22,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
 from server.security import token_subprotocol
-from tests.security.conftest import TOKEN, Console
+from tests.security.conftest import HANDOVER_TIMEOUT_S, TOKEN, Console
 
 REBOUND_NAMES = ["evil.example", "127.0.0.1.nip.io", "attacker.localhost.evil", "localhost.evil"]
 
@@ -179,6 +179,10 @@ def test_handover_needs_the_holders_yes(released: Console) -> None:
         assert httpx.get(c.base + "/api/operator").json()["client_id"] == "alice"
         while _recv_json(ws, "event").get("change") != "handover_expired":
             pass  # the first request's events
+        # Unanswered: this address waits before asking again.
+        again = httpx.post(c.base + "/api/operator/handover", json={"client_id": "bob"})
+        assert again.status_code == 429 and "ask again" in again.json()["detail"]
+        time.sleep(HANDOVER_TIMEOUT_S + 0.2)
         # The holder (seeing the request on its socket) accepts.
         replies: list[httpx.Response] = []
         asker = threading.Thread(
@@ -257,18 +261,24 @@ def test_rate_limit_cannot_be_escaped_with_new_identities(released: Console) -> 
     codes = []
     with httpx.Client() as c:
         for i in range(400):  # burst 60, 20/s (conftest): a flood must meet 429
-            r = c.put(b + "/api/emg", json={"level": 0.0}, headers={"X-Myohand-Lease": f"id-{i}"})
+            # A new lease id and a forged X-Forwarded-For per request: neither is a new peer.
+            forged = {"X-Myohand-Lease": f"id-{i}", "X-Forwarded-For": f"10.9.{i // 250}.{i % 250}"}
+            r = c.post(b + "/api/operator/lease", json={"client_id": f"c{i}"}, headers=forged)
             codes.append(r.status_code)
             if r.status_code == 429:
                 break
     assert codes[-1] == 429
+    assert httpx.post(b + "/api/estop").status_code == 200  # stopping is never rate limited
+    httpx.post(b + "/api/reset")
 
 
 # ---------------------------------------------------------------------------- the token
 def test_with_a_token_nothing_is_read_or_moved_without_it(console_token: Console) -> None:
     c = console_token
     auth = {"Authorization": f"Bearer {TOKEN}"}
-    assert httpx.get(c.base + "/api/health").status_code == 200
+    # Liveness for monitors, without the live hand (torque, angle, EMG level).
+    assert httpx.get(c.base + "/api/health").json() == {"status": "ok"}
+    assert "hand" in httpx.get(c.base + "/api/health", headers=auth).json()
     for method, path in (("GET", "/api/state"), ("GET", "/api/trials"), ("PUT", "/api/emg")):
         r = httpx.request(method, c.base + path, json={"level": 0.2})
         assert r.status_code == 401, path
@@ -309,6 +319,8 @@ def test_no_secret_reaches_the_log(console_token: Console) -> None:
     # An older client puts both in the URL; the access log writes request lines.
     with connect(f"{c.ws}?token={TOKEN}&lease={lease_id}", open_timeout=10) as ws:
         assert _recv_json(ws, "status")
+    with connect(f"{c.ws}?%74oken={TOKEN}", open_timeout=10) as ws:  # the server decodes names
+        assert _recv_json(ws, "status")
     httpx.get(c.base + f"/api/state?token={TOKEN}&lease={lease_id}", headers=auth)
     httpx.put(
         c.base + "/api/emg", json={"level": 0.0}, headers={"X-Myohand-Lease": "wrong", **auth}
@@ -316,6 +328,7 @@ def test_no_secret_reaches_the_log(console_token: Console) -> None:
     httpx.delete(c.base + "/api/operator/lease", headers={"X-Myohand-Lease": lease_id, **auth})
     time.sleep(0.5)
     log = c.log_text()
-    assert "/ws/telemetry" in log and "/api/state" in log  # the access log is on
+    # The access log is on (the 3D view's gate, started before, must not switch it off).
+    assert "/ws/telemetry" in log and '"GET /api/state' in log
     assert TOKEN not in log
     assert lease_id not in log

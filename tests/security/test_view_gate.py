@@ -306,6 +306,28 @@ def test_the_page_is_served_with_the_gates_headers(served: Served) -> None:
     assert refused.headers["x-content-type-options"] == "nosniff"
 
 
+def raw_get_status(port: int, header_lines: list[str]) -> int:
+    """The status of ``GET /`` sent with exactly these header lines (httpx refuses two Hosts)."""
+    request = "\r\n".join(["GET / HTTP/1.1", *header_lines, "Connection: close"]) + "\r\n\r\n"
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+        sock.sendall(request.encode())
+        return int(sock.recv(4096).split(b"\r\n", 1)[0].split()[1])
+
+
+def test_missing_files_and_two_host_headers_get_plain_answers(served: Served) -> None:
+    # A page anywhere may load <img src=http://127.0.0.1:VPORT/x.png> (no Origin is sent):
+    # a plain 404, never a traceback in the log.
+    for i in range(20):
+        r = httpx.get(f"{served.view}/nope-{i}.png", timeout=10)
+        assert r.status_code == 404
+    assert "Traceback" not in served.log.read_text(errors="replace")
+    # Two Host headers name no console (the API's gate reads them the same way).
+    here = f"127.0.0.1:{served.view_port}"
+    for hosts in ((here, "evil.example"), ("evil.example", here)):
+        status = raw_get_status(served.view_port, [f"Host: {h}" for h in hosts])
+        assert status == 421, hosts
+
+
 def test_rebinding_host_names_get_421(served: Served) -> None:
     for host in rebinding_hosts(served):
         r = httpx.get(f"{served.view}/", headers={"Host": host}, timeout=10)

@@ -60,6 +60,7 @@ def running_server(settings: Settings, **create_kwargs: Any) -> Iterator[LiveSer
         log_level="warning",
         ws_max_size=WS_MAX_SIZE_BYTES,
         lifespan="on",
+        proxy_headers=False,  # as myohand serve
     )
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, name="test-uvicorn", daemon=True)

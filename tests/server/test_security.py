@@ -124,7 +124,9 @@ def test_non_loopback_bind_without_token_is_refused(host: str, token: str | None
 
 
 def test_non_loopback_bind_with_token_is_allowed() -> None:
-    check_bind_allowed("0.0.0.0", "s3cret-token")
+    check_bind_allowed("0.0.0.0", "s3cret-token-of-lab-7")
+    with pytest.raises(BindRefused, match="at least 16"):
+        check_bind_allowed("0.0.0.0", "s3cret-token")  # guessable at ~1000/s
 
 
 # ---------------------------------------------------------------------------- policy, limiter
@@ -250,7 +252,7 @@ def test_handover_refused_or_unanswered_keeps_the_lease() -> None:
     leases.answer_handover(alice.lease_id, request.request_id, False)
     assert leases.wait_handover(request) == "refused"
     assert events[-1]["change"] == "handover_refused"
-    again = leases.request_handover("bob", "10.0.0.6")
+    again = leases.request_handover("bob", "10.0.0.8")  # 10.0.0.6 waits after its refusal
     t0 = time.monotonic()
     assert leases.wait_handover(again) == "expired"  # no answer = refused
     assert 0.15 < time.monotonic() - t0 < 2.0
@@ -262,7 +264,7 @@ def test_handover_refused_or_unanswered_keeps_the_lease() -> None:
     assert gone.value.refusal.status == 404
     with pytest.raises(LeaseError) as free:
         leases.release(alice.lease_id)
-        leases.request_handover("bob", "10.0.0.6")
+        leases.request_handover("bob", "10.0.0.9")
     assert free.value.refusal.code == "lease_free"
 
 
@@ -603,7 +605,8 @@ def test_rate_limit_is_per_peer_whatever_lease_id_is_sent() -> None:
         codes = [c.put("/api/emg", json={"level": 0.1}).status_code for _ in range(6)]
         assert codes == [204] * 5 + [429]
         minted = c.put("/api/emg", json={"level": 0.1}, headers={"X-Myohand-Lease": "fresh-id-1"})
-        assert minted.status_code == 429  # a new identity does not get a new bucket
+        assert minted.status_code == 409  # a made-up identity is refused, and costs nothing
+        assert c.put("/api/emg", json={"level": 0.1}).status_code == 429  # still no new bucket
         r = c.put("/api/emg", json={"level": 0.1})
         assert r.status_code == 429 and r.headers["retry-after"] == "1"
         assert "2/s" in r.json()["detail"]
@@ -729,3 +732,93 @@ def test_secrets_are_redacted_from_log_lines() -> None:
     )
     RedactSecrets().filter(record)
     assert "T9" not in record.getMessage()
+
+
+# ---------------------------------------------------------------------------- review findings
+def test_estop_is_never_rate_limited_and_refused_requests_cost_nothing() -> None:
+    clock = FakeClock()
+    app, _ = make_app(clock, commands_per_s=1.0, commands_burst=3)
+    with client(app, REMOTE_A) as holder, client(app, LOCAL) as flooder:
+        lease = holder.post("/api/operator/lease", json={"client_id": "op"}).json()["lease_id"]
+        me = {"X-Myohand-Lease": lease}
+        # Another program floods commands it is refused anyway: they use up nothing.
+        assert {flooder.post("/api/reset").status_code for _ in range(50)} == {409}
+        assert holder.put("/api/emg", json={"level": 0.1}, headers=me).status_code == 204
+        # A peer that exhausted its own bucket still stops the hand.
+        codes = [
+            flooder.post("/api/operator/lease", json={"client_id": "x"}).status_code
+            for _ in range(6)
+        ]
+        assert codes[-1] == 429
+        assert flooder.post("/api/estop").status_code == 200
+        assert holder.post("/api/estop", headers=me).status_code == 200
+
+
+def test_all_of_loopback_is_one_peer_for_the_limits() -> None:
+    from server.security.gate import peer_key
+
+    assert peer_key("127.0.0.1") == peer_key("127.0.0.2") == peer_key("::1") == "loopback"
+    assert peer_key("10.0.0.5") != peer_key("10.0.0.6")
+
+
+def test_wrong_token_guesses_meet_the_rate_limit() -> None:
+    clock = FakeClock()
+    app, _ = make_app(clock, token="s3cret", commands_per_s=1.0, commands_burst=5)
+    with client(app, REMOTE_A) as c:
+        codes = [
+            c.get("/api/state", headers={"Authorization": f"Bearer g{i}"}).status_code
+            for i in range(8)
+        ]
+        assert codes[:5] == [401] * 5 and codes[-1] == 429
+        assert c.post("/api/estop").status_code == 200
+
+
+def test_two_host_headers_name_no_console() -> None:
+    import asyncio
+
+    app, _ = make_app()
+    sent: list[dict[str, Any]] = []
+
+    async def receive() -> dict[str, Any]:
+        return {"type": "http.request", "body": b"", "more_body": False}
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    hosts = [(b"host", b"evil.example"), (b"host", b"127.0.0.1:8000")]
+    for order in (hosts, hosts[::-1]):
+        sent.clear()
+        scope = {"type": "http", "method": "GET", "path": "/api/state", "headers": order,
+                 "query_string": b"", "client": LOCAL, "app": app}  # fmt: skip
+        asyncio.run(app.build_middleware_stack()(scope, receive, send))
+        assert sent and sent[0]["status"] == 421
+
+
+def test_wildcard_origins_are_refused() -> None:
+    for bad in (("*",), ("null",), ("http://ok:1", "*")):
+        with pytest.raises(ValueError, match="any web page"):
+            Settings(allowed_origins=bad)
+
+
+def test_handover_requests_cannot_pose_as_the_holder_or_keep_asking() -> None:
+    leases = LeaseManager(10.0, handover_timeout_s=0.2)
+    alice = leases.acquire("alice")
+    with pytest.raises(LeaseError) as same:
+        leases.request_handover("alice", "10.0.0.6")
+    assert same.value.refusal.code == "handover_name"
+    first = leases.request_handover("bob", "10.0.0.6")
+    leases.answer_handover(alice.lease_id, first.request_id, False)
+    with pytest.raises(LeaseError) as again:  # refused: this peer waits before asking again
+        leases.request_handover("bob-2", "10.0.0.6")
+    assert again.value.refusal.code == "handover_cooldown" and again.value.refusal.status == 429
+    other = leases.request_handover("carol", "10.0.0.7")  # another peer may ask meanwhile
+    assert leases.wait_handover(other) == "expired"
+    time.sleep(0.25)
+    assert leases.request_handover("bob", "10.0.0.6").client_id == "bob"
+
+
+def test_percent_encoded_secret_names_are_redacted() -> None:
+    line = "WebSocket /ws/telemetry?%74oken=Tk_7f3a&tok%65n=Tk2&LEASE=L9&decimate=2"
+    out = redact(line)
+    assert "Tk_7f3a" not in out and "Tk2" not in out and "L9" not in out
+    assert "decimate=2" in out

@@ -25,6 +25,7 @@ from controller.devices.emg.manager import EmgManager
 from controller.runtime.process import build_process_console
 from server.app import build_console, create_app, select_console_factory
 from server.cli import build_parser, main
+from server.commands import UsageError
 from server.commands.serve import settings_from_args
 from server.settings import Settings
 from tests.server.conftest import wait_for
@@ -213,8 +214,12 @@ def test_a_non_loopback_host_without_a_token_is_refused_with_exit_2(
     assert main(["serve", "--host", "0.0.0.0", "--port", "0", "--viser-port", "0"]) == 2
     err = capsys.readouterr().err
     assert "0.0.0.0" in err and "MYOHAND_TOKEN" in err and "refusing" in err
-    args = build_parser().parse_args(["serve", "--host", "0.0.0.0", "--token", "t0k"])
-    assert settings_from_args(args).token == "t0k"
+    short = build_parser().parse_args(["serve", "--host", "0.0.0.0", "--token", "t0k"])
+    with pytest.raises(UsageError, match="at least 16"):
+        settings_from_args(short)
+    token = "k3Q9-lab-token-2026"
+    args = build_parser().parse_args(["serve", "--host", "0.0.0.0", "--token", token])
+    assert settings_from_args(args).token == token
     # Settings themselves describe; the one refusal is server.security.check_bind_allowed.
     assert Settings(host="0.0.0.0").is_loopback is False
 

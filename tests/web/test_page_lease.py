@@ -94,11 +94,24 @@ def test_two_pages_hand_the_lease_over(lease_server: str, browser: Browser) -> N
         )
         expect(a.locator("#handover-left")).to_contain_text("Refused automatically in")
         a.screenshot(path=str(SCREENSHOT), clip={"x": 0, "y": 0, "width": 1440, "height": 260})
+        # The request takes no focus: Space (with no control focused) is still the e-stop.
+        a.evaluate("document.activeElement && document.activeElement.blur()")
+        assert a.evaluate("document.activeElement === document.body")
+        a.keyboard.press("Space")
+        _wait_number(a, "#torque", "v === 0")
+        assert httpx.get(f"{base}/api/state", timeout=5.0).json()["safety"]["tripped"] is True
         a.locator("#handover-refuse").click()
         expect(dialog).to_be_hidden()
         expect(b.locator("#operator-msg")).to_contain_text("refused to hand the lease over")
         expect(a.locator("#operator-state")).to_have_text("operator (you)")
         expect(b.locator("#operator-state")).to_have_text(f"held by {holder}")
+        a.locator("#reset").click()  # the operator clears the Space e-stop
+        expect(a.locator("#safety-state")).not_to_contain_text("E-STOP", timeout=10_000)
+        # B was refused: it waits before asking again (the holder is not asked in a loop).
+        b.locator("#operator-take").click()
+        expect(b.locator("#operator-msg")).to_contain_text("ask again in")
+        expect(dialog).to_be_hidden()
+        b.wait_for_timeout(5_500)  # handover_timeout_s
 
         # B asks again; A hands over: B operates, A is an observer.
         b.locator("#operator-take").click()
@@ -123,11 +136,12 @@ def test_two_pages_hand_the_lease_over(lease_server: str, browser: Browser) -> N
         expect(a.locator("#operator-msg")).to_contain_text(f"held by '{b_id}'")
         assert httpx.get(f"{base}/api/state", timeout=5.0).json()["safety"]["tripped"] is True
         b.locator("#reset").click()
-        expect(b.locator("#safety-state")).not_to_have_text("E-STOP", timeout=10_000)
+        expect(b.locator("#safety-state")).not_to_contain_text("E-STOP", timeout=10_000)
 
-        # Refused commands are logged by Chromium as failed requests (409); nothing else.
+        # Refused commands are logged by Chromium as failed requests (409, 429); nothing else.
         for log in (log_a, log_b):
             log.take_expected("409")
+            log.take_expected("429")
         assert log_a.errors == [] and log_b.errors == []
     finally:
         ctx_a.close()

@@ -107,6 +107,23 @@ def _number(key: str, text: str, kind: Callable[[str], float | int]) -> float | 
     return value
 
 
+MAX_BAUD = 12_000_000
+"""Fastest serial rate accepted (USB serial chips stop at 12 Mbaud)."""
+MAX_RATE_HZ = 100_000.0
+"""Highest EMG device sample rate accepted, Hz."""
+MAX_CHANNELS = 256
+"""Most values per serial line accepted."""
+
+
+def _bounded(
+    key: str, text: str, kind: Callable[[str], float | int], low: float, high: float
+) -> float | int:
+    value = _number(key, text, kind)
+    if not low <= value <= high:
+        raise ValueError(f"option {key}={text!r} must be in {low:g}..{high:g}")
+    return value
+
+
 def _split(url: str) -> tuple[str, dict[str, str]]:
     target, _, query = url.partition("?")
     options: dict[str, str] = {}
@@ -202,11 +219,12 @@ def make_emg_source(url: str) -> EmgSource:
             raise ValueError("serial:// needs a device, e.g. serial:///dev/ttyACM0")
         kwargs = _common(options, {"baud", "rate", "channels", "mode"})
         if "baud" in options:
-            kwargs["baud"] = int(_number("baud", options["baud"], int))
+            kwargs["baud"] = int(_bounded("baud", options["baud"], int, 50, MAX_BAUD))
         if "rate" in options:
-            kwargs["rate_hz"] = float(_number("rate", options["rate"], float))
+            kwargs["rate_hz"] = float(_bounded("rate", options["rate"], float, 1, MAX_RATE_HZ))
         if "channels" in options:
-            kwargs["n_channels"] = int(_number("channels", options["channels"], int))
+            channels = _bounded("channels", options["channels"], int, 1, MAX_CHANNELS)
+            kwargs["n_channels"] = int(channels)
         if "mode" in options:
             kwargs["mode"] = options["mode"]
         return SerialEmg(target, **kwargs)  # type: ignore[arg-type]

@@ -121,3 +121,17 @@ def test_building_sources_does_not_import_device_libraries() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
     )
     assert out.stdout.split() == ["False", "False"]
+
+
+@pytest.mark.parametrize(
+    "url",
+    [
+        "serial:///dev/ttyS0?baud=99999999999999999999",
+        "serial:///dev/ttyS0?baud=0",
+        "serial:///dev/ttyS0?channels=100000000",
+        "serial:///dev/ttyS0?rate=1e9",
+    ],
+)
+def test_serial_options_are_bounded(url: str) -> None:
+    with pytest.raises(ValueError, match="must be in"):
+        make_emg_source(url)

@@ -425,8 +425,8 @@ class Console {
     };
     tick();
     this.handover = { id: ev.request_id, timer: setInterval(tick, 1000) };
+    // Not focused: Space must stay the operator's e-stop (a focused button would take it).
     box.hidden = false;
-    $("handover-refuse").focus();
   }
 
   closeHandoverRequest() {
