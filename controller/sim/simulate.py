@@ -22,7 +22,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.core.feedback import feedback_step, new_feedback_state
-from controller.core.imc import ControllerArrays, discretise_force_controller, force_step
+from controller.core.imc import (
+    ControllerArrays,
+    DiscreteForceController,
+    discretise_force_controller,
+    force_step,
+)
 from controller.core.setpoint import new_setpoint_state, setpoint_step
 from controller.design.imc import hand_design
 from controller.plant.true_plant import (
@@ -177,10 +182,17 @@ class PreparedRun:
         return SimResult(columns=columns, scenario=self.scenario)
 
 
-def prepare(scenario: Scenario) -> PreparedRun:
-    """Design and discretise the controller, pack every kernel's arrays, allocate the output."""
+def force_controller(scenario: Scenario) -> DiscreteForceController:
+    """The scenario's Fig. 2 controller: ``hand_design(epsilon, rho)`` discretised at its tick."""
     design = hand_design(epsilon=scenario.controller.epsilon, rho=scenario.controller.rho)
-    ctrl = discretise_force_controller(design, scenario.dt_s)
+    return discretise_force_controller(design, scenario.dt_s)
+
+
+def prepare(scenario: Scenario, controller: DiscreteForceController | None = None) -> PreparedRun:
+    """Design and discretise the controller (unless ``controller`` is given: the one
+    :func:`force_controller` returns for this scenario, e.g. cached by a sweep), pack every
+    kernel's arrays, allocate the output."""
+    ctrl = controller if controller is not None else force_controller(scenario)
     plant_params = scenario.plant_params()
     plant_p = pack_plant_params(plant_params)
     plant_s = new_plant_state(plant_params)

@@ -147,6 +147,16 @@ def overshoot_pct(y: NDArray[np.float64], final: float, step: float) -> float:
     return max(0.0, float(np.max(excess)) / abs(step) * 100.0)
 
 
+def _segment_slice(t: NDArray[np.float64], segment: Segment) -> slice | NDArray[np.intp]:
+    """The samples with ``t_start_s <= t < t_end_s``: a slice when ``t`` is non-decreasing
+    (two binary searches instead of a mask over the whole trial, the same samples), else
+    their indices."""
+    if t.size < 2 or bool(np.all(t[1:] >= t[:-1])):
+        lo, hi = np.searchsorted(t, (segment.t_start_s, segment.t_end_s), side="left")
+        return slice(int(lo), max(int(lo), int(hi)))
+    return np.flatnonzero((t >= segment.t_start_s) & (t < segment.t_end_s))
+
+
 def segment_metrics(
     columns: Mapping[str, NDArray[np.float64]],
     segment: Segment,
@@ -156,14 +166,14 @@ def segment_metrics(
     """Metrics of one segment, or ``None`` when it holds fewer than 2 samples (e.g. an aborted
     trial that ended before it)."""
     t = np.asarray(columns["t_s"], dtype=np.float64)
-    mask = (t >= segment.t_start_s) & (t < segment.t_end_s)
-    idx = np.flatnonzero(mask)
-    if idx.size < 2:
+    sel = _segment_slice(t, segment)
+    n_sel = sel.stop - sel.start if isinstance(sel, slice) else sel.size
+    if n_sel < 2:
         return None
-    ts = t[idx]
-    alpha = np.asarray(columns["alpha_nmm"], dtype=np.float64)[idx]
-    grip_est = -np.asarray(columns["xi_hat_nmm"], dtype=np.float64)[idx]
-    xi_true = np.asarray(columns["xi_true_nmm"], dtype=np.float64)[idx]
+    ts = t[sel]
+    alpha = np.asarray(columns["alpha_nmm"], dtype=np.float64)[sel]
+    grip_est = -np.asarray(columns["xi_hat_nmm"], dtype=np.float64)[sel]
+    xi_true = np.asarray(columns["xi_true_nmm"], dtype=np.float64)[sel]
     has_true = bool(np.all(np.isfinite(xi_true)))
     grip_true = -xi_true
 
@@ -192,7 +202,7 @@ def segment_metrics(
         t_start_s=segment.t_start_s,
         t_end_s=segment.t_end_s,
         emg=None if math.isnan(segment.emg) else segment.emg,
-        n_samples=int(idx.size),
+        n_samples=int(n_sel),
         target_nmm=target,
         target_grip_nmm=target_grip,
         settled_grip_true_nmm=true_settled,
@@ -244,9 +254,20 @@ def trial_metrics(
     min_step_nmm: float = MIN_STEP_NMM,
 ) -> dict[str, Any]:
     """``{"segments": [per-segment dicts], "summary": {...}}`` for a trial's samples."""
-    per = [segment_metrics(columns, s, min_step_nmm=min_step_nmm) for s in segments]
-    kept = [m for m in per if m is not None]
+    kept = all_segment_metrics(columns, segments, min_step_nmm=min_step_nmm)
     return {"segments": [m.as_dict() for m in kept], "summary": summarize(kept)}
+
+
+def all_segment_metrics(
+    columns: Mapping[str, NDArray[np.float64]],
+    segments: Sequence[Segment],
+    *,
+    min_step_nmm: float = MIN_STEP_NMM,
+) -> list[SegmentMetrics]:
+    """:func:`segment_metrics` of every segment that holds samples (a sweep needs only these
+    and :func:`summarize`, not the per-segment dicts)."""
+    per = [segment_metrics(columns, s, min_step_nmm=min_step_nmm) for s in segments]
+    return [m for m in per if m is not None]
 
 
 def protocol_segments(

@@ -36,7 +36,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 import controller
-from controller.trials.metrics import protocol_segments, trial_metrics
+from controller.trials.metrics import (
+    all_segment_metrics,
+    protocol_segments,
+    summarize,
+    trial_metrics,
+)
 from controller.trials.store import STORED_COLUMNS, TrialStore, json_safe
 from controller.trials.writer import SampleWriter
 
@@ -111,6 +116,14 @@ def compute_metrics(
 ) -> dict[str, Any]:
     """Per-segment metrics and the summary of a trial's samples (JSON-safe)."""
     return json_safe(trial_metrics(columns, protocol_segments(protocol, columns)))
+
+
+def compute_summary(
+    protocol: Mapping[str, Any], columns: Mapping[str, NDArray[np.float64]]
+) -> dict[str, Any]:
+    """The trial summary alone: ``compute_metrics(protocol, columns)["summary"]``, without
+    building the per-segment dicts."""
+    return json_safe(summarize(all_segment_metrics(columns, protocol_segments(protocol, columns))))
 
 
 def execute_fast_trial(data_dir: str, trial_id: str, document: Mapping[str, Any]) -> int:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import csv
+import functools
 import itertools
 import math
 import multiprocessing
@@ -23,7 +24,10 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
+
+if TYPE_CHECKING:
+    from controller.core.imc import DiscreteForceController
 
 SUMMARY_FIELDS: tuple[str, ...] = (
     "max_abs_steady_state_error_nmm",
@@ -90,16 +94,37 @@ def apply_point(base: Mapping[str, Any], point: Mapping[str, float]) -> dict[str
     return doc
 
 
+@functools.lru_cache(maxsize=1024)
+def _controller(epsilon: float, rho: float, rate_hz: float) -> DiscreteForceController:
+    """One design per distinct controller (``epsilon``, ``rho``) and tick, per process.
+
+    The model is always the paper's hand (``hand_design``'s default): the grid's ``k_scale``
+    and ``c_scale`` change the simulated true plant only, never the design. A refused design
+    raises each time (``lru_cache`` keeps no exceptions)."""
+    from controller.sim.scenario import ControllerSpec, Scenario
+    from controller.sim.simulate import force_controller
+
+    spec = Scenario(duration_s=1.0, rate_hz=rate_hz, controller=ControllerSpec(
+        epsilon=epsilon, rho=rho))  # fmt: skip
+    return force_controller(spec)
+
+
 def run_point(index: int, doc: Mapping[str, Any], point: Mapping[str, float]) -> dict[str, Any]:
-    """Simulate one grid point and return its results row (errors become a ``status``)."""
-    from controller.sim import simulate
-    from controller.trials.runner import compute_metrics
+    """Simulate one grid point and return its results row (errors become a ``status``).
+
+    The same samples and summary as ``simulate(doc)`` then ``compute_metrics``; the design
+    comes from this process's cache."""
+    from controller.sim.scenario import Scenario
+    from controller.sim.simulate import prepare
+    from controller.trials.runner import compute_summary
 
     t0 = time.perf_counter()
     row: dict[str, Any] = {"run": index, **point}
     try:
-        result = simulate(dict(doc))
-        summary = compute_metrics(doc, result.columns)["summary"]
+        scenario = Scenario.model_validate(dict(doc))
+        ctrl = _controller(scenario.controller.epsilon, scenario.controller.rho, scenario.rate_hz)
+        result = prepare(scenario, ctrl).run()
+        summary = compute_summary(doc, result.columns)
         row["status"] = "ok"
         row.update({k: summary.get(k) for k in SUMMARY_FIELDS})
     except Exception as exc:  # a refused design (DesignError) is a result, not a crash
@@ -109,10 +134,139 @@ def run_point(index: int, doc: Mapping[str, Any], point: Mapping[str, float]) ->
     return row
 
 
+Batch = Sequence[tuple[int, Mapping[str, float]]]
+
+
+def run_batch(base: Mapping[str, Any], batch: Batch) -> list[dict[str, Any]]:
+    """Run ``(index, point)`` pairs around ``base``: one task of a pool or a Dask cluster
+    (one round trip per batch, not per run)."""
+    return [run_point(i, apply_point(base, p), p) for i, p in batch]
+
+
+def batch_size(n_runs: int, workers: int) -> int:
+    """Runs per task: about eight tasks per worker (so the last ones balance the load and
+    progress moves), at most 50 runs (a fraction of a second of ten-second trials)."""
+    return max(1, min(MAX_BATCH, math.ceil(n_runs / (max(1, workers) * 8))))
+
+
+MAX_BATCH = 50
+
+
+def _batches(points: Sequence[Mapping[str, float]], size: int) -> list[list[tuple[int, Any]]]:
+    indexed = list(enumerate(points))
+    return [indexed[k : k + size] for k in range(0, len(indexed), size)]
+
+
 def _warm_up() -> None:
     from controller.sim.simulate import warm_up
 
     warm_up()
+
+
+class Cancelled(Exception):
+    """The study was cancelled; ``rows`` holds the runs that had finished (grid order)."""
+
+    def __init__(self, rows: list[dict[str, Any]]) -> None:
+        super().__init__(f"cancelled after {len(rows)} runs")
+        self.rows = rows
+
+
+def run_points(
+    base: Mapping[str, Any],
+    points: Sequence[Mapping[str, float]],
+    *,
+    jobs: int = 2,
+    scheduler: str | None = None,
+    batch: int | None = None,
+    on_row: Callable[[dict[str, Any]], None] | None = None,
+    cancel: threading.Event | None = None,
+) -> list[dict[str, Any]]:
+    """Run every point around ``base``; rows come back in point order.
+
+    ``scheduler=None`` runs in a local pool of ``jobs`` processes (``jobs == 1``: inline);
+    ``scheduler="tcp://HOST:8786"`` on that Dask distributed cluster (``jobs`` is then
+    unused). ``on_row`` is called as each run finishes (any order). When ``cancel`` is set,
+    the runs not yet started are dropped and :class:`Cancelled` carries those that finished.
+    """
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    rows: list[dict[str, Any] | None] = [None] * len(points)
+
+    def take(done: list[dict[str, Any]]) -> None:
+        for row in done:
+            rows[row["run"]] = row
+            if on_row is not None:
+                on_row(row)
+
+    def finished() -> list[dict[str, Any]]:
+        return [r for r in rows if r is not None]
+
+    if scheduler is not None:
+        _run_dask(scheduler, base, points, batch, take, cancel)
+    elif jobs == 1:
+        for chunk in _batches(points, 1):
+            if cancel is not None and cancel.is_set():
+                break
+            take(run_batch(base, chunk))
+    else:
+        _run_pool(jobs, base, points, batch, take, cancel)
+    if cancel is not None and cancel.is_set():
+        raise Cancelled(finished())
+    return finished()
+
+
+def _run_pool(
+    jobs: int,
+    base: Mapping[str, Any],
+    points: Sequence[Mapping[str, float]],
+    batch: int | None,
+    take: Callable[[list[dict[str, Any]]], None],
+    cancel: threading.Event | None,
+) -> None:
+    # Forking a process that runs other threads can copy their held locks into the
+    # child; a single-threaded parent (the CLI) forks safely and saves the import.
+    fork_ok = "fork" in multiprocessing.get_all_start_methods() and threading.active_count() == 1
+    if fork_ok:
+        _warm_up()
+    ctx = multiprocessing.get_context("fork" if fork_ok else "spawn")
+    init = None if fork_ok else _warm_up
+    chunks = _batches(points, batch or batch_size(len(points), jobs))
+    ex = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=init)
+    try:
+        futures = [ex.submit(run_batch, base, chunk) for chunk in chunks]
+        pending = set(futures)
+        while pending:
+            done, pending = cf.wait(pending, timeout=0.2, return_when=cf.FIRST_COMPLETED)
+            for fut in done:
+                take(fut.result())
+            if cancel is not None and cancel.is_set():
+                for fut in pending:
+                    fut.cancel()
+                break
+    finally:
+        ex.shutdown(wait=True, cancel_futures=True)
+
+
+def _run_dask(
+    address: str,
+    base: Mapping[str, Any],
+    points: Sequence[Mapping[str, float]],
+    batch: int | None,
+    take: Callable[[list[dict[str, Any]]], None],
+    cancel: threading.Event | None,
+) -> None:
+    from distributed import Client, as_completed
+
+    with Client(address, timeout="10s", set_as_default=False) as client:
+        workers = max(1, sum(client.nthreads().values()))
+        chunks = _batches(points, batch or batch_size(len(points), workers))
+        base_doc = dict(base)
+        futures = [client.submit(run_batch, base_doc, chunk, pure=False) for chunk in chunks]
+        for fut in as_completed(futures):
+            take(fut.result())
+            if cancel is not None and cancel.is_set():
+                client.cancel(futures)
+                break
 
 
 def run_sweep(
@@ -120,43 +274,11 @@ def run_sweep(
     grid: SweepGrid,
     *,
     jobs: int = 2,
+    scheduler: str | None = None,
     on_row: Callable[[dict[str, Any]], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """Run every grid point; rows come back in grid order. ``jobs == 1`` runs inline.
-
-    ``on_row`` is called as each run finishes (any order), e.g. for a progress line.
-    """
-    if jobs < 1:
-        raise ValueError(f"jobs must be >= 1, got {jobs}")
-    points = grid.points()
-    docs = [apply_point(base, p) for p in points]
-    rows: list[dict[str, Any] | None] = [None] * len(points)
-    if jobs == 1:
-        for i, (doc, p) in enumerate(zip(docs, points, strict=True)):
-            rows[i] = run_point(i, doc, p)
-            if on_row is not None:
-                on_row(rows[i])  # type: ignore[arg-type]
-    else:
-        # Forking a process that runs other threads can copy their held locks into the
-        # child; a single-threaded parent (the CLI) forks safely and saves the import.
-        fork_ok = (
-            "fork" in multiprocessing.get_all_start_methods() and threading.active_count() == 1
-        )
-        if fork_ok:
-            _warm_up()
-        ctx = multiprocessing.get_context("fork" if fork_ok else "spawn")
-        init = None if fork_ok else _warm_up
-        with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=init) as ex:
-            futures = {
-                ex.submit(run_point, i, doc, p): i
-                for i, (doc, p) in enumerate(zip(docs, points, strict=True))
-            }
-            for fut in cf.as_completed(futures):
-                row = fut.result()
-                rows[futures[fut]] = row
-                if on_row is not None:
-                    on_row(row)
-    return [r for r in rows if r is not None]
+    """Run every grid point (:func:`run_points`); rows come back in grid order."""
+    return run_points(base, grid.points(), jobs=jobs, scheduler=scheduler, on_row=on_row)
 
 
 def _cell(value: Any) -> str:
