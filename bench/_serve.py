@@ -9,7 +9,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import httpx
@@ -32,6 +32,8 @@ def spawn_serve(
     env: Mapping[str, str] | None = None,
     new_session: bool = False,
     timeout_s: float = 60.0,
+    command: Sequence[str] | None = None,
+    cwd: Path = ROOT,
 ) -> tuple[subprocess.Popen[bytes], str]:
     """Start ``myohand serve`` on free loopback ports and wait until ``/api/health`` is 200.
 
@@ -48,6 +50,9 @@ def spawn_serve(
         the fast-trial worker) too.
     timeout_s : float
         Longest start-up, s.
+    command, cwd : optional
+        The ``myohand`` to run (default ``python -m server.cli`` of this interpreter) and its
+        working directory (default the checkout).
 
     Returns
     -------
@@ -61,14 +66,15 @@ def spawn_serve(
     """
     port = free_port()
     cmd = [
-        sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
+        *(command or (sys.executable, "-m", "server.cli")),
+        "serve", "--host", "127.0.0.1", "--port", str(port),
         "--viser-port", str(free_port() if viser else 0), "--data-dir", str(data_dir),
         "--log-level", "warning",
     ]  # fmt: skip
     with log_path.open("ab") as log:
         proc = subprocess.Popen(
             cmd,
-            cwd=ROOT,
+            cwd=cwd,
             stdout=log,
             stderr=subprocess.STDOUT,
             env=dict(env) if env is not None else None,

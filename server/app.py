@@ -60,10 +60,11 @@ from server.routes import commands, controller, emg, health, state, trials
 from server.routes import scene as scene_routes
 from server.security import LEASE_HEADER, install_security
 from server.settings import Settings
+from server.webdist import web_dist
 
 logger = logging.getLogger(__name__)
 
-WEB_DIST = Path(__file__).resolve().parent.parent / "web" / "dist"
+WEB_DIST = web_dist()
 
 ConsoleFactory = Callable[[Settings], Console | ProcessConsole]
 ServiceFactory = Callable[[AppContext], Any]

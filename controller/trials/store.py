@@ -154,10 +154,48 @@ def _migrate_v3(conn: sqlite3.Connection) -> None:
     )
 
 
+def _migrate_v4(conn: sqlite3.Connection) -> None:
+    """Studies (``controller.trials.studies``): one row per study, one per run with its
+    parameters, status and summary metrics."""
+    from controller.trials.sweep import PARAM_FIELDS, SUMMARY_FIELDS
+
+    params = ", ".join(f"{name} REAL" for name in PARAM_FIELDS)
+    metrics = ", ".join(f"{name} REAL" for name in SUMMARY_FIELDS)
+    conn.execute(
+        """CREATE TABLE studies (
+            id TEXT PRIMARY KEY,
+            name TEXT,
+            kind TEXT NOT NULL,
+            status TEXT NOT NULL,
+            created_at TEXT NOT NULL,
+            started_at TEXT,
+            ended_at TEXT,
+            spec TEXT NOT NULL,
+            n_runs INTEGER NOT NULL,
+            n_done INTEGER NOT NULL DEFAULT 0,
+            summary TEXT,
+            error TEXT
+        )"""
+    )
+    conn.execute("CREATE INDEX studies_created ON studies (created_at)")
+    conn.execute(
+        f"""CREATE TABLE study_runs (
+            study_id TEXT NOT NULL REFERENCES studies (id) ON DELETE CASCADE,
+            run INTEGER NOT NULL,
+            {params},
+            status TEXT NOT NULL,
+            {metrics},
+            elapsed_s REAL,
+            PRIMARY KEY (study_id, run)
+        ) WITHOUT ROWID"""
+    )
+
+
 MIGRATIONS: tuple[Callable[[sqlite3.Connection], None], ...] = (
     _migrate_v1,
     _migrate_v2,
     _migrate_v3,
+    _migrate_v4,
 )
 SCHEMA_VERSION = len(MIGRATIONS)
 
@@ -347,6 +385,11 @@ class TrialStore:
                 except sqlite3.Error:
                     log.exception("closing an ended thread's trial store connection failed")
         return conn
+
+    def connection(self) -> sqlite3.Connection:
+        """This thread's metadata connection, for the study tables
+        (:class:`~controller.trials.studies.StudyStore`)."""
+        return self._conn()
 
     @property
     def open_connections(self) -> int:

@@ -297,6 +297,18 @@ def write_table(rows: Iterable[Mapping[str, Any]], fp: TextIO) -> None:
         writer.writerow([_cell(row.get(k)) for k in TABLE_FIELDS])
 
 
+def write_parquet(rows: Iterable[Mapping[str, Any]], where: Any) -> None:
+    """The results as Parquet (``TABLE_FIELDS`` columns, typed; missing values null) to a path
+    or a binary file object (pyarrow; ``pandas.read_parquet`` reads it)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    types = {"run": pa.int64(), "status": pa.string(), "unsettled_segments": pa.int64()}
+    schema = pa.schema([(c, types.get(c, pa.float64())) for c in TABLE_FIELDS])
+    table = pa.Table.from_pylist([{c: r.get(c) for c in TABLE_FIELDS} for r in rows], schema)
+    pq.write_table(table, where)
+
+
 def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """The results as an aligned text table (short headers) for the terminal."""
     short = {
