@@ -31,7 +31,6 @@ from controller.trials.study import StudySpec, study_points, summarize_rows
 from controller.trials.sweep import (
     PARAM_FIELDS,
     SUMMARY_FIELDS,
-    TABLE_FIELDS,
     Cancelled,
     run_points,
 )

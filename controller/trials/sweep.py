@@ -257,7 +257,8 @@ def _run_dask(
 ) -> None:
     from distributed import Client, as_completed
 
-    with Client(address, timeout="10s", set_as_default=False) as client:
+    # as_completed finds the client as the default one (set while the context is open).
+    with Client(address, timeout="10s") as client:
         workers = max(1, sum(client.nthreads().values()))
         chunks = _batches(points, batch or batch_size(len(points), workers))
         base_doc = dict(base)

@@ -68,7 +68,9 @@ def test_sweep_cli_writes_the_table(tmp_path: Path, capsys: pytest.CaptureFixtur
     argv = ["sweep", "--epsilon", "0.004,0.008", "--k-scale", "1,1.3", "--duration", "2",
             "--jobs", "1", "--out", str(out), "--quiet"]  # fmt: skip
     assert main(argv) == 0
-    assert "4 runs of 2 s" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "4 runs of 2 s" in printed
+    assert "max|ss_err|" not in printed and len(printed.splitlines()) < 12  # no table with --out
     rows = list(csv.DictReader(out.open()))
     assert [(r["epsilon"], r["k_scale"]) for r in rows] == [
         ("0.004", "1"), ("0.004", "1.3"), ("0.008", "1"), ("0.008", "1.3"),
@@ -98,3 +100,54 @@ def test_sweep_in_processes_matches_inline() -> None:
         bad = run_sweep({**base, "duration_s": 0.1}, SweepGrid(epsilon=(1e-300,)), jobs=1)
     assert bad[0]["status"].startswith("error: epsilon")
     assert bad[0]["max_abs_steady_state_error_nmm"] is None
+
+
+def test_monte_carlo_cli_stores_the_study(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from controller.trials.store import TrialStore
+    from controller.trials.studies import StudyStore
+
+    out = tmp_path / "mc.parquet"
+    data = tmp_path / "data"
+    argv = ["sweep", "--monte-carlo", "6", "--seed", "2", "--dist", "k_scale=normal:1:0.2:0.6:1.4",
+            "--dist", "epsilon=loguniform:0.002:0.02", "--duration", "1", "--jobs", "2",
+            "--out", str(out), "--store", "mc", "--data-dir", str(data),
+            "--worst", "2"]  # fmt: skip
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "6/6 runs ok" in printed and printed.count("worst run") == 2
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(out)
+    assert table.num_rows == 6 and len(set(table.column("epsilon").to_pylist())) == 6
+    with TrialStore(data) as store:
+        (study,) = StudyStore(store).list_studies()
+        assert study.name == "mc" and study.kind == "montecarlo" and study.n_done == 6
+        runs = StudyStore(store).runs(study.id)
+    assert [r["k_scale"] for r in runs] == table.column("k_scale").to_pylist()
+
+
+@pytest.mark.parametrize(
+    ("argv", "field"),
+    [
+        (["--monte-carlo", "5", "--dist", "gain=uniform:0:1"], "--dist"),
+        (["--monte-carlo", "5", "--dist", "rho=uniform:0.02:0.01"], "distributions.rho"),
+        (["--monte-carlo", "5"], "--monte-carlo"),
+        (
+            ["--monte-carlo", "5", "--rho", "0.1", "--dist", "rho=uniform:0.01:0.02"],
+            "--monte-carlo",
+        ),
+        (["--dist", "rho=uniform:0.01:0.02"], "--dist"),
+        (["--scheduler", "http://x"], "--scheduler"),
+    ],
+)
+def test_sweep_bad_input_exits_2_naming_the_field(
+    argv: list[str], field: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    try:
+        code = main(["sweep", "--duration", "1", "--quiet", *argv])
+    except SystemExit as exc:  # argparse's own refusal of a malformed value
+        code = int(exc.code or 0)
+    assert code == 2
+    assert field in capsys.readouterr().err
