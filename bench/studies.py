@@ -2,12 +2,12 @@
 
 The bound is ``jobs / sim_s``: ``sim_s`` is the median wall time of the jitted closed loop
 alone (``PreparedRun.run``, design and metrics excluded) for the base ten-second paper-grasp
-run, measured in ``jobs`` processes at once just before each sweep, so a machine shared with
-other work slows both sides alike.
+run, measured in ``jobs`` processes at once just before and just after each sweep (the mean
+of the two), so a machine shared with other work slows both sides alike.
 
 Figures (``N`` = 1000, 10000 and 100000 ten-second runs, two processes):
 
-- ``sim_ms_per_run``, ``bound_runs_per_s``;
+- ``sweep_N_sim_ms_per_run``, ``sweep_N_bound_runs_per_s``;
 - ``sweep_N_runs_per_s`` and ``sweep_N_of_bound`` (runs/s over the bound; the goal is >= 0.7);
 - ``sweep_N_s``: the wall time of the whole study, pool start and warm-up included.
 
@@ -80,17 +80,17 @@ def run() -> Iterator[tuple[str, float | int]]:
     base = {**PRESETS["paper-grasp"], "duration_s": 10.0}
     cap = int(os.environ.get("MYOHAND_BENCH_STUDY_MAX", str(SIZES[-1])))
     for n in (s for s in SIZES if s <= cap):
-        sim_s = concurrent_sim_seconds_per_run(base, JOBS)
-        bound = JOBS / sim_s
         grid = SweepGrid(**study_grid(n))
+        before = concurrent_sim_seconds_per_run(base, JOBS)
         t0 = time.perf_counter()
         rows = run_sweep(base, grid, jobs=JOBS)
         elapsed = time.perf_counter() - t0
+        sim_s = 0.5 * (before + concurrent_sim_seconds_per_run(base, JOBS))
+        bound = JOBS / sim_s
         if len(rows) != n or any(r["status"] != "ok" for r in rows):
             raise RuntimeError(f"sweep of {n}: {len(rows)} rows, some not ok")
-        if n == SIZES[0]:
-            yield "sim_ms_per_run", sim_s * 1e3
-            yield "bound_runs_per_s", bound
+        yield f"sweep_{n}_sim_ms_per_run", sim_s * 1e3
+        yield f"sweep_{n}_bound_runs_per_s", bound
         yield f"sweep_{n}_s", elapsed
         yield f"sweep_{n}_runs_per_s", n / elapsed
         yield f"sweep_{n}_of_bound", n / elapsed / bound

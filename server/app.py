@@ -56,7 +56,7 @@ from controller.runtime.supervisor import SafetyLimits
 from server import ws
 from server.deps import AppContext, jsonable
 from server.metrics import install_metrics
-from server.routes import commands, controller, emg, health, state, trials
+from server.routes import commands, controller, emg, health, state, studies, trials
 from server.routes import scene as scene_routes
 from server.security import LEASE_HEADER, install_security
 from server.settings import Settings
@@ -145,6 +145,7 @@ COMPONENTS: tuple[Component, ...] = (
     Component("emg", emg.router),
     Component("telemetry", ws.router, service=ws.make_hub),
     Component("trials", trials.router, service=trials.make_service),
+    Component("studies", studies.router, service=studies.make_service),
     Component("lsl_outlet", service=make_lsl_outlet),
     Component("scene_source", scene_routes.router, service=scene_routes.make_source),
     Component("scene", service=make_scene),

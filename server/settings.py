@@ -62,6 +62,12 @@ class Settings(BaseSettings):
         default=False, description="publish grip, target, angle and feedback as an LSL stream"
     )
     lsl_outlet_name: str = Field(default="myohand", min_length=1, max_length=64)
+    # studies (server/routes/studies.py)
+    max_study_runs: int = Field(default=100_000, ge=1, le=10_000_000, description="runs per study")
+    study_jobs: int = Field(default=1, ge=1, le=64, description="worker processes per study")
+    study_scheduler: str | None = Field(
+        default=None, description="Dask scheduler tcp://HOST:8786 for studies (default: local)"
+    )
 
     # loop
     rate_hz: float = Field(default=1000.0, gt=0, le=20000)

@@ -67,12 +67,16 @@ class EventBus:
 
         return unsubscribe
 
-    def publish(self, event: Event) -> None:
-        """Queue an event (any thread, never blocks on listeners)."""
+    def publish(self, event: Event, *, keep: bool = True) -> None:
+        """Queue an event (any thread, never blocks on listeners).
+
+        ``keep=False`` leaves it out of :meth:`recent` (progress messages such as a study's
+        ``{"type": "study", ...}`` would push the safety events out of the history)."""
         if len(self._pending) == self._pending.maxlen:
             self.dropped += 1
         self._pending.append(event)
-        self._recent.append(event)
+        if keep:
+            self._recent.append(event)
         self.published += 1
         self._wake.set()
 

@@ -756,6 +756,8 @@ class LiveRun:
         """Store a safety event with trial time (event dispatcher thread)."""
         if self.t0_s is None and self.seq_start is None:
             return
+        if event.get("type", "event") != "event":
+            return  # not a runtime event (e.g. a study's progress message)
         t_loop = event.get("t_s")
         t0 = self.t0_s if self.t0_s is not None else (self.seq_start or 0) / self.rate_hz
         t_trial = float(t_loop) - t0 if isinstance(t_loop, int | float) else self.now()[1]

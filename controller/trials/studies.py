@@ -265,6 +265,7 @@ def run_study(
     on_progress: Progress | None = None,
     progress_every_s: float = 0.5,
     cancel: threading.Event | None = None,
+    inline: bool = True,
 ) -> StudyRecord:
     """Run a stored (``queued``) study to its end; returns the final record.
 
@@ -303,7 +304,13 @@ def run_study(
     status, error = "done", None
     try:
         rows = run_points(
-            spec.base, points, jobs=jobs, scheduler=scheduler, on_row=on_row, cancel=cancel
+            spec.base,
+            points,
+            jobs=jobs,
+            scheduler=scheduler,
+            on_row=on_row,
+            cancel=cancel,
+            inline=inline,
         )
     except Cancelled as exc:
         rows, status = exc.rows, "cancelled"

@@ -180,10 +180,12 @@ def run_points(
     batch: int | None = None,
     on_row: Callable[[dict[str, Any]], None] | None = None,
     cancel: threading.Event | None = None,
+    inline: bool = True,
 ) -> list[dict[str, Any]]:
     """Run every point around ``base``; rows come back in point order.
 
-    ``scheduler=None`` runs in a local pool of ``jobs`` processes (``jobs == 1``: inline);
+    ``scheduler=None`` runs in a local pool of ``jobs`` processes (``jobs == 1``: in this
+    process unless ``inline=False``, which a server passes: the kernel holds the GIL);
     ``scheduler="tcp://HOST:8786"`` on that Dask distributed cluster (``jobs`` is then
     unused). ``on_row`` is called as each run finishes (any order). When ``cancel`` is set,
     the runs not yet started are dropped and :class:`Cancelled` carries those that finished.
@@ -203,7 +205,7 @@ def run_points(
 
     if scheduler is not None:
         _run_dask(scheduler, base, points, batch, take, cancel)
-    elif jobs == 1:
+    elif jobs == 1 and inline:
         for chunk in _batches(points, 1):
             if cancel is not None and cancel.is_set():
                 break
