@@ -15,9 +15,9 @@ the server's process: the simulator holds the GIL while it runs) or on the Dask 
 Endpoints:
 
 - ``POST /api/studies``: a :class:`~controller.trials.study.StudySpec` (``base`` may be left out
-  for ``preset``, default ``paper-grasp``); 201 with ``Location``; 422 naming the field (a study
-  larger than ``settings.max_study_runs`` is refused on ``n`` or ``grid``); 429 when
-  ``MAX_PENDING`` studies are already queued or running.
+  for ``preset``, default ``paper-grasp``; ``duration_s`` sets the base's); 201 with
+  ``Location``; 422 naming the field (a study larger than ``settings.max_study_runs`` is
+  refused on ``n`` or ``grid``); 429 when ``MAX_PENDING`` studies are already queued or running.
 - ``GET /api/studies``: ``{"studies": [...]}`` newest first (without ``spec``).
 - ``GET /api/studies/{id}``: the study with its ``spec`` and ``summary`` (percentiles,
   fractions, ``worst`` runs with the trial ``document`` each: ``POST /api/trials`` replays one).
@@ -256,12 +256,15 @@ def create_study(
     """Queue a study; it runs when the ones before it have ended."""
     body = dict(body)
     preset = body.pop("preset", None)
+    duration = body.pop("duration_s", None)
     if "base" not in body:
         name = preset if preset is not None else "paper-grasp"
         if not isinstance(name, str) or name not in PRESETS:
             msg = f"unknown preset {name!r} (known: {', '.join(PRESETS)})"
             return _unprocessable([{"loc": ["body", "preset"], "msg": msg, "type": "value_error"}])
         body["base"] = dict(PRESETS[name])
+    if duration is not None and isinstance(body["base"], dict):
+        body["base"] = {**body["base"], "duration_s": duration}  # validated with the base
     try:
         spec = StudySpec.model_validate(body)
     except ValidationError as exc:

@@ -10,6 +10,7 @@ import { SimHandPanel } from "./simhand.js";
 import { TelemetryClient } from "./telemetry.js";
 import { EmgPanel } from "./emg.js";
 import { TrialsPanel } from "./trials.js";
+import { StudiesPanel } from "./studies.js";
 
 const WINDOW_S = 10;
 // Charts keep every 5th sample (200 Hz at a 1 kHz loop): smooth traces, 2000 points per chart.
@@ -75,6 +76,7 @@ class Console {
     this.controller = new ControllerPanel();
     this.sim = new SimHandPanel();
     this.trials = new TrialsPanel(this);
+    this.studies = new StudiesPanel(this);
     this.emgPanel = new EmgPanel((settable, level) => this.setSliderEnabled(settable, level));
 
     this.paused = false;
@@ -118,6 +120,7 @@ class Console {
       paths = {};
     }
     this.trials.start(paths);
+    this.studies.start(paths);
     this.emgPanel.start(paths);
   }
 
@@ -134,6 +137,9 @@ class Console {
       case "event":
         if (frame.cause === "lease") this.operator.onEvent(frame);
         this.addEvent(frame);
+        break;
+      case "study":
+        this.studies.onFrame(frame);
         break;
       case "error": {
         const text = String(frame.detail ?? frame.message ?? JSON.stringify(frame));
