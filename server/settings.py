@@ -66,7 +66,9 @@ class Settings(BaseSettings):
     max_study_runs: int = Field(default=100_000, ge=1, le=10_000_000, description="runs per study")
     study_jobs: int = Field(default=1, ge=1, le=64, description="worker processes per study")
     study_scheduler: str | None = Field(
-        default=None, description="Dask scheduler tcp://HOST:8786 for studies (default: local)"
+        default=None,
+        pattern=r"^(tcp|tls)://\S+$",
+        description="Dask scheduler tcp://HOST:8786 for studies (default: local processes)",
     )
 
     # loop

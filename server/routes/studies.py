@@ -75,6 +75,7 @@ class StudyService:
         self.studies: StudyStore | None = None
         self._queue: queue.Queue[str | None] = queue.Queue()
         self._cancels: dict[str, threading.Event] = {}
+        self._user_cancelled: set[str] = set()
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self.last_progress: dict[str, Any] | None = None
@@ -95,12 +96,17 @@ class StudyService:
         if thread is None:
             return
         with self._lock:
+            cut_short = set(self._cancels) - self._user_cancelled
             for cancel in self._cancels.values():
                 cancel.set()
         self._queue.put(None)
         thread.join(60.0)
         if self.studies is not None:
-            self.studies.recover()  # a study cut short by the stop is "interrupted"
+            # A study the stop cut short is "interrupted", not "cancelled" (nobody asked).
+            for sid in cut_short:
+                if self.studies.get(sid).status in ("queued", "running", "cancelled"):
+                    self.studies.update(sid, status="interrupted")
+            self.studies.recover()
         if self.store is not None:
             self.store.close()
         self.store = self.studies = None
@@ -127,6 +133,8 @@ class StudyService:
         record = studies.get(study_id)
         with self._lock:
             cancel = self._cancels.get(study_id)
+            if cancel is not None:
+                self._user_cancelled.add(study_id)
         if cancel is None or record.status not in ACTIVE:
             raise Conflict(f"study {study_id} has ended ({record.status})")
         cancel.set()
@@ -172,6 +180,7 @@ class StudyService:
             finally:
                 with self._lock:
                     self._cancels.pop(sid, None)
+                    self._user_cancelled.discard(sid)
 
 
 class TooMany(Exception):

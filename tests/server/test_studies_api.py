@@ -15,6 +15,8 @@ import pytest
 import websockets
 
 from controller.sim import PRESETS
+from controller.trials.store import TrialStore
+from controller.trials.studies import StudyStore
 from controller.trials.study import StudySpec, study_points
 from controller.trials.sweep import SUMMARY_FIELDS, run_points
 from tests.server.conftest import LiveServer, make_settings, running_server
@@ -111,3 +113,26 @@ def test_cancel_bounds_and_bad_input(srv: LiveServer) -> None:
     assert refused({"base": {**BASE, "duration_s": -1}})[0] == "body.base.duration_s"
     assert refused({"preset": "nope"}) == ["body.preset"]
     assert refused({"grid": {"gain": [1]}})[0] == "body.grid"
+
+
+def test_a_study_cut_short_by_the_stop_is_interrupted(tmp_path: Any) -> None:
+    from server.routes.studies import MAX_PENDING, StudyService, TooMany
+
+    service = StudyService(tmp_path, None, jobs=1)
+    service.start()
+    rho = {"rho": {"kind": "uniform", "low": 0.01, "high": 0.03}}
+    spec = StudySpec(kind="montecarlo", base={**BASE, "duration_s": 5.0}, n=200, distributions=rho)
+    first = service.submit(spec)
+    for _ in range(MAX_PENDING - 1):
+        service.submit(spec)
+    with pytest.raises(TooMany):
+        service.submit(spec)  # the route answers 429
+    deadline = time.monotonic() + 120
+    assert service.studies is not None
+    while service.studies.get(first.id).n_done == 0:
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    service.stop()
+    with TrialStore(tmp_path) as store:
+        statuses = [r.status for r in StudyStore(store).list_studies()]
+    assert statuses == ["interrupted"] * MAX_PENDING
