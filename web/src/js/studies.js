@@ -261,7 +261,7 @@ export class StudiesPanel {
     const metric = this.selected.study.spec?.metric;
     if (metric) $("study-metric").value = metric;
     // Default axes: the first two parameters the study varies.
-    const varied = PARAMS.filter((p) => new Set(runs.columns[p]).size > 1);
+    const varied = PARAMS.filter((p) => new Set(this.selected.columns[p]).size > 1);
     if (varied.length >= 2) {
       $("study-x").value = varied[0];
       $("study-y").value = varied[1];
