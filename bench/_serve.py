@@ -34,6 +34,8 @@ def spawn_serve(
     timeout_s: float = 60.0,
     args: Sequence[str] = (),
     log_level: str = "warning",
+    command: Sequence[str] | None = None,
+    cwd: Path = ROOT,
 ) -> tuple[subprocess.Popen[bytes], str]:
     """Start ``myohand serve`` on free loopback ports and wait until ``/api/health`` is 200.
 
@@ -54,6 +56,9 @@ def spawn_serve(
         More ``myohand serve`` options (e.g. ``["--token", T]``).
     log_level : str
         Its ``--log-level`` (``info`` writes the access log).
+    command, cwd : optional
+        The ``myohand`` to run (default ``python -m server.cli`` of this interpreter) and its
+        working directory (default the checkout).
 
     Returns
     -------
@@ -67,14 +72,15 @@ def spawn_serve(
     """
     port = free_port()
     cmd = [
-        sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
+        *(command or (sys.executable, "-m", "server.cli")),
+        "serve", "--host", "127.0.0.1", "--port", str(port),
         "--viser-port", str(free_port() if viser else 0), "--data-dir", str(data_dir),
         "--log-level", log_level, *args,
     ]  # fmt: skip
     with log_path.open("ab") as log:
         proc = subprocess.Popen(
             cmd,
-            cwd=ROOT,
+            cwd=cwd,
             stdout=log,
             stderr=subprocess.STDOUT,
             env=dict(env) if env is not None else None,

@@ -55,15 +55,16 @@ from controller.runtime.supervisor import SafetyLimits
 from server import ws
 from server.deps import AppContext, jsonable
 from server.metrics import install_metrics
-from server.routes import commands, controller, emg, health, state, trials
+from server.routes import commands, controller, emg, health, state, studies, trials
 from server.routes import scene as scene_routes
 from server.scene_service import make_scene
 from server.security import LEASE_HEADER, install_security
 from server.settings import Settings
+from server.webdist import web_dist
 
 logger = logging.getLogger(__name__)
 
-WEB_DIST = Path(__file__).resolve().parent.parent / "web" / "dist"
+WEB_DIST = web_dist()
 
 ConsoleFactory = Callable[[Settings], Console | ProcessConsole]
 ServiceFactory = Callable[[AppContext], Any]
@@ -98,6 +99,7 @@ COMPONENTS: tuple[Component, ...] = (
     Component("emg", emg.router),
     Component("telemetry", ws.router, service=ws.make_hub),
     Component("trials", trials.router, service=trials.make_service),
+    Component("studies", studies.router, service=studies.make_service),
     Component("lsl_outlet", service=make_lsl_outlet),
     Component("scene_source", scene_routes.router, service=scene_routes.make_source),
     Component("scene", service=make_scene),

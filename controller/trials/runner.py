@@ -36,7 +36,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 import controller
-from controller.trials.metrics import protocol_segments, trial_metrics
+from controller.trials.metrics import (
+    all_segment_metrics,
+    protocol_segments,
+    summarize,
+    trial_metrics,
+)
 from controller.trials.store import STORED_COLUMNS, TrialStore, json_safe
 from controller.trials.writer import SampleWriter
 
@@ -111,6 +116,14 @@ def compute_metrics(
 ) -> dict[str, Any]:
     """Per-segment metrics and the summary of a trial's samples (JSON-safe)."""
     return json_safe(trial_metrics(columns, protocol_segments(protocol, columns)))
+
+
+def compute_summary(
+    protocol: Mapping[str, Any], columns: Mapping[str, NDArray[np.float64]]
+) -> dict[str, Any]:
+    """The trial summary alone: ``compute_metrics(protocol, columns)["summary"]``, without
+    building the per-segment dicts."""
+    return json_safe(summarize(all_segment_metrics(columns, protocol_segments(protocol, columns))))
 
 
 def execute_fast_trial(data_dir: str, trial_id: str, document: Mapping[str, Any]) -> int:
@@ -759,6 +772,8 @@ class LiveRun:
         """Store a safety event with trial time (event dispatcher thread)."""
         if self.t0_s is None and self.seq_start is None:
             return
+        if event.get("type", "event") != "event":
+            return  # not a runtime event (e.g. a study's progress message)
         t_loop = event.get("t_s")
         t0 = self.t0_s if self.t0_s is not None else (self.seq_start or 0) / self.rate_hz
         t_trial = float(t_loop) - t0 if isinstance(t_loop, int | float) else self.now()[1]

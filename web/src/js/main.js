@@ -10,6 +10,7 @@ import { SimHandPanel } from "./simhand.js";
 import { TelemetryClient } from "./telemetry.js";
 import { EmgPanel } from "./emg.js";
 import { TrialsPanel } from "./trials.js";
+import { StudiesPanel } from "./studies.js";
 
 const WINDOW_S = 10;
 // Charts keep every 5th sample (200 Hz at a 1 kHz loop): smooth traces, 2000 points per chart.
@@ -69,6 +70,7 @@ class Console {
     this.controller = new ControllerPanel();
     this.sim = new SimHandPanel();
     this.trials = new TrialsPanel(this);
+    this.studies = new StudiesPanel(this);
     this.emgPanel = new EmgPanel((settable, level) => this.setSliderEnabled(settable, level));
 
     this.paused = false;
@@ -120,6 +122,7 @@ class Console {
       paths = {};
     }
     this.trials.start(paths);
+    this.studies.start(paths);
     this.emgPanel.start(paths);
   }
 
@@ -136,6 +139,9 @@ class Console {
       case "event":
         if (frame.cause === "lease") this.operator.onEvent(frame);
         this.addEvent(frame);
+        break;
+      case "study":
+        this.studies.onFrame(frame);
         break;
       case "error": {
         const text = String(frame.detail ?? frame.message ?? JSON.stringify(frame));
