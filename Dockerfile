@@ -3,7 +3,8 @@
 #   docker run --rm -p 8000:8000 -p 8080:8080 -v myohand-data:/data -e MYOHAND_TOKEN=change-me myohand
 # A serial hand: add  --device /dev/ttyACM0 -e MYOHAND_HAND=serial:///dev/ttyACM0  (see README).
 # The steps below are the same install steps that `make test` runs: `npm ci && npm run build`
-# for the page, `pip install .` for the Python package.
+# for the page, then `pip install .`, whose wheel carries the built page
+# (tests/server/test_wheel.py builds and checks that wheel in a fresh venv).
 
 # --- stage 1: the operator page (uPlot from npm) ---------------------------------------------
 FROM node:20-bookworm-slim AS web
@@ -21,14 +22,13 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     MYOHAND_HOST=0.0.0.0 \
     MYOHAND_PORT=8000 \
     MYOHAND_VISER_PORT=8080 \
-    MYOHAND_DATA_DIR=/data \
-    MYOHAND_WEB_DIR=/app/web/dist
+    MYOHAND_DATA_DIR=/data
 WORKDIR /app
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py MANIFEST.in README.md ./
 COPY controller ./controller
 COPY server ./server
-RUN pip install '.[devices]'
 COPY --from=web /src/web/dist ./web/dist
+RUN pip install '.[devices]'
 RUN useradd --create-home --uid 1000 --groups dialout myohand \
     && mkdir -p /data && chown myohand:myohand /data
 USER myohand
