@@ -15,6 +15,7 @@ never-raising byte-stream parser both ends use.
 
 from __future__ import annotations
 
+import binascii
 import math
 import struct
 from dataclasses import dataclass
@@ -43,21 +44,11 @@ def require_int(name: str, value: object, lo: int, hi: int) -> None:
         raise ValueError(f"{name} must be an integer in {lo}..{hi}, got {value!r}")
 
 
-def _make_crc_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
-        table.append(crc & 0xFFFF)
-    return tuple(table)
-
-
-_CRC_TABLE = _make_crc_table()
-
-
 def crc16_ccitt_false(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
-    """CRC-16/CCITT-FALSE of ``data`` (table-driven, MSB first).
+    """CRC-16/CCITT-FALSE of ``data`` (MSB first; ``binascii.crc_hqx``).
+
+    The firmware computes the same CRC from a 256-entry table (``firmware/protocol.c``);
+    ``tests/devices/serial/test_serial_protocol.py`` checks the two agree.
 
     Parameters
     ----------
@@ -71,10 +62,7 @@ def crc16_ccitt_false(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -
     int
         The 16-bit CRC; ``crc16_ccitt_false(b"123456789") == 0x29B1``.
     """
-    table = _CRC_TABLE
-    for byte in data:
-        crc = ((crc << 8) & 0xFFFF) ^ table[((crc >> 8) ^ byte) & 0xFF]
-    return crc
+    return binascii.crc_hqx(data, crc)
 
 
 class MsgType(IntEnum):

@@ -82,8 +82,8 @@ def test_c_parser_matches_python_parser(harness: Path) -> None:
     lines = _run(harness, "parse", stream).splitlines()
     got = []
     for line in lines[:-1]:
-        _, t, s, *payload = line.split(" ")
-        got.append((int(t), int(s), payload[0] if payload else ""))
+        _, t, s, *hexes = line.split(" ")
+        got.append((int(t), int(s), hexes[0] if hexes else ""))
     assert len(expected) > 150
     assert got == expected
     stats = lines[-1].split()

@@ -66,11 +66,22 @@ def test_crc_check_value() -> None:
     assert crc16_ccitt_false(b"") == 0xFFFF
 
 
+def _crc_bitwise(data: bytes, crc: int = 0xFFFF) -> int:
+    """CRC-16/CCITT-FALSE one bit at a time, straight from its definition (poly 0x1021)."""
+    for byte in data:
+        crc ^= byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else crc << 1
+            crc &= 0xFFFF
+    return crc
+
+
 @FUZZ
-@given(st.binary(max_size=64))
-def test_crc_matches_binascii(data: bytes) -> None:
-    # binascii.crc_hqx is CRC-CCITT (poly 0x1021, MSB first); with init 0xFFFF it is CCITT-FALSE.
-    assert crc16_ccitt_false(data) == binascii.crc_hqx(data, 0xFFFF)
+@given(st.binary(max_size=64), st.integers(0, 0xFFFF))
+def test_crc_matches_its_definition(data: bytes, start: int) -> None:
+    # The firmware's table CRC agrees with this one too: test_firmware.py parses the same
+    # random stream with the C parser and the Python parser and compares the frames.
+    assert crc16_ccitt_false(data, start) == _crc_bitwise(data, start)
 
 
 def test_every_message_type_has_an_example() -> None:
