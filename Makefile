@@ -8,7 +8,7 @@ WEB_STAMP := web/dist/.built
 CHROMIUM ?= /usr/bin/chromium
 export MYOHAND_CHROMIUM := $(CHROMIUM)
 
-.PHONY: run test lint typecheck pytest contracts bench soak web deps chromium clean
+.PHONY: run test lint typecheck pytest contracts bench soak web deps chromium firmware avr-tools clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -29,6 +29,18 @@ web: $(WEB_STAMP)
 chromium:
 	@test -x $(CHROMIUM) || { echo "installing Debian's chromium"; apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
 
+# The reference firmware (gcc-avr, avr-libc) and its simulated board (simavr, libsimavr-dev,
+# libelf-dev): Debian packages, installed here when missing, as chromium is.
+AVR_PACKAGES := gcc-avr avr-libc simavr libsimavr-dev libelf-dev
+avr-tools:
+	@missing=$$(for p in $(AVR_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [[ -n "$$missing" ]]; then echo "installing Debian's" $$missing; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; fi
+
+# -Werror build for the ATmega328P, size against the budget, the simulated board's shim.
+firmware: avr-tools
+	$(MAKE) --no-print-directory -C firmware avr size sim
+
 run: deps web
 	$(BIN)/myohand serve
 
@@ -39,13 +51,13 @@ lint: deps
 typecheck: deps
 	$(BIN)/mypy
 
-pytest: deps web chromium
+pytest: deps web chromium firmware
 	$(BIN)/pytest -q -p no:cacheprovider
 
 contracts: deps web
 	@for c in ../shared/checks/contract-*; do [[ -f $$c ]] && bash $$c || exit 1; done
 
-test: lint typecheck pytest
+test: lint typecheck firmware pytest
 	@if [[ -d ../shared/checks ]]; then $(MAKE) --no-print-directory contracts; fi
 
 bench: deps

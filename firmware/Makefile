@@ -3,6 +3,8 @@
 #   make flash  upload with avrdude to an Arduino bootloader on $(PORT)
 #   make test   build the host harness with gcc and run its self-test
 #               (tests/devices/serial/test_firmware.py drives it much further)
+#   make size   build myohand.elf, print its flash and RAM use, fail above the budget below
+#   make sim    build the simulated board's shim (sim/build/libmyohandboard.so, gcc + libsimavr)
 MCU ?= atmega328p
 F_CPU ?= 16000000UL
 PORT ?= /dev/ttyACM0
@@ -10,7 +12,14 @@ CC_AVR ?= avr-gcc
 CFLAGS_COMMON := -std=c99 -Wall -Wextra -Werror -pedantic
 SRC := protocol.c hand_logic.c
 
-.PHONY: avr flash test clean
+# Size budget on the ATmega328P: 32 KiB flash, 2 KiB RAM (the rest of RAM is the stack).
+FLASH_BYTES := 32768
+RAM_BYTES := 2048
+BUDGET_PERCENT ?= 75
+SIM_CFLAGS := -std=gnu99 -Wall -Wextra -Werror -O2 -fPIC -shared
+SIM_LIBS := -lsimavr -lelf
+
+.PHONY: avr flash test size sim clean
 
 avr: myohand.hex
 
@@ -19,6 +28,20 @@ myohand.elf: main_avr.c $(SRC) protocol.h hand_logic.h
 
 myohand.hex: myohand.elf
 	avr-objcopy -O ihex -R .eeprom $< $@
+
+# flash = .text + .data (the initialised data is stored in flash too); RAM = .data + .bss.
+size: myohand.elf
+	@avr-size $< | awk -v fl=$(FLASH_BYTES) -v ram=$(RAM_BYTES) -v pct=$(BUDGET_PERCENT) \
+	  'NR == 2 { f = $$1 + $$2; r = $$2 + $$3; \
+	    printf "myohand.elf: flash %d B (%.1f %% of %d), RAM %d B (%.1f %% of %d), budget %d %%\n", \
+	      f, 100 * f / fl, fl, r, 100 * r / ram, ram, pct; \
+	    if (100 * f > pct * fl || 100 * r > pct * ram) { print "myohand.elf: over the size budget"; exit 1 } }'
+
+sim/build/libmyohandboard.so: sim/board.c
+	mkdir -p sim/build
+	gcc $(SIM_CFLAGS) -o $@ $< $(SIM_LIBS)
+
+sim: sim/build/libmyohandboard.so
 
 flash: myohand.hex
 	avrdude -p $(MCU) -c arduino -P $(PORT) -b 115200 -U flash:w:$<:i
@@ -31,4 +54,4 @@ test: build/harness
 	./build/harness selftest
 
 clean:
-	rm -rf build myohand.elf myohand.hex
+	rm -rf build sim/build myohand.elf myohand.hex
