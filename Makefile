@@ -45,8 +45,8 @@ run: deps web
 	$(BIN)/myohand serve
 
 lint: deps
-	$(BIN)/ruff check controller server tests bench
-	$(BIN)/ruff format --check controller server tests bench
+	$(BIN)/ruff check controller server firmware tests bench
+	$(BIN)/ruff format --check controller server firmware tests bench
 
 typecheck: deps
 	$(BIN)/mypy

@@ -2,6 +2,10 @@
 
 Prints the device path (``/dev/pts/N``) as the first line of standard output, then runs the
 emulated firmware at the tick rate until SIGINT or SIGTERM (exit code 0).
+
+With ``--firmware ELF`` the firmware is not emulated but *run*: the reference firmware's ELF
+on simavr's ATmega328P (:mod:`firmware.sim.board`), the same plant and object on its pins,
+locked to the wall clock.
 """
 
 from __future__ import annotations
@@ -48,24 +52,64 @@ def add_parser(sub: Any) -> None:
     parser.add_argument("--stiffness", type=float, default=None, help="object stiffness, N·mm/rad")
     parser.add_argument("--rate-hz", type=int, default=1000, help="tick rate, Hz (1000)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the encoder noise")
+    parser.add_argument(
+        "--firmware",
+        metavar="ELF",
+        help="run this firmware ELF (firmware/myohand.elf) on the simulated board (simavr) "
+        "instead of the Python emulator; --pty only",
+    )
+    parser.add_argument(
+        "--slice-us",
+        type=int,
+        default=250,
+        help="with --firmware: simulated time between plant steps and pty exchanges, us (250)",
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     parser.set_defaults(run=run)
 
 
-def _build(args: argparse.Namespace) -> Any:
-    from controller.devices.serial import Emulator, EmulatorSettings
-    from controller.devices.simulated import SimulatedHand
+def _plant_params(args: argparse.Namespace) -> Any:
     from controller.plant import ContactParams, TruePlantParams
 
-    if args.link is not None and args.port is not None:
-        raise UsageError("--link works with --pty only")
     contact_fields: dict[str, Any] = {"kind": args.object}
     if args.contact_rad is not None:
         contact_fields["contact_rad"] = args.contact_rad
     if args.stiffness is not None:
         contact_fields["stiffness_nmm_per_rad"] = args.stiffness
     try:
-        params = TruePlantParams(contact=ContactParams(**contact_fields))
+        return TruePlantParams(contact=ContactParams(**contact_fields))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from exc
+
+
+def _build_board(args: argparse.Namespace) -> Any:
+    from firmware.sim import BoardError, SimulatedBoard
+
+    if args.port is not None:
+        raise UsageError("--firmware works with --pty only")
+    if args.rate_hz != 1000:
+        raise UsageError("--rate-hz: the firmware's tick is 1000 Hz (fixed in main_avr.c)")
+    params = _plant_params(args)
+    try:
+        return SimulatedBoard(
+            args.firmware, params, slice_us=args.slice_us, link_path=args.link, seed=args.seed
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from exc
+    except BoardError as exc:
+        raise UsageError(f"--firmware: {exc}") from exc
+
+
+def _build(args: argparse.Namespace) -> Any:
+    from controller.devices.serial import Emulator, EmulatorSettings
+    from controller.devices.simulated import SimulatedHand
+
+    if args.link is not None and args.port is not None:
+        raise UsageError("--link works with --pty only")
+    if args.firmware is not None:
+        return _build_board(args)
+    params = _plant_params(args)
+    try:
         settings = EmulatorSettings(
             tick_rate_hz=args.rate_hz, torque_limit_nmm=params.torque_limit_nmm
         )
@@ -110,10 +154,22 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(sig, handler)
         stats = emulator.stats()
         emulator.stop()
-        print(
-            "emulator stopped: {ticks} ticks, {overruns} overruns, {frames_rx} frames in, "
-            "{frames_tx} out, tick lateness mean {late_mean_us:.0f} us "
-            "(std {late_std_us:.0f}, max {late_max_us:.0f})".format(**stats),
-            file=sys.stderr,
-        )
+        if args.firmware is not None:
+            message = (
+                "board stopped: {board_time_s:.3f} s of board time in {slices:.0f} slices, "
+                "lag behind the wall clock mean {lag_mean_ms:.2f} ms (max {lag_max_ms:.2f}), "
+                "{slips:.0f} slips ({slipped_ms:.1f} ms), {resets:.0f} watchdog resets"
+            ).format(
+                lag_mean_ms=1e3 * stats["lag_mean_s"],
+                lag_max_ms=1e3 * stats["lag_max_s"],
+                slipped_ms=1e3 * stats["slipped_s"],
+                **stats,
+            )
+        else:
+            message = (
+                "emulator stopped: {ticks} ticks, {overruns} overruns, {frames_rx} frames in, "
+                "{frames_tx} out, tick lateness mean {late_mean_us:.0f} us "
+                "(std {late_std_us:.0f}, max {late_max_us:.0f})"
+            ).format(**stats)
+        print(message, file=sys.stderr)
     return 0

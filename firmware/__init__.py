@@ -1,0 +1,1 @@
+"""Python around the reference firmware: the simulated board (``firmware.sim``)."""
