@@ -7,6 +7,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "onboard.h"
 #include "protocol.h"
 
 #define FW_MAJOR 0u
@@ -34,6 +35,11 @@ typedef struct {
     uint8_t tx_seq;
     uint16_t tick_count;
     uint32_t watchdog_trips;
+    /* onboard mode (docs/serial-protocol.md): the controller runs here */
+    uint8_t mode;
+    float rad_per_count;
+    float dt_s;
+    onboard_state ob;
 } hand_state;
 
 void hand_init(hand_state *h, uint32_t counts_per_rev, uint16_t tick_rate_hz, int32_t hw_limit_mnmm,
@@ -44,9 +50,10 @@ void hand_init(hand_state *h, uint32_t counts_per_rev, uint16_t tick_rate_hz, in
 size_t hand_on_frame(hand_state *h, const proto_frame *f, uint32_t now_us, uint8_t faults,
                      uint8_t *out);
 
-/* One control tick: watchdog, faults, limit. Sets *applied_mnmm (the torque to drive) and
+/* One control tick: watchdog, faults, limit; in onboard mode the controller step too. Sets *applied_mnmm (the torque to drive) and
  * *level (vibrotactile), writes the ENCODER frame into out when this tick sends one and
- * returns its length (0 on decimated ticks). */
+ * returns its length (0 on decimated ticks). In onboard mode the frame is STATE, and a silent
+ * host starts the hold/ramp instead of the immediate watchdog trip. */
 size_t hand_tick(hand_state *h, uint32_t now_us, int32_t counts, uint8_t faults,
                  int32_t *applied_mnmm, uint8_t *level, uint8_t *out);
 

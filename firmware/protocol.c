@@ -58,6 +58,14 @@ void proto_put_u32(uint8_t *p, uint32_t v) {
     p[3] = (uint8_t)(v >> 24);
 }
 
+void proto_put_f32(uint8_t *p, float v) { memcpy(p, &v, 4); }
+
+float proto_get_f32(const uint8_t *p) {
+    float v;
+    memcpy(&v, p, 4);
+    return v;
+}
+
 uint16_t proto_get_u16(const uint8_t *p) { return (uint16_t)(p[0] | ((uint16_t)p[1] << 8)); }
 
 uint32_t proto_get_u32(const uint8_t *p) {
@@ -161,6 +169,23 @@ size_t proto_encode_encoder(uint8_t seq, uint32_t timestamp_us, int32_t counts,
     pl[13] = faults;
     pl[14] = cmd_seq;
     return proto_encode(PROTO_ENCODER, seq, pl, sizeof pl, out);
+}
+
+size_t proto_encode_state(uint8_t seq, uint32_t timestamp_us, int32_t counts, int32_t torque_mnmm,
+                          uint8_t status, uint8_t faults, uint8_t cmd_seq, float xi_hat_nmm,
+                          float alpha_nmm, uint8_t level, uint8_t phase, uint8_t *out) {
+    uint8_t pl[25];
+    proto_put_u32(pl, timestamp_us);
+    proto_put_u32(pl + 4, (uint32_t)counts);
+    proto_put_u32(pl + 8, (uint32_t)torque_mnmm);
+    pl[12] = status;
+    pl[13] = faults;
+    pl[14] = cmd_seq;
+    proto_put_f32(pl + 15, xi_hat_nmm);
+    proto_put_f32(pl + 19, alpha_nmm);
+    pl[23] = level;
+    pl[24] = phase;
+    return proto_encode(PROTO_STATE, seq, pl, sizeof pl, out);
 }
 
 size_t proto_encode_ack(uint8_t seq, uint8_t acked_type, uint8_t acked_seq, uint8_t result,

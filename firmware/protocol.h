@@ -24,13 +24,27 @@ enum proto_type {
     PROTO_ENABLE = 0x03,
     PROTO_CONFIG = 0x04,
     PROTO_HEARTBEAT = 0x05,
+    PROTO_CTRL_DATA = 0x06,   /* onboard mode: a slice of the controller block */
+    PROTO_CTRL_COMMIT = 0x07, /* onboard mode: check the block, swap it in at a tick */
+    PROTO_MODE = 0x08,        /* host (0) or onboard (1) */
+    PROTO_SETPOINT = 0x09,    /* onboard mode: alpha, float32 N.mm */
     PROTO_HELLO_REPLY = 0x81,
     PROTO_ENCODER = 0x82,
     PROTO_ACK = 0x83,
-    PROTO_PONG = 0x84
+    PROTO_PONG = 0x84,
+    PROTO_STATE = 0x85 /* onboard mode: ENCODER's fields + xi_hat, alpha, level, phase */
 };
 
-enum proto_status { PROTO_ST_ENABLED = 0x01, PROTO_ST_WATCHDOG = 0x02, PROTO_ST_SATURATED = 0x04 };
+enum proto_mode { PROTO_MODE_HOST = 0, PROTO_MODE_ONBOARD = 1 };
+
+enum proto_status {
+    PROTO_ST_ENABLED = 0x01,
+    PROTO_ST_WATCHDOG = 0x02,
+    PROTO_ST_SATURATED = 0x04,
+    PROTO_ST_ONBOARD = 0x08, /* the controller runs on the hand */
+    PROTO_ST_HOLD = 0x10,    /* onboard, link silent: holding the last set point */
+    PROTO_ST_RAMP = 0x20     /* onboard, link silent: ramping the set point to release */
+};
 
 enum proto_fault {
     PROTO_F_OVER_CURRENT = 0x01,
@@ -73,7 +87,9 @@ bool proto_parser_feed(proto_parser *p, uint8_t byte, proto_frame *out);
 /* Frame a payload into out (PROTO_MAX_FRAME bytes); returns the frame length, 0 if too long. */
 size_t proto_encode(uint8_t type, uint8_t seq, const uint8_t *payload, uint8_t len, uint8_t *out);
 
-/* Little-endian field access. */
+/* Little-endian field access (floats: IEEE 754 binary32, as both AVR and x86 store them). */
+void proto_put_f32(uint8_t *p, float v);
+float proto_get_f32(const uint8_t *p);
 void proto_put_u16(uint8_t *p, uint16_t v);
 void proto_put_u32(uint8_t *p, uint32_t v);
 uint16_t proto_get_u16(const uint8_t *p);
@@ -88,6 +104,9 @@ size_t proto_encode_encoder(uint8_t seq, uint32_t timestamp_us, int32_t counts,
                             uint8_t *out);
 size_t proto_encode_ack(uint8_t seq, uint8_t acked_type, uint8_t acked_seq, uint8_t result,
                         uint8_t *out);
+size_t proto_encode_state(uint8_t seq, uint32_t timestamp_us, int32_t counts, int32_t torque_mnmm,
+                          uint8_t status, uint8_t faults, uint8_t cmd_seq, float xi_hat_nmm,
+                          float alpha_nmm, uint8_t level, uint8_t phase, uint8_t *out);
 size_t proto_encode_pong(uint8_t seq, uint32_t nonce, uint32_t timestamp_us, uint8_t *out);
 
 #endif

@@ -39,7 +39,10 @@ def harness(tmp_path_factory: pytest.TempPathFactory) -> Path:
     gcc = shutil.which("gcc") or shutil.which("cc")
     assert gcc is not None, "the firmware tests need gcc (Debian: apt-get install gcc)"
     exe = tmp_path_factory.mktemp("firmware") / "harness"
-    sources = [FIRMWARE / "test" / "harness.c", FIRMWARE / "protocol.c", FIRMWARE / "hand_logic.c"]
+    sources = [
+        FIRMWARE / "test" / "harness.c",
+        *(FIRMWARE / name for name in ("protocol.c", "hand_logic.c", "onboard.c")),
+    ]
     flags = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2"]
     subprocess.run([gcc, *flags, "-o", str(exe), *map(str, sources)], check=True, timeout=120)
     return exe
