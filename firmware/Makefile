@@ -10,7 +10,7 @@ F_CPU ?= 16000000UL
 PORT ?= /dev/ttyACM0
 CC_AVR ?= avr-gcc
 CFLAGS_COMMON := -std=c99 -Wall -Wextra -Werror -pedantic
-SRC := protocol.c hand_logic.c
+SRC := protocol.c hand_logic.c onboard.c
 
 # Size budget on the ATmega328P: 32 KiB flash, 2 KiB RAM (the rest of RAM is the stack).
 FLASH_BYTES := 32768
