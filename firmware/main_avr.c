@@ -93,7 +93,9 @@ static volatile int32_t encoder_counts;
 static volatile uint8_t encoder_state;
 static volatile uint8_t encoder_error;
 
-static void encoder_update(void) {
+/* One ISR body for both edges (INT1 is an alias of INT0): at the fastest closing (22 rad/s,
+ * ~230 000 edges/s) every cycle here counts (firmware/README.md, "Cycle budget"). */
+ISR(INT0_vect) {
     /* Gray-code transition table: +1, -1, 0, or 2 (an impossible jump: a missed edge). */
     static const int8_t table[16] = {0, 1, -1, 2, -1, 0, 2, 1, 1, 2, 0, -1, 2, -1, 1, 0};
     uint8_t ab = (uint8_t)((PIND >> 2) & 0x03U);
@@ -105,9 +107,7 @@ static void encoder_update(void) {
         encoder_counts += step;
     }
 }
-
-ISR(INT0_vect) { encoder_update(); }
-ISR(INT1_vect) { encoder_update(); }
+ISR(INT1_vect, ISR_ALIASOF(INT0_vect));
 
 /* ---- outputs and fault inputs ------------------------------------------------------------- */
 static void drive_motor(int32_t torque_mnmm) {

@@ -16,9 +16,9 @@
 #define O_P(nz) (O_T(nz) + 3u * (nz))
 #define O_TAIL(nz) (O_P(nz) + 8u)
 
-enum { TAIL_FULL_SCALE = 0, TAIL_N_STEPS, TAIL_HYST, TAIL_RELEASE, TAIL_RAMP, TAIL_HOLD };
+enum { TAIL_FULL_SCALE = 0, TAIL_N_STEPS, TAIL_HYST, TAIL_RELEASE, TAIL_RAMP, TAIL_HOLD, TAIL_TICKS };
 
-static float tail(const onboard_design *d, uint8_t i) { return d->blk[O_TAIL(d->nz) + i]; }
+static float tail(const onboard_block *b, uint8_t nz, uint8_t i) { return b->blk[O_TAIL(nz) + i]; }
 
 void onboard_init(onboard_state *s) { memset(s, 0, sizeof *s); }
 
@@ -29,18 +29,10 @@ bool onboard_stage(onboard_state *s, uint8_t off, const uint8_t *bytes, uint8_t 
     return true;
 }
 
-static uint16_t row_mask(const float *row, uint8_t n) {
-    uint16_t mask = 0;
-    for (uint8_t j = 0; j < n; j++) {
-        if (row[j] != 0.0f) mask |= (uint16_t)(1u << j);
-    }
-    return mask;
-}
-
 bool onboard_commit(onboard_state *s, uint8_t nz, uint16_t crc) {
     s->swap_pending = 0;
     if (nz < 1 || nz > ONBOARD_NZ_MAX) return false;
-    onboard_design *d = &s->staged;
+    onboard_block *d = &s->staged;
     uint16_t n = ONBOARD_BLOCK_FLOATS(nz);
     if (proto_crc16((const uint8_t *)d->blk, (size_t)n * sizeof(float), 0xFFFFu) != crc) {
         return false;
@@ -48,26 +40,60 @@ bool onboard_commit(onboard_state *s, uint8_t nz, uint16_t crc) {
     for (uint16_t i = 0; i < n; i++) {
         if (!isfinite(d->blk[i])) return false;
     }
-    d->nz = nz;
-    float fs = tail(d, TAIL_FULL_SCALE), steps = tail(d, TAIL_N_STEPS), h = tail(d, TAIL_HYST);
-    if (!(fs > 0.0f) || !(steps >= 1.0f && steps <= 100.0f) || !(h >= 0.0f) ||
-        !(tail(d, TAIL_RAMP) > 0.0f) || !(tail(d, TAIL_HOLD) >= 0.0f)) {
+    float steps = tail(d, nz, TAIL_N_STEPS), ticks = tail(d, nz, TAIL_TICKS);
+    if (!(tail(d, nz, TAIL_FULL_SCALE) > 0.0f) || !(steps >= 1.0f && steps <= 100.0f) ||
+        !(tail(d, nz, TAIL_HYST) >= 0.0f) || !(tail(d, nz, TAIL_RAMP) > 0.0f) ||
+        !(tail(d, nz, TAIL_HOLD) >= 0.0f) || !(ticks >= 1.0f && ticks <= 10.0f) ||
+        ticks != (float)(uint8_t)ticks) {
         return false;
     }
-    d->n_steps = (uint8_t)steps;
-    d->inv_full_scale = 1.0f / fs;
-    d->inv_n_steps = 1.0f / (float)d->n_steps;
-    /* [Ad | Bd] row i: z columns 0..nz-1, then y, alpha, v_a. */
-    for (uint8_t i = 0; i < nz; i++) {
-        d->mask_ab[i] = (uint16_t)(row_mask(&d->blk[(uint16_t)i * nz], nz) |
-                                   (row_mask(&d->blk[O_BD(nz) + 3u * i], 3) << nz));
-    }
-    for (uint8_t k = 0; k < 2; k++) {
-        d->mask_cd[k] = (uint16_t)(row_mask(&d->blk[O_CD(nz) + (uint16_t)k * nz], nz) |
-                                   (row_mask(&d->blk[O_DD(nz) + 3u * k], 2) << nz));
-    }
+    d->nz = nz;
     s->swap_pending = 1;
     return true;
+}
+
+/* Append the nonzero entries of row[0..n) (operands first_op..) to the program. */
+static uint8_t compile_row(onboard_design *d, uint8_t *at, const float *row, uint8_t n,
+                           uint8_t first_op) {
+    uint8_t count = 0;
+    for (uint8_t j = 0; j < n; j++) {
+        if (row[j] == 0.0f) continue;
+        d->coef[*at] = row[j];
+        d->op[*at] = (uint8_t)((first_op + j) | (row[j] == 1.0f ? 0x80u : 0u));
+        (*at)++;
+        count++;
+    }
+    return count;
+}
+
+/* The checked block b becomes the running design d (at a tick boundary). */
+static void compile(onboard_design *d, const onboard_block *b) {
+    uint8_t nz = b->nz;
+    const float *k = b->blk;
+    uint8_t at = 0;
+    for (uint8_t r = 0; r < 2; r++) { /* xi_hat, v_cmd: Cd row, then Dd's y and alpha */
+        d->n_ops[r] = (uint8_t)(compile_row(d, &at, &k[O_CD(nz) + (uint16_t)r * nz], nz, 0) +
+                                compile_row(d, &at, &k[O_DD(nz) + 3u * r], 2, nz));
+    }
+    for (uint8_t i = 0; i < nz; i++) { /* z_i+: Ad row, then Bd's y, alpha, v_a */
+        d->n_ops[2 + i] = (uint8_t)(compile_row(d, &at, &k[(uint16_t)i * nz], nz, 0) +
+                                    compile_row(d, &at, &k[O_BD(nz) + 3u * i], 3, nz));
+    }
+    d->f = k[O_F(nz)];
+    d->c_inv = k[O_CI(nz)];
+    d->fc = d->f * d->c_inv;
+    memcpy(d->T, &k[O_T(nz)], 3u * nz * sizeof(float));
+    memcpy(d->P, &k[O_P(nz)], 8u * sizeof(float));
+    d->full_scale = tail(b, nz, TAIL_FULL_SCALE);
+    d->n_steps = (uint8_t)tail(b, nz, TAIL_N_STEPS);
+    d->inv_n_steps = 1.0f / (float)d->n_steps;
+    d->hysteresis = tail(b, nz, TAIL_HYST);
+    d->release_nmm = tail(b, nz, TAIL_RELEASE);
+    d->ramp_nmm_per_s = tail(b, nz, TAIL_RAMP);
+    d->hold_s = tail(b, nz, TAIL_HOLD);
+    d->ticks_per_step = (uint8_t)tail(b, nz, TAIL_TICKS);
+    d->fb_k = 0xFFu; /* thresholds not cached yet */
+    d->nz = nz;
 }
 
 void onboard_restart(onboard_state *s) {
@@ -100,15 +126,14 @@ void onboard_link_silent(onboard_state *s) {
     }
 }
 
-/* sum over the set bits j of mask of row[j] * v[j] (j < n), then of tail[j - n] * w[j - n] */
-static float masked_dot(uint16_t mask, const float *row, const float *v, uint8_t n,
-                        const float *row_w, const float *w, uint8_t nw) {
+/* One row of the program: sum of coef[j] * v[op[j]] over its n entries (n may be 0). */
+static inline __attribute__((always_inline)) float row_sum(const float *coef, const uint8_t *op,
+                                                           uint8_t n, const float *v) {
     float acc = 0.0f;
-    for (uint8_t j = 0; j < n; j++, mask >>= 1) {
-        if (mask & 1u) acc += row[j] * v[j];
-    }
-    for (uint8_t j = 0; j < nw; j++, mask >>= 1) {
-        if (mask & 1u) acc += row_w[j] * w[j];
+    for (uint8_t j = 0; j < n; j++) {
+        uint8_t o = op[j];
+        float term = (o & 0x80u) ? v[o & 0x7Fu] : coef[j] * v[o];
+        acc = j ? acc + term : term; /* the first term needs no add */
     }
     return acc;
 }
@@ -116,41 +141,49 @@ static float masked_dot(uint16_t mask, const float *row, const float *v, uint8_t
 float onboard_imc_step(const onboard_design *d, float *z, float y, float alpha, float u_limit,
                        float *xi_hat) {
     uint8_t nz = d->nz;
-    const float *b = d->blk;
     if (!isfinite(y) || !isfinite(alpha) || nz == 0) {
         /* as _imc_core: hold z, no torque, no estimate */
         *xi_hat = 0.0f;
         return 0.0f;
     }
-    float w[3] = {y, alpha, 0.0f};
+    float v[ONBOARD_NZ_MAX + 3u];
+    memcpy(v, z, (size_t)nz * sizeof(float));
+    v[nz] = y;
+    v[nz + 1] = alpha;
+    const float *coef = d->coef;
+    const uint8_t *op = d->op;
     /* outputs first: v_cmd has no feed-through from v_a (its column of Dd is skipped) */
-    float xi = masked_dot(d->mask_cd[0], &b[O_CD(nz)], z, nz, &b[O_DD(nz)], w, 2);
-    float v_cmd = masked_dot(d->mask_cd[1], &b[O_CD(nz) + nz], z, nz, &b[O_DD(nz) + 3], w, 2);
-    float fx = b[O_F(nz)] * (b[O_CI(nz)] * y);
+    uint8_t n = d->n_ops[0];
+    float xi = row_sum(coef, op, n, v);
+    coef += n;
+    op += n;
+    n = d->n_ops[1];
+    float v_cmd = row_sum(coef, op, n, v);
+    coef += n;
+    op += n;
+    float fx = d->fc * y;
     float u = fx + v_cmd;
     if (u > u_limit) {
         u = u_limit;
     } else if (u < -u_limit) {
         u = -u_limit;
     }
-    w[2] = u - fx; /* the v the actuator really gets */
-    float z_next[ONBOARD_NZ_MAX];
+    v[nz + 2] = u - fx; /* the v the actuator really gets */
     for (uint8_t i = 0; i < nz; i++) {
-        z_next[i] = masked_dot(d->mask_ab[i], &b[(uint16_t)i * nz], z, nz, &b[O_BD(nz) + 3u * i],
-                               w, 3);
+        n = d->n_ops[2 + i];
+        z[i] = row_sum(coef, op, n, v);
+        coef += n;
+        op += n;
     }
-    memcpy(z, z_next, (size_t)nz * sizeof(float));
     *xi_hat = xi;
     return u;
 }
 
 void onboard_bumpless(const onboard_design *d, float *z, float y, float xi_hat, float u,
                       float alpha) {
-    uint8_t nz = d->nz;
-    const float *b = d->blk;
-    const float *P = &b[O_P(nz)];
-    const float *T = &b[O_T(nz)];
-    float v_target = u - b[O_F(nz)] * (b[O_CI(nz)] * y);
+    const float *P = d->P;
+    const float *T = d->T;
+    float v_target = u - d->f * (d->c_inv * y);
     float in[4] = {xi_hat, v_target, y, alpha};
     float w[3] = {y, 0.0f, 0.0f};
     for (uint8_t k = 0; k < 2; k++) {
@@ -158,33 +191,42 @@ void onboard_bumpless(const onboard_design *d, float *z, float y, float xi_hat, 
         for (uint8_t j = 0; j < 4; j++) acc += P[4u * k + j] * in[j];
         w[1 + k] = acc;
     }
-    for (uint8_t i = 0; i < nz; i++) {
+    for (uint8_t i = 0; i < d->nz; i++) {
         z[i] = T[3u * i] * w[0] + T[3u * i + 1] * w[1] + T[3u * i + 2] * w[2];
     }
 }
 
-uint8_t onboard_feedback(const onboard_design *d, uint8_t step, float xi_hat, uint8_t max_step) {
-    float level = isfinite(xi_hat) ? fabsf(xi_hat) * d->inv_full_scale : 0.0f;
-    if (level > 1.0f) level = 1.0f;
+/* |xi_hat| thresholds (N.mm) that move the step up from k and down from k. */
+static void feedback_thresholds(onboard_design *d, uint8_t k) {
+    float fk = (float)k;
+    d->fb_up = ((fk + 0.5f) * d->inv_n_steps + d->hysteresis) * d->full_scale;
+    d->fb_down = ((fk - 0.5f) * d->inv_n_steps - d->hysteresis) * d->full_scale;
+    d->fb_k = k;
+}
+
+uint8_t onboard_feedback(onboard_design *d, uint8_t step, float xi_hat, uint8_t max_step) {
+    /* level = min(|xi_hat| / full_scale, 1) against (k +- 1/2)/n +- h, in N.mm */
+    float a = isfinite(xi_hat) ? fabsf(xi_hat) : 0.0f;
+    if (a > d->full_scale) a = d->full_scale;
     uint8_t n = d->n_steps;
-    float h = tail(d, TAIL_HYST);
     uint8_t k = step;
-    while (k < n && level > ((float)k + 0.5f) * d->inv_n_steps + h) k++;
-    while (k > 0 && level < ((float)k - 0.5f) * d->inv_n_steps - h) k--;
+    if (d->fb_k != k) feedback_thresholds(d, k);
+    while (k < n && a > d->fb_up) feedback_thresholds(d, ++k);
+    while (k > 0 && a < d->fb_down) feedback_thresholds(d, --k);
     return k > max_step ? max_step : k;
 }
 
 /* The set point this tick after the link-loss hold and ramp. */
 static float onboard_alpha(onboard_state *s, float dt_s) {
     const onboard_design *d = &s->live;
-    float release = tail(d, TAIL_RELEASE);
+    float release = d->release_nmm;
     switch (s->phase) {
     case ONBOARD_HOLD:
         s->hold_ticks++;
-        if ((float)s->hold_ticks * dt_s >= tail(d, TAIL_HOLD)) s->phase = ONBOARD_RAMP;
+        if ((float)s->hold_ticks * dt_s >= d->hold_s) s->phase = ONBOARD_RAMP;
         return s->alpha_host_nmm;
     case ONBOARD_RAMP: {
-        float step = tail(d, TAIL_RAMP) * dt_s;
+        float step = d->ramp_nmm_per_s * dt_s;
         float a = s->alpha_nmm;
         if (release > a + step) {
             a += step;
@@ -209,7 +251,8 @@ float onboard_step(onboard_state *s, float y_rad, float u_limit_nmm, float dt_s,
         /* a tick boundary: swap the checked design in, continuing xi_hat and the torque */
         s->swap_pending = 0;
         uint8_t had_design = s->live.nz != 0;
-        memcpy(&s->live, &s->staged, sizeof s->live);
+        compile(&s->live, &s->staged);
+        s->tick_count = 0; /* the new design steps at this tick */
         if (!had_design) s->u_nmm = 0.0f;
         if (!s->restart_pending) s->restart_pending = 1;
     }
@@ -217,6 +260,14 @@ float onboard_step(onboard_state *s, float y_rad, float u_limit_nmm, float dt_s,
         s->u_nmm = 0.0f;
         return 0.0f;
     }
+    if (s->tick_count && s->tick_count < s->live.ticks_per_step) {
+        /* between controller steps: hold the torque (within this tick's limit) */
+        s->tick_count++;
+        float u = s->u_nmm;
+        return u > u_limit_nmm ? u_limit_nmm : u < -u_limit_nmm ? -u_limit_nmm : u;
+    }
+    s->tick_count = 1;
+    dt_s *= (float)s->live.ticks_per_step;
     float alpha = onboard_alpha(s, dt_s);
     if (s->restart_pending == 2 && y_rad == 0.0f) {
         s->restart_pending = 0;

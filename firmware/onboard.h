@@ -11,7 +11,12 @@
  *
  *   Ad (nz*nz, row-major) | Bd (nz*3) | Cd (2*nz) | Dd (2*3) | F | C_inv |
  *   T (nz*3) | P (2*4) | fb_full_scale_nmm | fb_n_steps | fb_hysteresis |
- *   release_nmm | ramp_nmm_per_s | hold_s
+ *   release_nmm | ramp_nmm_per_s | hold_s | ticks_per_step
+ *
+ * ticks_per_step (1..10): the controller steps every that many 1 kHz ticks (the block is
+ * discretised at that period; the torque is held in between). On a 16 MHz ATmega328P one
+ * float32 step costs ~11 000 cycles (firmware/README.md, "Cycle budget"), so 1 kHz leaves no
+ * room for the encoder interrupts of a fast closing; 2 (500 Hz) is the default.
  *
  * T and P restart the controller bumplessly (controller/runtime/bumpless.py, solved on the
  * host): [alpha*, v*] = P [xi_hat, u - F x, y, alpha], z = T [y, alpha*, v*].
@@ -28,29 +33,43 @@
 #include <stdint.h>
 
 #define ONBOARD_NZ_MAX 6u
-#define ONBOARD_N_TAIL 6u /* fb_full_scale, fb_n_steps, fb_hyst, release, ramp, hold */
+#define ONBOARD_N_TAIL 7u /* fb_full_scale, fb_n_steps, fb_hyst, release, ramp, hold, ticks */
 #define ONBOARD_BLOCK_FLOATS(nz) ((nz) * (nz) + 3u * (nz) + 2u * (nz) + 6u + 2u + 3u * (nz) + 8u + ONBOARD_N_TAIL)
 #define ONBOARD_BLOCK_MAX ONBOARD_BLOCK_FLOATS(ONBOARD_NZ_MAX)
 
 enum onboard_phase { ONBOARD_TRACK = 0, ONBOARD_HOLD = 1, ONBOARD_RAMP = 2, ONBOARD_OFF = 3 };
 
-/* One design: the packed block and where its parts start. */
+/* A block as received (CTRL_DATA), checked by CTRL_COMMIT. */
 typedef struct {
     uint8_t nz;
-    /* derived when installed: nonzero columns of each row of [Ad | Bd] and [Cd | Dd] (the
-     * step skips exact zeros: half of the hand's entries), 1/full_scale and 1/n_steps */
-    uint16_t mask_ab[ONBOARD_NZ_MAX];
-    uint16_t mask_cd[2];
-    float inv_full_scale;
-    float inv_n_steps;
-    uint8_t n_steps;
     float blk[ONBOARD_BLOCK_MAX];
+} onboard_block;
+
+/* The running design, compiled from a checked block at the tick it is swapped in: the step
+ * is a list of multiply-adds over the nonzero entries only (exact zeros are skipped, and an
+ * entry of exactly 1 is an add), rows [xi_hat, v_cmd, z_0 .. z_nz-1], each over the operands
+ * v = [z_0 .. z_nz-1, y, alpha, v_a] (op & 0x7F indexes v; 0x80 marks a coefficient of 1). */
+#define ONBOARD_PROG_MAX (ONBOARD_NZ_MAX * (ONBOARD_NZ_MAX + 3u) + 2u * (ONBOARD_NZ_MAX + 2u))
+typedef struct {
+    uint8_t nz;
+    uint8_t n_ops[ONBOARD_NZ_MAX + 2u];
+    uint8_t op[ONBOARD_PROG_MAX];
+    float coef[ONBOARD_PROG_MAX];
+    float f, c_inv, fc; /* F_eps, C^-1 and their product (u = fc y + v) */
+    float T[3u * ONBOARD_NZ_MAX];
+    float P[8];
+    float full_scale, hysteresis, release_nmm, ramp_nmm_per_s, hold_s, inv_n_steps;
+    uint8_t n_steps;
+    uint8_t ticks_per_step;
+    /* feedback thresholds (|xi_hat|, N.mm) around the step fb_k, cached */
+    uint8_t fb_k;
+    float fb_up, fb_down;
 } onboard_design;
 
 typedef struct {
-    onboard_design live;   /* the running design (valid when live.nz > 0) */
-    onboard_design staged; /* being received */
-    uint8_t swap_pending;  /* staged checked: swap in at the next tick */
+    onboard_design live;  /* the running design (valid when live.nz > 0); first member */
+    onboard_block staged; /* being received */
+    uint8_t swap_pending; /* staged checked: swap in at the next tick */
     uint8_t restart_pending;
     float z[ONBOARD_NZ_MAX];
     float xi_hat_nmm;
@@ -59,7 +78,8 @@ typedef struct {
     float alpha_host_nmm;
     uint8_t fb_step;
     uint8_t phase;
-    uint32_t hold_ticks; /* ticks spent in HOLD */
+    uint32_t hold_ticks; /* controller steps spent in HOLD */
+    uint8_t tick_count;  /* ticks since the last controller step */
 } onboard_state;
 
 void onboard_init(onboard_state *s);
@@ -86,7 +106,8 @@ void onboard_setpoint(onboard_state *s, float alpha_nmm);
 void onboard_link_silent(onboard_state *s);
 
 /* One tick: y (rad), torque limit (N·mm, 0 while disabled: the observer sees u = 0), tick
- * dt_s; returns the torque to apply (N·mm). Updates xi_hat, fb_step, phase. A non-finite y
+ * dt_s; returns the torque to apply (N·mm): a new one every ticks_per_step ticks, held (and
+ * re-limited) in between. Updates xi_hat, fb_step, phase. A non-finite y
  * or no design gives 0 and leaves z unchanged. */
 float onboard_step(onboard_state *s, float y_rad, float u_limit_nmm, float dt_s,
                    uint8_t feedback_levels);
@@ -100,7 +121,7 @@ float onboard_imc_step(const onboard_design *d, float *z, float y, float alpha, 
 void onboard_bumpless(const onboard_design *d, float *z, float y, float xi_hat, float u,
                       float alpha);
 
-/* The feedback step (controller/core/feedback.py) with n_steps and hysteresis of d. */
-uint8_t onboard_feedback(const onboard_design *d, uint8_t step, float xi_hat, uint8_t max_step);
+/* The feedback step (controller/core/feedback.py) with the map of d (caches thresholds). */
+uint8_t onboard_feedback(onboard_design *d, uint8_t step, float xi_hat, uint8_t max_step);
 
 #endif

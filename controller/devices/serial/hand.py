@@ -23,20 +23,30 @@ import time
 from collections.abc import Callable
 from urllib.parse import parse_qs, urlsplit
 
+from controller.core.imc import DiscreteForceController
 from controller.devices.base import HandReading, HandStatus
-from controller.devices.serial.protocol import HelloReply, Torque, torque_to_wire
+from controller.devices.serial.onboard import onboard_block
+from controller.devices.serial.protocol import HelloReply, Setpoint, Torque, torque_to_wire
 from controller.devices.serial.session import (
     LinkState,
+    OnboardSample,
     SerialHandError,
     SerialHandSettings,
     Session,
 )
 
-__all__ = ["LinkState", "SerialHand", "SerialHandError", "SerialHandSettings", "parse_port"]
+__all__ = [
+    "LinkState",
+    "OnboardSample",
+    "SerialHand",
+    "SerialHandError",
+    "SerialHandSettings",
+    "parse_port",
+]
 
 
 def parse_port(url_or_port: str) -> tuple[str, dict[str, str]]:
-    """Split ``serial:///dev/pts/3?baudrate=115200`` into the pyserial port and options.
+    """Split ``serial:///dev/pts/3?baudrate=115200&mode=onboard`` into the port and options.
 
     A plain path (``/dev/ttyUSB0``, ``COM3``) and pyserial URLs (``loop://``,
     ``socket://host:port``, ``rfc2217://...``) pass through unchanged.
@@ -44,7 +54,7 @@ def parse_port(url_or_port: str) -> tuple[str, dict[str, str]]:
     Raises
     ------
     ValueError
-        An empty port, or an option other than ``baudrate``.
+        An empty port, or an option other than ``baudrate`` and ``mode``.
     """
     if not isinstance(url_or_port, str) or not url_or_port.strip():
         raise ValueError("port must be a non-empty string such as serial:///dev/ttyUSB0")
@@ -55,7 +65,7 @@ def parse_port(url_or_port: str) -> tuple[str, dict[str, str]]:
     if not port:
         raise ValueError(f"no device in {url_or_port!r} (expected serial:///dev/ttyUSB0)")
     options = {key: values[-1] for key, values in parse_qs(parts.query).items()}
-    unknown = set(options) - {"baudrate"}
+    unknown = set(options) - {"baudrate", "mode"}
     if unknown:
         raise ValueError(f"unknown option(s) {sorted(unknown)} in {url_or_port!r}")
     return port, options
@@ -68,7 +78,8 @@ class SerialHand:
     ----------
     url_or_port : str
         ``serial:///dev/pts/3``, ``/dev/pts/3`` or a pyserial URL (``loop://``,
-        ``socket://127.0.0.1:7000``). ``serial://...?baudrate=N`` overrides ``baudrate``.
+        ``socket://127.0.0.1:7000``). ``serial://...?baudrate=N`` overrides ``baudrate``,
+        ``?mode=onboard`` the settings' ``mode`` (the controller runs on the hand).
     baudrate : int
         Line rate, baud.
     timeout_s : float
@@ -97,12 +108,20 @@ class SerialHand:
             except ValueError:
                 raise ValueError(f"baudrate in {url_or_port!r} must be an integer") from None
         base = settings or SerialHandSettings()
-        self.settings = SerialHandSettings(
-            **{**base.__dict__, "baudrate": baudrate, "handshake_timeout_s": timeout_s}
-        )
+        fields: dict[str, object] = {"baudrate": baudrate, "handshake_timeout_s": timeout_s}
+        if "mode" in options:
+            fields["mode"] = options["mode"]
+        self.settings = SerialHandSettings(**{**base.__dict__, **fields})
         self.port_name = port
         self._clock = clock
         self._session = Session(port, self.settings, clock)
+        if self.onboard:
+            # The paper's design until the console sends its own (set_controller).
+            from controller.core.imc import discretise_force_controller
+            from controller.design.imc import hand_design
+
+            period_s = self.settings.onboard_period_s
+            self.set_controller(discretise_force_controller(hand_design(), period_s))
 
     # -- lifecycle ------------------------------------------------------------------------
 
@@ -172,10 +191,14 @@ class SerialHand:
         Runs on the control thread: one 12-byte TORQUE frame, never blocking; dropped (and
         counted) while the link is down or after ``disable``. A NaN torque is sent as zero.
         If the hand turned itself off (its watchdog, a re-handshake) while the host still
-        wants it enabled, ENABLE is re-sent (at most every 50 ms). Never raises.
+        wants it enabled, ENABLE is re-sent (at most every 50 ms). Never raises. In onboard
+        mode the hand runs its own controller: nothing is sent (``bad_commands``).
         """
         session = self._session
         stats = session.stats
+        if self.onboard:
+            stats.count("bad_commands")
+            return
         try:
             torque_mnmm = torque_to_wire(torque_nmm)
         except (TypeError, ValueError):
@@ -200,6 +223,61 @@ class SerialHand:
             seq = transport.next_seq()
             if transport.write_locked(Torque(torque_mnmm, level).encode(seq)):
                 stats.sent_command(seq, now)
+
+    def write_setpoint(self, alpha_nmm: float) -> None:
+        """Onboard mode: send this tick's force set point ``alpha`` (N·mm) to the hand.
+
+        Runs on the control thread: one 11-byte SETPOINT frame, never blocking; dropped (and
+        counted) while the link is down, after ``disable`` or in host mode. A non-finite
+        ``alpha`` is not sent (the hand keeps the last one; ``bad_commands``). Never raises.
+        """
+        session = self._session
+        stats = session.stats
+        if (
+            not self.onboard
+            or not isinstance(alpha_nmm, int | float)
+            or not math.isfinite(alpha_nmm)
+        ):
+            stats.count("bad_commands")
+            return
+        if session.state is not LinkState.CONNECTED or not session.host_enabled:
+            stats.count("tx_dropped")
+            return
+        now = self._clock()
+        session.last_write_s = now
+        if not session.hand_enabled:
+            session.maybe_reenable(now)
+        transport = session.transport
+        with transport.tx_lock:
+            seq = transport.next_seq()
+            if transport.write_locked(Setpoint(float(alpha_nmm)).encode(seq)):
+                stats.sent_command(seq, now)
+
+    def set_controller(self, controller: DiscreteForceController) -> None:
+        """Onboard mode: run ``controller`` on the hand (checked and packed here, sent by the
+        link thread and swapped in bumplessly by the hand at a tick; any thread).
+
+        Raises
+        ------
+        ValueError
+            In host mode, or a controller the hand cannot run (``DesignError`` when unstable:
+            nothing is sent).
+        """
+        if not self.onboard:
+            raise ValueError("set_controller needs onboard mode (serial://...?mode=onboard)")
+        settings = self.settings
+        block = onboard_block(controller, settings.feedback, settings.link_loss)
+        self._session.set_block(block, controller.n_states)
+
+    @property
+    def onboard(self) -> bool:
+        """The controller runs on the hand (``mode="onboard"``)."""
+        return self.settings.mode == "onboard"
+
+    @property
+    def onboard_sample(self) -> OnboardSample:
+        """Onboard: ``xi_hat``, torque, set point, feedback level and phase of the last STATE."""
+        return self._session.sample
 
     def disable(self) -> None:
         """Zero torque and driver off until :meth:`enable` (or a new ``open``).
@@ -244,6 +322,11 @@ class SerialHand:
             **session.transport.parser.stats(),
             "rx_age_ms": (self._clock() - session.last_rx_s) * 1e3,
         }
+        out["mode"] = self.settings.mode
+        if self.onboard:
+            sample = session.sample
+            out["onboard_phase"] = sample.phase.name.lower()
+            out["onboard_xi_hat_nmm"] = sample.xi_hat_nmm
         if hello is not None:
             out["protocol_version"] = hello.protocol_version
             out["firmware"] = f"{hello.fw_major}.{hello.fw_minor}.{hello.fw_patch}"

@@ -24,6 +24,7 @@ COUNTERS = (
     "hand_watchdog_trips",
     "enable_requests",
     "idle_zero_frames",
+    "blocks_sent",
 )
 """Every counter :meth:`LinkStats.snapshot` reports (all start at 0)."""
 

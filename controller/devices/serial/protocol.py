@@ -73,10 +73,15 @@ class MsgType(IntEnum):
     ENABLE = 0x03
     CONFIG = 0x04
     HEARTBEAT = 0x05
+    CTRL_DATA = 0x06
+    CTRL_COMMIT = 0x07
+    MODE = 0x08
+    SETPOINT = 0x09
     HELLO_REPLY = 0x81
     ENCODER = 0x82
     ACK = 0x83
     PONG = 0x84
+    STATE = 0x85
 
 
 class StatusFlags(IntFlag):
@@ -87,6 +92,30 @@ class StatusFlags(IntFlag):
     """The hand's command watchdog tripped (latched until the next ENABLE or HELLO)."""
     SATURATED = 0x04
     """The torque command exceeded the hand's limit this tick and was clipped."""
+    ONBOARD = 0x08
+    """The controller runs on the hand (onboard mode)."""
+    HOLD = 0x10
+    """Onboard, the host's set points stopped: holding the last one."""
+    RAMP = 0x20
+    """Onboard, still silent after the hold: ramping the set point to release."""
+
+
+class Mode(IntEnum):
+    """Who runs the controller (MODE frame)."""
+
+    HOST = 0
+    ONBOARD = 1
+
+
+class OnboardPhase(IntEnum):
+    """The onboard controller's set-point source (STATE frame)."""
+
+    TRACK = 0
+    """Following the host's SETPOINT frames."""
+    HOLD = 1
+    RAMP = 2
+    OFF = 3
+    """The ramp to release ended with the host still silent: the watchdog disabled the driver."""
 
 
 class FaultFlags(IntFlag):
@@ -316,9 +345,133 @@ class Pong(_Message):
     timestamp_us: int
 
 
-Message = Hello | Torque | Enable | Config | Heartbeat | HelloReply | Encoder | Ack | Pong
+CTRL_DATA_MAX_FLOATS = (MAX_PAYLOAD - 1) // 4
+"""Floats one CTRL_DATA frame carries at most (7)."""
 
-_ALL = (Hello, Torque, Enable, Config, Heartbeat, HelloReply, Encoder, Ack, Pong)
+
+@dataclass(frozen=True, slots=True)
+class CtrlData(_Message):
+    """Host -> hand (onboard mode): ``values`` (float32) at float ``offset`` of the staged
+    controller block. ACKed (REFUSED beyond the block's largest size).
+
+    Variable length: 1 + 4 k bytes, k = 1 .. 7.
+    """
+
+    TYPE: ClassVar[MsgType] = MsgType.CTRL_DATA
+    _STRUCT: ClassVar[struct.Struct] = struct.Struct("<B7f")
+    """The longest form (7 values); shorter frames carry fewer."""
+    offset: int
+    values: tuple[float, ...]
+
+    def encode(self, seq: int) -> bytes:
+        if not 1 <= len(self.values) <= CTRL_DATA_MAX_FLOATS:
+            raise ValueError(
+                f"CtrlData carries 1..{CTRL_DATA_MAX_FLOATS} values, got {len(self.values)}"
+            )
+        try:
+            payload = struct.pack(f"<B{len(self.values)}f", self.offset, *self.values)
+        except struct.error as exc:
+            raise ValueError(f"CtrlData: {exc}") from exc
+        return encode_frame(self.TYPE, seq, payload)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> CtrlData:
+        k, rest = divmod(len(payload) - 1, 4)
+        if rest or not 1 <= k <= CTRL_DATA_MAX_FLOATS:
+            raise ProtocolError(
+                f"CTRL_DATA payload must be 1 + 4k bytes (k 1..7), got {len(payload)}"
+            )
+        offset, *values = struct.unpack(f"<B{k}f", payload)
+        return cls(offset, tuple(values))
+
+
+@dataclass(frozen=True, slots=True)
+class CtrlCommit(_Message):
+    """Host -> hand: check the staged block of order ``nz`` against ``crc`` (CRC-16 of its
+    float32 bytes as sent) and swap it in at the next tick. ACKed (REFUSED: bad CRC,
+    ``nz``, a non-finite or out-of-range entry)."""
+
+    TYPE: ClassVar[MsgType] = MsgType.CTRL_COMMIT
+    _STRUCT: ClassVar[struct.Struct] = struct.Struct("<BH")
+    nz: int
+    crc: int
+
+
+@dataclass(frozen=True, slots=True)
+class ModeMsg(_Message):
+    """Host -> hand: who runs the controller (:class:`Mode`). ACKed (REFUSED: onboard with no
+    design committed). A change of mode disables the driver."""
+
+    TYPE: ClassVar[MsgType] = MsgType.MODE
+    _STRUCT: ClassVar[struct.Struct] = struct.Struct("<B")
+    mode: int
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint(_Message):
+    """Host -> hand (onboard mode): the force set point ``alpha`` (N·mm, float32).
+
+    Feeds the hand's command watchdog, as TORQUE does in host mode.
+    """
+
+    TYPE: ClassVar[MsgType] = MsgType.SETPOINT
+    _STRUCT: ClassVar[struct.Struct] = struct.Struct("<f")
+    alpha_nmm: float
+
+
+@dataclass(frozen=True, slots=True)
+class State(_Message):
+    """Hand -> host, once per tick in onboard mode: ENCODER's fields, then the controller's
+    estimate ``xi_hat`` and the set point it used (N·mm, float32), the vibrotactile level
+    it drives and its :class:`OnboardPhase`."""
+
+    TYPE: ClassVar[MsgType] = MsgType.STATE
+    _STRUCT: ClassVar[struct.Struct] = struct.Struct("<IiiBBBffBB")
+    timestamp_us: int
+    counts: int
+    torque_mnmm: int
+    status: int
+    faults: int
+    cmd_seq: int
+    xi_hat_nmm: float
+    alpha_nmm: float
+    feedback_level: int
+    phase: int
+
+
+Message = (
+    Hello
+    | Torque
+    | Enable
+    | Config
+    | Heartbeat
+    | CtrlData
+    | CtrlCommit
+    | ModeMsg
+    | Setpoint
+    | HelloReply
+    | Encoder
+    | Ack
+    | Pong
+    | State
+)
+
+_ALL = (
+    Hello,
+    Torque,
+    Enable,
+    Config,
+    Heartbeat,
+    CtrlData,
+    CtrlCommit,
+    ModeMsg,
+    Setpoint,
+    HelloReply,
+    Encoder,
+    Ack,
+    Pong,
+    State,
+)
 MESSAGE_TYPES: dict[int, type[_Message]] = {cls.TYPE: cls for cls in _ALL}
 
 

@@ -14,31 +14,43 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 
+import numpy as np
 import serial
+from numpy.typing import NDArray
 
+from controller.core.feedback import FeedbackParams
 from controller.devices.base import HandReading, HandStatus
 from controller.devices.serial.link_stats import LinkStats
+from controller.devices.serial.onboard import LinkLossParams, block_crc, block_frames
 from controller.devices.serial.protocol import (
     PROTOCOL_VERSION,
     Ack,
     AckResult,
     Config,
+    CtrlCommit,
+    CtrlData,
     Enable,
     Encoder,
     Frame,
     Heartbeat,
     Hello,
     HelloReply,
+    Mode,
+    ModeMsg,
+    OnboardPhase,
     Pong,
     ProtocolError,
+    Setpoint,
+    State,
     StatusFlags,
     Torque,
     decode_message,
     fault_names,
     require_int,
+    torque_from_wire,
     torque_to_wire,
 )
 from controller.devices.serial.transport import SerialTransport
@@ -92,7 +104,17 @@ class SerialHandSettings:
         Back-off bounds between attempts to reopen a vanished port, s.
     idle_s : float
         With no ``write`` for this long, the link thread commands zero torque (with each
-        heartbeat) instead of letting the hand's watchdog trip, s.
+        heartbeat) instead of letting the hand's watchdog trip, s (host mode).
+    mode : {"host", "onboard"}
+        Who runs the controller: the console (TORQUE frames) or the hand (SETPOINT frames;
+        docs/serial-protocol.md, "Onboard mode").
+    feedback : FeedbackParams
+        Onboard: the bio-feedback map the hand runs.
+    link_loss : LinkLossParams
+        Onboard: what the hand does when the set points stop.
+    onboard_period_s : float
+        Onboard: the period of the default controller (``myohand design``'s paper design
+        until ``set_controller``), a whole number of the hand's 1 ms ticks (2 ms: 500 Hz).
     """
 
     baudrate: int = 1_000_000
@@ -106,8 +128,14 @@ class SerialHandSettings:
     reconnect_min_s: float = 0.1
     reconnect_max_s: float = 2.0
     idle_s: float = 0.05
+    mode: str = "host"
+    feedback: FeedbackParams = field(default_factory=FeedbackParams)
+    link_loss: LinkLossParams = field(default_factory=LinkLossParams)
+    onboard_period_s: float = 0.002
 
     def __post_init__(self) -> None:
+        if self.mode not in ("host", "onboard"):
+            raise ValueError(f"mode must be 'host' or 'onboard', got {self.mode!r}")
         positive = (
             "handshake_timeout_s",
             "link_timeout_s",
@@ -131,7 +159,20 @@ class SerialHandSettings:
             raise ValueError("reconnect_max_s must be >= reconnect_min_s")
 
 
-SessionMessage = Hello | Enable | Config | Heartbeat | Torque
+SessionMessage = (
+    Hello | Enable | Config | Heartbeat | Torque | CtrlData | CtrlCommit | ModeMsg | Setpoint
+)
+
+
+@dataclass(frozen=True, slots=True)
+class OnboardSample:
+    """The onboard controller's outputs in the hand's last STATE frame."""
+
+    xi_hat_nmm: float
+    torque_nmm: float
+    alpha_nmm: float
+    feedback_level: int
+    phase: OnboardPhase
 
 
 class Session:
@@ -184,6 +225,12 @@ class Session:
         self._heartbeat_nonce = -1
         self._heartbeat_tx_s = math.nan
         self._next_heartbeat_s = 0.0
+        self.onboard = settings.mode == "onboard"
+        self.block: NDArray[np.float32] | None = None
+        """Onboard: the controller block the hand runs (re-sent at every handshake)."""
+        self.block_nz = 0
+        self._block_pending = threading.Event()
+        self.sample = OnboardSample(math.nan, 0.0, math.nan, 0, OnboardPhase.TRACK)
 
     # -- lifecycle ------------------------------------------------------------------------
 
@@ -240,8 +287,14 @@ class Session:
     def send_safe_state(self) -> None:
         if not self.transport.is_open:
             return
-        self.send(Torque(0, 0))
+        if not self.onboard:
+            self.send(Torque(0, 0))  # onboard, the hand refuses TORQUE; ENABLE(0) zeroes it
         self.send(Enable(0))
+
+    def set_block(self, block: NDArray[np.float32], nz: int) -> None:
+        """Onboard: a new controller block; sent by the link thread (or the next handshake)."""
+        self.block, self.block_nz = block, nz
+        self._block_pending.set()
 
     def request_enable(self, now: float) -> None:
         """Send ENABLE (the hand answers with an ACK and ENCODER frames saying ENABLED)."""
@@ -300,6 +353,18 @@ class Session:
                 raise SerialHandError(message)
             log.error("%s", message)
             return False
+        if self.onboard:
+            if self.block is None:
+                return self._refuse(strict, "onboard mode needs a controller block (set_block)")
+            self._block_pending.clear()
+            message = self._upload_block(timeout_s)
+            if message is None:
+                result = self.request(ModeMsg(Mode.ONBOARD), timeout_s)
+                if result != AckResult.OK:
+                    reason = "no ACK" if result is None else AckResult(result).name
+                    message = f"the hand on {self.port_name} refused onboard mode ({reason})"
+            if message is not None:
+                return self._refuse(strict, message)
         if strict:
             # open(): the driver comes up enabled, so the first reading is OK.
             result = self.request(Enable(1), timeout_s)
@@ -322,6 +387,24 @@ class Session:
             hello.counts_per_rev,
         )
         return True
+
+    def _upload_block(self, timeout_s: float) -> str | None:
+        """CTRL_DATA (each ACKed), then CTRL_COMMIT; None when the hand took it, else why."""
+        block = self.block
+        assert block is not None
+        for msg in block_frames(block):
+            result = self.request(msg, timeout_s)
+            if result != AckResult.OK:
+                reason = "no ACK" if result is None else AckResult(result).name
+                if result == AckResult.UNKNOWN_TYPE:
+                    reason += ": this firmware has no onboard mode"
+                return f"the hand on {self.port_name} refused the controller block ({reason})"
+        result = self.request(CtrlCommit(self.block_nz, block_crc(block)), timeout_s)
+        if result != AckResult.OK:
+            reason = "no ACK" if result is None else AckResult(result).name
+            return f"the hand on {self.port_name} refused the controller block commit ({reason})"
+        self.stats.count("blocks_sent")
+        return None
 
     def _refuse(self, strict: bool, message: str) -> bool:
         self.hello = None
@@ -367,7 +450,7 @@ class Session:
             self.stats.count("bad_payloads")
             log.debug("bad frame from %s: %s", self.port_name, exc)
             return
-        if isinstance(msg, Encoder):
+        if isinstance(msg, Encoder | State):
             self._on_encoder(msg, now)
         elif isinstance(msg, HelloReply):
             self.hello = msg
@@ -384,7 +467,7 @@ class Session:
         else:
             self.stats.count("bad_payloads")
 
-    def _on_encoder(self, msg: Encoder, now: float) -> None:
+    def _on_encoder(self, msg: Encoder | State, now: float) -> None:
         self.last_rx_s = now
         theta_rad = msg.counts / self._counts_per_rad
         was_enabled = self.hand_enabled
@@ -405,6 +488,19 @@ class Session:
         self.reading = HandReading(theta_rad=theta_rad, status=status, faults=faults)
         self.stats.command_applied(msg.cmd_seq, now)
         self.stats.hand_timestamp(msg.timestamp_us)
+        if isinstance(msg, State):
+            try:
+                phase = OnboardPhase(msg.phase)
+            except ValueError:
+                phase = OnboardPhase.TRACK
+                self.stats.count("bad_payloads")
+            self.sample = OnboardSample(
+                msg.xi_hat_nmm,
+                torque_from_wire(msg.torque_mnmm),
+                msg.alpha_nmm,
+                msg.feedback_level,
+                phase,
+            )
 
     # -- link thread ----------------------------------------------------------------------
 
@@ -438,6 +534,11 @@ class Session:
                 now = self._clock()
                 if now - self.last_rx_s > self.settings.link_timeout_s:
                     self._link_lost(LinkState.LOST, "timeouts", "no frames")
+                elif self._block_pending.is_set():
+                    self._block_pending.clear()
+                    message = self._upload_block(self.settings.handshake_timeout_s)
+                    if message is not None:
+                        log.error("%s", message)
                 elif now >= self._next_heartbeat_s:
                     self._heartbeat(now)
             except (serial.SerialException, OSError, ValueError, TypeError) as exc:
@@ -455,7 +556,11 @@ class Session:
         self._heartbeat_nonce = int(now * 1e6) & 0xFFFFFFFF
         self._heartbeat_tx_s = now
         self.send(Heartbeat(self._heartbeat_nonce))
-        if self.host_enabled and now - self.last_write_s > self.settings.idle_s:
+        if (
+            not self.onboard
+            and self.host_enabled
+            and now - self.last_write_s > self.settings.idle_s
+        ):
             # No write() for a while (loop not started, or stalled): command zero torque,
             # so the motor stops pushing but the watchdog stays quiet.
             self.stats.count("idle_zero_frames")

@@ -13,7 +13,14 @@ from controller.devices.serial.protocol import MESSAGE_TYPES, FrameParser, MsgTy
 
 DOC = Path(__file__).resolve().parents[3] / "docs" / "serial-protocol.md"
 TEXT = DOC.read_text(encoding="utf-8")
-EXAMPLES = re.findall(r"```frame\n(\w+) seq=(\d+)((?: \w+=-?\d+)*)\n([0-9a-f ]+)\n```", TEXT)
+EXAMPLES = re.findall(r"```frame\n(\w+) seq=(\d+)((?: \w+=\S+)*)\n([0-9a-f ]+)\n```", TEXT)
+
+
+def _field(text: str) -> int | float | tuple[float, ...]:
+    """``7`` an int, ``-150.0`` a float, ``0.5,-2.0`` a tuple of floats (CTRL_DATA)."""
+    if "," in text:
+        return tuple(float(v) for v in text.split(","))
+    return float(text) if "." in text else int(text)
 
 
 def test_the_doc_has_an_example_of_every_type() -> None:
@@ -23,7 +30,7 @@ def test_the_doc_has_an_example_of_every_type() -> None:
 @pytest.mark.parametrize("example", EXAMPLES, ids=lambda e: e[0])
 def test_worked_example(example: tuple[str, str, str, str]) -> None:
     name, seq_text, fields_text, hex_text = example
-    fields = {k: int(v) for k, v in re.findall(r"(\w+)=(-?\d+)", fields_text)}
+    fields = {k: _field(v) for k, v in re.findall(r"(\w+)=(\S+)", fields_text)}
     frame = bytes.fromhex(hex_text)
     msg_type = MsgType[name]
     # Independent of the encoder: the header, length and CRC as the doc's tables define them.
@@ -39,11 +46,15 @@ def test_worked_example(example: tuple[str, str, str, str]) -> None:
 
 
 def test_frame_type_table_lengths() -> None:
-    rows = re.findall(r"\| `0x([0-9A-F]{2})` \| (\w+) \| [^|]+ \| (\d+) \|", TEXT)
+    rows = re.findall(r"\| `0x([0-9A-F]{2})` \| (\w+) \| [^|]+ \| (\d+)(?:\.\.(\d+))? \|", TEXT)
     assert len(rows) == len(MsgType)
-    for code, name, length in rows:
+    for code, name, length, longest in rows:
         assert MsgType[name] == int(code, 16)
-        assert MESSAGE_TYPES[MsgType[name]]._STRUCT.size == int(length)
+        # A variable-length type (CTRL_DATA, "5..29") states its shortest and longest form.
+        assert MESSAGE_TYPES[MsgType[name]]._STRUCT.size == int(longest or length)
+        if longest:
+            msg = MESSAGE_TYPES[MsgType[name]].decode(bytes(int(length)))
+            assert len(msg.encode(0)) == int(length) + 7
 
 
 def test_crc_by_hand_paragraph() -> None:

@@ -1,0 +1,98 @@
+/* Cycle bench of the onboard tick on the AVR (run in simavr by
+ * tests/devices/serial/test_onboard_cycles.py): a stand-alone ELF that loads the controller
+ * block of bench_block.h (written by the test from `myohand design`'s controller) through
+ * hand_on_frame, enables onboard mode, then times BENCH_TICKS calls of hand_tick with Timer1
+ * at the CPU clock. Each tick's cost goes out on the UART as two bytes, little-endian; the
+ * encoder count follows a closing ramp so the contact and free-motion paths both run.
+ */
+#include <avr/io.h>
+#include <string.h>
+
+#include "../hand_logic.h"
+#include "../protocol.h"
+#include "bench_block.h" /* BENCH_NZ, BENCH_FLOATS, BENCH_CRC, bench_block[] */
+
+#ifndef BENCH_PART
+#define BENCH_PART 0 /* 0 the whole hand_tick, 1 the controller step, 2 the feedback step */
+#endif
+#ifndef BENCH_TICKS
+#define BENCH_TICKS 600u
+#endif
+
+static void put(uint8_t b) {
+    while (!(UCSR0A & _BV(UDRE0))) {
+    }
+    UDR0 = b;
+}
+
+static hand_state hand;
+static uint8_t out[PROTO_MAX_FRAME];
+
+static void frame(uint8_t type, const uint8_t *payload, uint8_t len) {
+    static uint8_t seq;
+    proto_frame f;
+    f.type = type;
+    f.seq = seq++;
+    f.len = len;
+    memcpy(f.payload, payload, len);
+    (void)hand_on_frame(&hand, &f, 0, 0, out);
+}
+
+int main(void) {
+    UCSR0A = _BV(U2X0);
+    UBRR0 = 1;
+    UCSR0B = _BV(TXEN0);
+    UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
+    TCCR1A = 0;
+    TCCR1B = _BV(CS10); /* count every CPU cycle */
+    hand_init(&hand, 65536UL, 1000U, 600000L, 4U);
+    uint8_t pl[PROTO_MAX_PAYLOAD];
+    for (uint8_t off = 0; off < BENCH_FLOATS; off = (uint8_t)(off + 7u)) {
+        uint8_t n = (uint8_t)(BENCH_FLOATS - off < 7u ? BENCH_FLOATS - off : 7u);
+        pl[0] = off;
+        memcpy(pl + 1, &bench_block[off], 4u * n);
+        frame(PROTO_CTRL_DATA, pl, (uint8_t)(1u + 4u * n));
+    }
+    pl[0] = BENCH_NZ;
+    proto_put_u16(pl + 1, BENCH_CRC);
+    frame(PROTO_CTRL_COMMIT, pl, 3);
+    pl[0] = PROTO_MODE_ONBOARD;
+    frame(PROTO_MODE, pl, 1);
+    pl[0] = 1;
+    frame(PROTO_ENABLE, pl, 1);
+    proto_put_f32(pl, -150.0f);
+    frame(PROTO_SETPOINT, pl, 4);
+    {
+        int32_t applied;
+        uint8_t level;
+        (void)hand_tick(&hand, 0, 0, 0, &applied, &level, out); /* the design swaps in here */
+    }
+    put(0xA5);
+    put((uint8_t)hand.mode);
+    put((uint8_t)hand.enabled);
+    int32_t counts = 0;
+    for (uint16_t k = 0; k < BENCH_TICKS; k++) {
+        int32_t applied;
+        uint8_t level;
+        uint16_t t0 = TCNT1;
+#if BENCH_PART == 1
+        float xi;
+        (void)applied;
+        (void)level;
+        (void)onboard_imc_step(&hand.ob.live, hand.ob.z, (float)counts * 9.587e-5f, -150.0f, 600.0f, &xi);
+#elif BENCH_PART == 2
+        (void)applied;
+        (void)level;
+        hand.ob.fb_step = onboard_feedback(&hand.ob.live, hand.ob.fb_step, hand.ob.xi_hat_nmm + (float)counts, 3);
+#else
+        (void)hand_tick(&hand, 0, counts, 0, &applied, &level, out);
+#endif
+        uint16_t dt = (uint16_t)(TCNT1 - t0);
+        put((uint8_t)dt);
+        put((uint8_t)(dt >> 8));
+        if (counts < 6000) counts += 12; /* closing at ~1.2 rad/s into the sponge */
+    }
+    put(0x5A);
+    for (;;) {
+    }
+}

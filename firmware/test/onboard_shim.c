@@ -1,0 +1,13 @@
+/* ctypes face of onboard.c for the host tests (tests/devices/serial/test_onboard.py): the
+ * state lives in a buffer of onboard_shim_size() bytes owned by Python. */
+#include <stddef.h>
+
+#include "../onboard.h"
+
+size_t onboard_shim_size(void) { return sizeof(onboard_state); }
+float onboard_shim_xi_hat(const onboard_state *s) { return s->xi_hat_nmm; }
+float onboard_shim_alpha(const onboard_state *s) { return s->alpha_nmm; }
+unsigned onboard_shim_fb_step(const onboard_state *s) { return s->fb_step; }
+unsigned onboard_shim_phase(const onboard_state *s) { return s->phase; }
+unsigned onboard_shim_nz(const onboard_state *s) { return s->live.nz; }
+float onboard_shim_z(const onboard_state *s, unsigned i) { return s->z[i]; }

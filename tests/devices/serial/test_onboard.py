@@ -1,0 +1,322 @@
+"""The onboard controller (firmware/onboard.c), compiled for the host and driven by ctypes.
+
+Checked against the Python core (``controller/core``), which is itself checked against
+python-control/scipy in tests/controller/core: the float32 C step follows the float64 step on
+the same inputs, closes the loop on the same plant within 1 % of the step, restarts
+bumplessly on a design swap, and holds then ramps to release when the host falls silent.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import shutil
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from controller.core.feedback import FeedbackParams, feedback_step, new_feedback_state
+from controller.core.imc import DiscreteForceController, discretise_force_controller, force_step
+from controller.design.imc import hand_design
+from controller.design.types import DesignError
+from controller.devices.serial.onboard import (
+    LinkLossParams,
+    block_crc,
+    block_floats,
+    bumpless_maps,
+    onboard_block,
+)
+from controller.devices.serial.protocol import CTRL_DATA_MAX_FLOATS, OnboardPhase
+from controller.plant.true_plant import (
+    S_MEAS,
+    S_XI,
+    new_plant_state,
+    new_rng,
+    pack_plant_params,
+    plant_advance,
+    plant_reset,
+)
+from controller.runtime.bumpless import bumpless_state
+from controller.sim.presets import preset
+from controller.sim.simulate import simulate
+
+FIRMWARE = Path(__file__).resolve().parents[3] / "firmware"
+DT_S = 0.001
+STEP_NMM = 150.0  # the paper grasp's largest set-point step (E = 1: alpha = -150 N·mm)
+
+
+class Onboard:
+    """One onboard_state in a Python-owned buffer."""
+
+    def __init__(self, lib: ctypes.CDLL) -> None:
+        self.lib = lib
+        self.buf = ctypes.create_string_buffer(lib.onboard_shim_size())
+        lib.onboard_init(self.buf)
+
+    def load(self, block: NDArray[np.float32], nz: int, *, crc: int | None = None) -> bool:
+        data = np.ascontiguousarray(block, dtype="<f4")
+        for off in range(0, data.size, CTRL_DATA_MAX_FLOATS):
+            chunk = data[off : off + CTRL_DATA_MAX_FLOATS].tobytes()
+            assert self.lib.onboard_stage(self.buf, off, chunk, len(chunk) // 4)
+        return bool(self.lib.onboard_commit(self.buf, nz, block_crc(block) if crc is None else crc))
+
+    def step(self, y: float, limit: float = 600.0) -> float:
+        return float(self.lib.onboard_step(self.buf, y, limit, DT_S, 5))
+
+    @property
+    def xi_hat(self) -> float:
+        return float(self.lib.onboard_shim_xi_hat(self.buf))
+
+    @property
+    def alpha(self) -> float:
+        return float(self.lib.onboard_shim_alpha(self.buf))
+
+    @property
+    def phase(self) -> OnboardPhase:
+        return OnboardPhase(self.lib.onboard_shim_phase(self.buf))
+
+    @property
+    def fb_step(self) -> int:
+        return int(self.lib.onboard_shim_fb_step(self.buf))
+
+
+@pytest.fixture(scope="module")
+def lib(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ctypes.CDLL]:
+    gcc = shutil.which("gcc") or shutil.which("cc")
+    assert gcc is not None, "the firmware tests need gcc (Debian: apt-get install gcc)"
+    so = tmp_path_factory.mktemp("onboard") / "libonboard.so"
+    sources = [
+        FIRMWARE / "test" / "onboard_shim.c",
+        FIRMWARE / "onboard.c",
+        FIRMWARE / "protocol.c",
+    ]
+    flags = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2", "-fPIC", "-shared"]
+    subprocess.run([gcc, *flags, "-o", str(so), *map(str, sources)], check=True, timeout=120)
+    cdll = ctypes.CDLL(str(so))
+    f, p, u8, u16 = ctypes.c_float, ctypes.c_void_p, ctypes.c_uint8, ctypes.c_uint16
+    cdll.onboard_shim_size.restype = ctypes.c_size_t
+    cdll.onboard_stage.argtypes = [p, u8, ctypes.c_char_p, u8]
+    cdll.onboard_stage.restype = ctypes.c_bool
+    cdll.onboard_commit.argtypes = [p, u8, u16]
+    cdll.onboard_commit.restype = ctypes.c_bool
+    cdll.onboard_start.argtypes = [p]
+    cdll.onboard_setpoint.argtypes = [p, f]
+    cdll.onboard_link_silent.argtypes = [p]
+    cdll.onboard_step.argtypes = [p, f, f, f, u8]
+    cdll.onboard_step.restype = f
+    for name in ("xi_hat", "alpha"):
+        getattr(cdll, f"onboard_shim_{name}").argtypes = [p]
+        getattr(cdll, f"onboard_shim_{name}").restype = f
+    cdll.onboard_shim_z.argtypes = [p, ctypes.c_uint]
+    cdll.onboard_shim_z.restype = f
+    for name in ("fb_step", "phase", "nz"):
+        getattr(cdll, f"onboard_shim_{name}").argtypes = [p]
+        getattr(cdll, f"onboard_shim_{name}").restype = ctypes.c_uint
+    yield cdll
+
+
+@pytest.fixture(scope="module")
+def ctrl() -> DiscreteForceController:
+    return discretise_force_controller(hand_design(), DT_S)
+
+
+FEEDBACK = FeedbackParams()
+LINK = LinkLossParams(hold_s=0.2, ramp_nmm_per_s=400.0, release_nmm=50.0)
+
+
+def _started(lib: ctypes.CDLL, ctrl: DiscreteForceController) -> Onboard:
+    board = Onboard(lib)
+    assert board.load(onboard_block(ctrl, FEEDBACK, LINK), ctrl.n_states)
+    lib.onboard_start(board.buf)
+    return board
+
+
+def test_block_layout_and_bumpless_maps(ctrl: DiscreteForceController) -> None:
+    block = onboard_block(ctrl, FEEDBACK, LINK)
+    nz = ctrl.n_states
+    assert nz == 5 and block.size == block_floats(nz) == 88
+    assert block.dtype == np.float32
+    np.testing.assert_array_equal(block[: nz * nz], ctrl.Ad.ravel().astype(np.float32))
+    assert list(block[-7:]) == pytest.approx([200.0, 4.0, 0.03, 50.0, 400.0, 0.2, 1.0], rel=1e-6)
+    # The two matrices reproduce the console's bumpless start (a least-squares solve there).
+    T, P = bumpless_maps(ctrl)
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        y, xi, u, alpha = rng.normal(size=4) * [0.3, 80.0, 100.0, 120.0]
+        want = bumpless_state(ctrl, np.array([y]), np.array([xi]), np.array([u]), np.array([alpha]))
+        v_t = u - float(ctrl.F_eps[0, 0] * ctrl.C_inv[0, 0]) * y
+        a_star, v_star = P @ [xi, v_t, y, alpha]
+        np.testing.assert_allclose(T @ [y, a_star, v_star], want, rtol=1e-9, atol=1e-12)
+
+
+def test_unstable_or_oversized_design_is_never_packed(ctrl: DiscreteForceController) -> None:
+    unstable = DiscreteForceController(
+        **{**ctrl.__dict__, "Ad": ctrl.Ad + np.eye(ctrl.n_states) * 0.02}
+    )
+    with pytest.raises(DesignError, match="unstable"):
+        onboard_block(unstable, FEEDBACK, LINK)
+    big = DiscreteForceController(
+        **{**ctrl.__dict__, "Ad": np.zeros((7, 7)), "Bd": np.zeros((7, 3)), "Cd": np.zeros((2, 7))}
+    )
+    with pytest.raises(ValueError, match="order <= 6"):
+        onboard_block(big, FEEDBACK, LINK)
+
+
+def test_commit_refuses_a_bad_block(lib: ctypes.CDLL, ctrl: DiscreteForceController) -> None:
+    block = onboard_block(ctrl, FEEDBACK, LINK)
+    nz = ctrl.n_states
+    board = Onboard(lib)
+    assert not board.load(block, nz, crc=block_crc(block) ^ 1)  # one bit off
+    assert not board.load(block, 7)  # beyond ONBOARD_NZ_MAX
+    bad = block.copy()
+    bad[3] = np.float32(np.inf)
+    assert not board.load(bad, nz)
+    bad = block.copy()
+    bad[-7] = 0.0  # feedback full scale must be > 0
+    assert not board.load(bad, nz)
+    assert not lib.onboard_stage(board.buf, 250, bytes(8), 2)  # past the largest block
+    # Nothing was installed: no torque, whatever the angle.
+    lib.onboard_start(board.buf)
+    lib.onboard_setpoint(board.buf, -100.0)
+    assert board.step(0.4) == 0.0 and lib.onboard_shim_nz(board.buf) == 0
+    assert board.load(block, nz)
+    board.step(0.0)
+    assert lib.onboard_shim_nz(board.buf) == nz
+
+
+def _paper_grasp(duration_s: float = 4.0) -> dict[str, NDArray[np.float64]]:
+    sc = preset("paper-grasp").model_copy(update={"duration_s": duration_s})
+    return simulate(sc).columns
+
+
+def test_c_step_follows_the_python_step_on_the_same_inputs(
+    lib: ctypes.CDLL, ctrl: DiscreteForceController
+) -> None:
+    cols = _paper_grasp()
+    board = _started(lib, ctrl)
+    arrays, z = ctrl.arrays(), ctrl.initial_state()
+    err_u = err_xi = 0.0
+    for y, alpha in zip(cols["theta_rad"], cols["alpha_nmm"], strict=True):
+        lib.onboard_setpoint(board.buf, alpha)
+        u_c = board.step(y)
+        u_py, xi_py = force_step(arrays, z, y, alpha, 600.0)
+        err_u = max(err_u, abs(u_c - u_py))
+        err_xi = max(err_xi, abs(board.xi_hat - xi_py))
+    # float32 keeps ~7 digits; the step's own terms reach ~2000 N·mm (D_Q y), so agreement to
+    # a few 1e-3 N·mm is float32 precision; 1e-4 of the step is the bar.
+    assert err_u < 1e-4 * STEP_NMM, err_u
+    assert err_xi < 1e-4 * STEP_NMM, err_xi
+    assert np.max(np.abs(cols["xi_hat_nmm"])) > 100.0  # the grasp did squeeze
+
+
+def test_c_controller_closes_the_loop_like_the_python_simulator(
+    lib: ctypes.CDLL, ctrl: DiscreteForceController
+) -> None:
+    sc = preset("paper-grasp").model_copy(update={"duration_s": 4.0})
+    ref = simulate(sc).columns
+    params = sc.plant_params()
+    plant_p = pack_plant_params(params)
+    plant_s = new_plant_state(params)
+    rng = new_rng(sc.seed)
+    plant_reset(plant_p, plant_s, rng, 0.0)
+    board = _started(lib, ctrl)
+    xi_true = np.empty(sc.n_samples)
+    xi_hat = np.empty(sc.n_samples)
+    for i, alpha in enumerate(ref["alpha_nmm"]):
+        lib.onboard_setpoint(board.buf, alpha)
+        xi_true[i] = plant_s[S_XI]
+        u = board.step(plant_s[S_MEAS], float(params.torque_limit_nmm))
+        xi_hat[i] = board.xi_hat
+        plant_advance(plant_p, plant_s, rng, u, DT_S)
+    assert np.max(np.abs(xi_true - ref["xi_true_nmm"])) < 0.01 * STEP_NMM
+    assert np.max(np.abs(xi_hat - ref["xi_hat_nmm"])) < 0.01 * STEP_NMM
+
+
+def test_c_feedback_steps_match_python(lib: ctypes.CDLL, ctrl: DiscreteForceController) -> None:
+    board = _started(lib, ctrl)
+    board.step(0.0)  # the committed design is swapped in at a tick
+    p, s = FEEDBACK.pack(), new_feedback_state()
+    # Only the feedback map of the design is used: drive it through onboard_feedback.
+    design = ctypes.c_void_p(ctypes.addressof(board.buf) + _LIVE_OFFSET)
+    lib.onboard_feedback.argtypes = [
+        ctypes.c_void_p,
+        ctypes.c_uint8,
+        ctypes.c_float,
+        ctypes.c_uint8,
+    ]
+    lib.onboard_feedback.restype = ctypes.c_uint8
+    k_c = 0
+    sweep = np.concatenate([np.linspace(0, 260, 400), np.linspace(260, -30, 400)])
+    for xi in sweep:
+        _, k_py = feedback_step(p, s, float(xi))
+        k_c = lib.onboard_feedback(design, k_c, float(xi), 3)
+        assert k_c == min(k_py, 3), xi
+
+
+_LIVE_OFFSET = 0  # onboard_state starts with the live design
+
+
+def test_design_swap_is_bumpless(lib: ctypes.CDLL, ctrl: DiscreteForceController) -> None:
+    cols = _paper_grasp(2.5)
+    board = _started(lib, ctrl)
+    for y, alpha in zip(cols["theta_rad"], cols["alpha_nmm"], strict=True):
+        lib.onboard_setpoint(board.buf, alpha)
+        u_before = board.step(y)
+    xi_before = board.xi_hat
+    faster = discretise_force_controller(hand_design(rho=0.01), DT_S)
+    assert board.load(onboard_block(faster, FEEDBACK, LINK), faster.n_states)
+    u_after = board.step(float(cols["theta_rad"][-1]))
+    # The estimate and the torque continue across the swap (the plant has not moved).
+    assert abs(board.xi_hat - xi_before) < 0.5
+    assert abs(u_after - u_before) < 0.5
+    assert abs(u_before) > 50.0
+
+
+def test_link_loss_holds_then_ramps_to_release(
+    lib: ctypes.CDLL, ctrl: DiscreteForceController
+) -> None:
+    board = _started(lib, ctrl)
+    lib.onboard_setpoint(board.buf, -150.0)
+    for _ in range(10):
+        board.step(0.4)
+    lib.onboard_link_silent(board.buf)
+    phases = []
+    alphas = []
+    for _ in range(1000):
+        board.step(0.4)
+        phases.append(board.phase)
+        alphas.append(board.alpha)
+    hold_ticks = phases.index(OnboardPhase.RAMP)
+    assert hold_ticks == pytest.approx(LINK.hold_s / DT_S, abs=1)
+    assert all(a == -150.0 for a in alphas[: hold_ticks - 1])
+    ramp = np.diff(alphas[hold_ticks : hold_ticks + 100])
+    np.testing.assert_allclose(ramp, LINK.ramp_nmm_per_s * DT_S, rtol=1e-3)
+    off = phases.index(OnboardPhase.OFF)
+    assert (off - hold_ticks) * DT_S == pytest.approx(200.0 / LINK.ramp_nmm_per_s, abs=2e-3)
+    assert alphas[-1] == LINK.release_nmm
+    # A set point from the host after a hold ends it.
+    lib.onboard_setpoint(board.buf, -120.0)
+    assert board.phase is OnboardPhase.OFF  # OFF waits for ENABLE (hand_logic restarts it)
+    board2 = _started(lib, ctrl)
+    lib.onboard_link_silent(board2.buf)
+    board2.step(0.1)
+    assert board2.phase is OnboardPhase.HOLD
+    lib.onboard_setpoint(board2.buf, -120.0)
+    board2.step(0.1)
+    assert board2.phase is OnboardPhase.TRACK and board2.alpha == -120.0
+
+
+def test_bad_angle_gives_no_torque_and_keeps_the_state(
+    lib: ctypes.CDLL, ctrl: DiscreteForceController
+) -> None:
+    board = _started(lib, ctrl)
+    lib.onboard_setpoint(board.buf, -100.0)
+    for _ in range(50):
+        board.step(0.3)
+    z = [lib.onboard_shim_z(board.buf, i) for i in range(ctrl.n_states)]
+    assert board.step(math.nan) == 0.0
+    assert [lib.onboard_shim_z(board.buf, i) for i in range(ctrl.n_states)] == z
