@@ -11,6 +11,12 @@ PORT ?= /dev/ttyACM0
 CC_AVR ?= avr-gcc
 CFLAGS_COMMON := -std=c99 -Wall -Wextra -Werror -pedantic
 SRC := protocol.c hand_logic.c onboard.c
+# -fno-ipa-icf: at -Os gcc folds identical functions, and two identical ISRs (INT0 and INT1
+# both run encoder_update) became INT0 *calling* INT1's handler, whose RETI re-enables
+# interrupts inside INT0: at a fast encoder edge rate the ISRs nest until the stack overruns
+# RAM (found on the simulated board; tests/firmware/test_firmware_build.py checks that no
+# handler calls another).
+CFLAGS_AVR := -Os -fno-ipa-icf
 
 # Size budget on the ATmega328P: 32 KiB flash, 2 KiB RAM (the rest of RAM is the stack).
 FLASH_BYTES := 32768
@@ -23,8 +29,8 @@ SIM_LIBS := -lsimavr -lelf
 
 avr: myohand.hex
 
-myohand.elf: main_avr.c $(SRC) protocol.h hand_logic.h
-	$(CC_AVR) $(CFLAGS_COMMON) -mmcu=$(MCU) -DF_CPU=$(F_CPU) -Os -o $@ main_avr.c $(SRC)
+myohand.elf: main_avr.c $(SRC) protocol.h hand_logic.h Makefile
+	$(CC_AVR) $(CFLAGS_COMMON) $(CFLAGS_AVR) -mmcu=$(MCU) -DF_CPU=$(F_CPU) -o $@ main_avr.c $(SRC)
 
 myohand.hex: myohand.elf
 	avr-objcopy -O ihex -R .eeprom $< $@

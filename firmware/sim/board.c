@@ -7,7 +7,8 @@
  *                baud rate simavr models) and bytes out (collected from the transmitter);
  *   PB3/PB0/PB1  motor PWM (OC2A), direction, driver enable: measured AT THE PINS, as the
  *                number of cycles the driver was on (PWM high and enable high), signed by the
- *                direction pin, since the last board_take_outputs;
+ *                direction pin, since the last board_take_outputs (one correction for a
+ *                simavr artefact at OCR2A = 0xFF, see on_ocr2a);
  *   PD6          vibrotactile PWM (OC0A): high cycles at the pin;
  *   PD2/PD3      quadrature encoder A/B: board_set_encoder spreads the edges to a target count
  *                evenly over a number of cycles (Gray code 00, 01, 11, 10 counting up, A = PD2
@@ -28,6 +29,7 @@
 
 #include <simavr/avr_extint.h>
 #include <simavr/avr_ioport.h>
+#include <simavr/avr_timer.h>
 #include <simavr/avr_uart.h>
 #include <simavr/sim_avr.h>
 #include <simavr/sim_elf.h>
@@ -65,6 +67,7 @@ typedef struct board {
     avr_irq_t *enc_a, *enc_b, *fault_oc, *fault_limit;
     avr_irq_t *pwm_irq, *dir_irq, *enable_irq, *vib_irq;
     uint8_t pwm, dir, enable, vib;
+    uint8_t pwm_full, vib_full; /* OCR at TOP in non-inverting fast PWM: the pin stays high */
     uint64_t drive_since, vib_since, take_since, last_drive;
     int64_t drive_acc;
     uint64_t pwm_acc, vib_acc;
@@ -118,19 +121,47 @@ static void on_xoff(avr_irq_t *irq, uint32_t value, void *param) {
 
 static void account_drive(board *b) {
     uint64_t now = b->avr->cycle;
-    if (b->pwm && b->enable) {
+    uint8_t pwm = b->pwm || b->pwm_full;
+    if (pwm && b->enable) {
         int64_t dt = (int64_t)(now - b->drive_since);
         b->drive_acc += b->dir ? -dt : dt;
         b->last_drive = now;
     }
-    if (b->pwm) b->pwm_acc += now - b->drive_since;
+    if (pwm) b->pwm_acc += now - b->drive_since;
     b->drive_since = now;
 }
 
 static void account_vib(board *b) {
     uint64_t now = b->avr->cycle;
-    if (b->vib) b->vib_acc += now - b->vib_since;
+    if (b->vib || b->vib_full) b->vib_acc += now - b->vib_since;
     b->vib_since = now;
+}
+
+/* simavr 1.6 drives OCnA low for a whole period when OCRnA = TOP (0xFF) in fast PWM: its
+ * compare match and overflow coincide and only the "clear" is applied. A real ATmega328P
+ * holds the pin high (duty 256/256). The timers raise TIMER_IRQ_OUT_PWM0 with the new OCRnA
+ * on every change in fast PWM mode; at TOP with COMnA = 10 (non-inverting) the pin counts
+ * as high until OCRnA changes. (TCCR2A is at 0xB0, TCCR0A at 0x44; COMnA1 is bit 7.) */
+#define TCCR0A_ADDR 0x44U
+#define TCCR2A_ADDR 0xB0U
+
+static uint8_t at_top_non_inverting(avr_t *avr, uint16_t tccr_addr, uint32_t ocr) {
+    uint8_t com = (uint8_t)(avr->data[tccr_addr] >> 6);
+    return (uint8_t)(ocr == 0xFFU && com == 2U);
+}
+
+static void on_ocr2a(avr_irq_t *irq, uint32_t value, void *param) {
+    (void)irq;
+    board *b = param;
+    account_drive(b);
+    b->pwm_full = at_top_non_inverting(b->avr, TCCR2A_ADDR, value);
+}
+
+static void on_ocr0a(avr_irq_t *irq, uint32_t value, void *param) {
+    (void)irq;
+    board *b = param;
+    account_vib(b);
+    b->vib_full = at_top_non_inverting(b->avr, TCCR0A_ADDR, value);
 }
 
 static void on_pwm(avr_irq_t *irq, uint32_t value, void *param) {
@@ -250,6 +281,10 @@ board *board_new(const char *elf_path, uint32_t frequency_hz) {
     avr_irq_register_notify(b->dir_irq, on_dir, b);
     avr_irq_register_notify(b->enable_irq, on_enable, b);
     avr_irq_register_notify(b->vib_irq, on_vib, b);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_TIMER_GETIRQ('2'), TIMER_IRQ_OUT_PWM0),
+                            on_ocr2a, b);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_TIMER_GETIRQ('0'), TIMER_IRQ_OUT_PWM0),
+                            on_ocr0a, b);
 
     b->enc_a = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 2);
     b->enc_b = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 3);
@@ -291,6 +326,9 @@ int board_run_until(board *b, uint64_t cycle) {
             avr_raise_irq(b->dir_irq, 0);
             avr_raise_irq(b->enable_irq, 0);
             avr_raise_irq(b->vib_irq, 0);
+            account_drive(b);
+            account_vib(b);
+            b->pwm_full = b->vib_full = 0;
         }
         if (state == cpu_Done || state == cpu_Crashed) return state;
     }
@@ -375,3 +413,13 @@ int board_hang(board *b) {
     avr->pc = addr;
     return 0;
 }
+
+/* One byte of the core's data space (registers, I/O, RAM), for diagnostics. */
+uint8_t board_peek(board *b, uint16_t addr);
+uint8_t board_peek(board *b, uint16_t addr) {
+    return addr <= b->avr->ramend ? b->avr->data[addr] : 0U;
+}
+
+/* The program counter (byte address), for diagnostics. */
+uint32_t board_pc(board *b);
+uint32_t board_pc(board *b) { return b->avr->pc; }
