@@ -143,6 +143,8 @@ static void account_vib(board *b) {
  * on every change in fast PWM mode; at TOP with COMnA = 10 (non-inverting) the pin counts
  * as high until OCRnA changes. (TCCR2A is at 0xB0, TCCR0A at 0x44; COMnA1 is bit 7.) */
 #define TCCR0A_ADDR 0x44U
+#define PINC_ADDR 0x26U
+#define PIND_ADDR 0x29U
 #define TCCR2A_ADDR 0xB0U
 
 static uint8_t at_top_non_inverting(avr_t *avr, uint16_t tccr_addr, uint32_t ocr) {
@@ -329,6 +331,12 @@ int board_run_until(board *b, uint64_t cycle) {
             account_drive(b);
             account_vib(b);
             b->pwm_full = b->vib_full = 0;
+            /* The reset also cleared the PIN registers, while the cached IRQ levels of the
+             * inputs are unchanged (raising them again would be filtered): put the levels
+             * the encoder and the fault inputs still drive back into PIND and PINC. */
+            avr->data[PIND_ADDR] = (uint8_t)((avr->data[PIND_ADDR] & ~0x0CU) |
+                                             (uint8_t)(gray_ab(b->enc_pos) << 2));
+            avr->data[PINC_ADDR] = (uint8_t)((avr->data[PINC_ADDR] & ~0x03U) | b->portc_inputs);
         }
         if (state == cpu_Done || state == cpu_Crashed) return state;
     }
