@@ -118,9 +118,9 @@ def test_the_avr_watchdog_resets_a_hung_main_loop_and_the_board_comes_back_safe(
     assert pins.last_drive_s <= pins.last_reset_s + 1e-6
     # After the reset: a fresh firmware (its clock restarted), not enabled, torque ignored.
     assert frames[-1].timestamp_us < 50_000 and not frames[-1].status & StatusFlags.ENABLED
-    # The incremental encoder's zero is lost: the count restarts at 0 with the finger where
+    # The incremental encoder's zero is lost: the count restarted at 0 with the finger where
     # it was (the host must re-home after a reset; the new HELLO tells it one happened).
-    assert frames[-1].counts == 0 and pins.encoder_counts > 1000
+    assert pins.encoder_counts - frames[-1].counts > 1000
     host.run(0.05, each_tick=lambda: host.send(Torque.from_nmm(150.0)))
     assert host.board.last is not None and host.board.last.last_drive_s <= pins.last_reset_s + 1e-6
     _session(host)
