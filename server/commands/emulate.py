@@ -15,6 +15,7 @@ import logging
 import signal
 import sys
 import threading
+from pathlib import Path
 from types import FrameType
 from typing import Any
 
@@ -83,6 +84,10 @@ def _plant_params(args: argparse.Namespace) -> Any:
 
 
 def _build_board(args: argparse.Namespace) -> Any:
+    if not Path(args.firmware).is_file():  # before the imports: numba's take seconds
+        raise UsageError(
+            f"--firmware: {args.firmware} is missing: build it with `make -C firmware avr`"
+        )
     from firmware.sim import BoardError, SimulatedBoard
 
     if args.port is not None:
