@@ -172,8 +172,8 @@ size_t hand_tick(hand_state *h, uint32_t now_us, int32_t counts, uint8_t faults,
         /* The controller runs every tick, enabled or not: disabled, the observer sees u = 0
          * (the torque the motor gets), so xi_hat stays honest. */
         float limit_nmm = h->enabled ? (float)h->limit_mnmm * 0.001f : 0.0f;
-        float u = onboard_step(&h->ob, (float)counts * h->rad_per_count, limit_nmm, h->dt_s,
-                               h->feedback_levels);
+        float u = onboard_step(&h->ob, now_us, (float)counts * h->rad_per_count, limit_nmm,
+                               h->dt_s, h->feedback_levels);
         command = to_mnmm(u);
         if (h->ob.phase == ONBOARD_OFF && h->enabled) {
             /* the ramp to release is done and the host is still silent: the watchdog trips */

@@ -89,7 +89,8 @@ static uint32_t micros(void) {
 }
 
 /* ---- encoder ------------------------------------------------------------------------------ */
-static volatile int32_t encoder_counts;
+static volatile int16_t encoder_delta; /* counts since the main loop last folded them */
+static int32_t encoder_counts;         /* main loop only */
 static volatile uint8_t encoder_state;
 static volatile uint8_t encoder_error;
 
@@ -104,7 +105,7 @@ ISR(INT0_vect) {
     if (step == 2) {
         encoder_error = 1;
     } else {
-        encoder_counts += step;
+        encoder_delta += step; /* 16 bits: half the work of a 32-bit add here */
     }
 }
 ISR(INT1_vect, ISR_ALIASOF(INT0_vect));
@@ -192,7 +193,13 @@ int main(void) {
         if (tick_pending) {
             tick_pending = 0;
             int32_t counts;
-            ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { counts = encoder_counts; }
+            int16_t delta;
+            ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
+                delta = encoder_delta;
+                encoder_delta = 0;
+            }
+            encoder_counts += delta; /* < 32768 edges per tick: 30x the fastest closing */
+            counts = encoder_counts;
             int32_t applied;
             uint8_t level;
             size_t n = hand_tick(&hand, micros(), counts, read_faults(), &applied, &level, out);

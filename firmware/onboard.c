@@ -97,11 +97,13 @@ static void compile(onboard_design *d, const onboard_block *b) {
 }
 
 void onboard_restart(onboard_state *s) {
+    s->stepped = 0;
     s->restart_pending = 1;
     s->u_nmm = 0.0f;
 }
 
 void onboard_start(onboard_state *s) {
+    s->stepped = 0;
     s->restart_pending = 2;
     s->u_nmm = 0.0f;
     s->xi_hat_nmm = 0.0f;
@@ -245,14 +247,14 @@ static float onboard_alpha(onboard_state *s, float dt_s) {
     }
 }
 
-float onboard_step(onboard_state *s, float y_rad, float u_limit_nmm, float dt_s,
-                   uint8_t feedback_levels) {
+float onboard_step(onboard_state *s, uint32_t now_us, float y_rad, float u_limit_nmm,
+                   float dt_s, uint8_t feedback_levels) {
     if (s->swap_pending) {
         /* a tick boundary: swap the checked design in, continuing xi_hat and the torque */
         s->swap_pending = 0;
         uint8_t had_design = s->live.nz != 0;
         compile(&s->live, &s->staged);
-        s->tick_count = 0; /* the new design steps at this tick */
+        s->stepped = 0; /* the new design steps at this tick */
         if (!had_design) s->u_nmm = 0.0f;
         if (!s->restart_pending) s->restart_pending = 1;
     }
@@ -260,14 +262,20 @@ float onboard_step(onboard_state *s, float y_rad, float u_limit_nmm, float dt_s,
         s->u_nmm = 0.0f;
         return 0.0f;
     }
-    if (s->tick_count && s->tick_count < s->live.ticks_per_step) {
+    /* Due when the clock reaches the next step (half a tick early counts: ticks jitter). */
+    uint32_t tick_us = (uint32_t)(dt_s * 1e6f + 0.5f);
+    uint32_t period_us = tick_us * s->live.ticks_per_step;
+    if (s->stepped && (int32_t)(now_us + tick_us / 2u - s->next_step_us) < 0) {
         /* between controller steps: hold the torque (within this tick's limit) */
-        s->tick_count++;
         float u = s->u_nmm;
         return u > u_limit_nmm ? u_limit_nmm : u < -u_limit_nmm ? -u_limit_nmm : u;
     }
-    s->tick_count = 1;
-    dt_s *= (float)s->live.ticks_per_step;
+    s->next_step_us = s->stepped ? s->next_step_us + period_us : now_us + period_us;
+    if ((int32_t)(now_us + tick_us / 2u - s->next_step_us) >= 0) {
+        s->next_step_us = now_us + period_us; /* fell a whole period behind: resynchronise */
+    }
+    s->stepped = 1;
+    dt_s = (float)period_us * 1e-6f;
     float alpha = onboard_alpha(s, dt_s);
     if (s->restart_pending == 2 && y_rad == 0.0f) {
         s->restart_pending = 0;

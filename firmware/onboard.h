@@ -16,7 +16,7 @@
  * ticks_per_step (1..10): the controller steps every that many 1 kHz ticks (the block is
  * discretised at that period; the torque is held in between). On a 16 MHz ATmega328P one
  * float32 step costs ~11 000 cycles (firmware/README.md, "Cycle budget"), so 1 kHz leaves no
- * room for the encoder interrupts of a fast closing; 2 (500 Hz) is the default.
+ * room for the encoder interrupts of a fast closing; 4 (250 Hz) is the host's default.
  *
  * T and P restart the controller bumplessly (controller/runtime/bumpless.py, solved on the
  * host): [alpha*, v*] = P [xi_hat, u - F x, y, alpha], z = T [y, alpha*, v*].
@@ -79,7 +79,8 @@ typedef struct {
     uint8_t fb_step;
     uint8_t phase;
     uint32_t hold_ticks; /* controller steps spent in HOLD */
-    uint8_t tick_count;  /* ticks since the last controller step */
+    uint8_t stepped;     /* next_step_us is valid */
+    uint32_t next_step_us;
 } onboard_state;
 
 void onboard_init(onboard_state *s);
@@ -105,12 +106,13 @@ void onboard_setpoint(onboard_state *s, float alpha_nmm);
 /* The link went silent (watchdog): start HOLD if tracking. */
 void onboard_link_silent(onboard_state *s);
 
-/* One tick: y (rad), torque limit (N·mm, 0 while disabled: the observer sees u = 0), tick
- * dt_s; returns the torque to apply (N·mm): a new one every ticks_per_step ticks, held (and
- * re-limited) in between. Updates xi_hat, fb_step, phase. A non-finite y
+/* One tick at now_us: y (rad), torque limit (N·mm, 0 while disabled: the observer sees
+ * u = 0), tick dt_s; returns the torque to apply (N·mm): a new one every ticks_per_step
+ * ticks of the clock (a tick processed late or lost under interrupt load does not stretch
+ * the controller's period), held (and re-limited) in between. Updates xi_hat, fb_step, phase. A non-finite y
  * or no design gives 0 and leaves z unchanged. */
-float onboard_step(onboard_state *s, float y_rad, float u_limit_nmm, float dt_s,
-                   uint8_t feedback_levels);
+float onboard_step(onboard_state *s, uint32_t now_us, float y_rad, float u_limit_nmm,
+                   float dt_s, uint8_t feedback_levels);
 
 /* The pure controller step on a design (exposed for the host-side equivalence test):
  * returns u, writes *xi_hat; updates z. */

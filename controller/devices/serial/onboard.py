@@ -9,8 +9,8 @@ in float32; every number comes from here, computed once per design on the host:
 
 ``ticks_per_step`` is the controller's period in the hand's 1 kHz ticks (the controller is
 discretised at that period; the hand holds the torque in between): one float32 step costs
-~11 000 of the AVR's 16 000 cycles per tick (``firmware/README.md``), so the default onboard
-controller runs at 500 Hz.
+~11 000 of the AVR's 16 000 cycles per tick and the encoder's interrupts up to half the CPU
+while closing (``firmware/README.md``), so the default onboard controller runs at 250 Hz.
 
 ``T`` and ``P`` are the bumpless restart of ``controller/runtime/bumpless.py`` solved for any
 ``(y, xi_hat, u, alpha)``: ``[alpha*, v*] = P [xi_hat, u - F_eps x, y, alpha]`` and

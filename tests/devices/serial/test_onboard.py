@@ -55,6 +55,7 @@ class Onboard:
     def __init__(self, lib: ctypes.CDLL) -> None:
         self.lib = lib
         self.buf = ctypes.create_string_buffer(lib.onboard_shim_size())
+        self.now_us = 0
         lib.onboard_init(self.buf)
 
     def load(self, block: NDArray[np.float32], nz: int, *, crc: int | None = None) -> bool:
@@ -65,7 +66,8 @@ class Onboard:
         return bool(self.lib.onboard_commit(self.buf, nz, block_crc(block) if crc is None else crc))
 
     def step(self, y: float, limit: float = 600.0) -> float:
-        return float(self.lib.onboard_step(self.buf, y, limit, DT_S, 5))
+        self.now_us += 1000
+        return float(self.lib.onboard_step(self.buf, self.now_us, y, limit, DT_S, 5))
 
     @property
     def xi_hat(self) -> float:
@@ -106,7 +108,7 @@ def lib(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ctypes.CDLL]:
     cdll.onboard_start.argtypes = [p]
     cdll.onboard_setpoint.argtypes = [p, f]
     cdll.onboard_link_silent.argtypes = [p]
-    cdll.onboard_step.argtypes = [p, f, f, f, u8]
+    cdll.onboard_step.argtypes = [p, ctypes.c_uint32, f, f, f, u8]
     cdll.onboard_step.restype = f
     for name in ("xi_hat", "alpha"):
         getattr(cdll, f"onboard_shim_{name}").argtypes = [p]
