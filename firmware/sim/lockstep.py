@@ -62,7 +62,9 @@ class LockstepHost:
         self.received.extend(out)
         return out
 
-    def run(self, seconds: float, *, each_tick: Callable[[], None] | None = None) -> list[Message]:
+    def run(
+        self, seconds: float, *, each_tick: Callable[[], object] | None = None
+    ) -> list[Message]:
         """Step the board ``seconds``; ``each_tick`` runs once per millisecond of board time."""
         messages: list[Message] = []
         end = self.now_s + seconds

@@ -55,9 +55,14 @@ def test_torque_reaches_the_motor_pins_with_its_sign_and_the_level_the_vibrotact
 ) -> None:
     _enable(host)
     for torque_nmm, level in ((150.0, 3), (-300.0, 0), (450.0, 2)):
-        host.run(0.01, each_tick=lambda t=torque_nmm, v=level: host.send(Torque.from_nmm(t, v)))
+        frame = Torque.from_nmm(torque_nmm, level)
+
+        def command(frame: Torque = frame) -> float:
+            return host.send(frame)
+
+        host.run(0.01, each_tick=command)
         host.board.record()
-        host.run(0.02, each_tick=lambda t=torque_nmm, v=level: host.send(Torque.from_nmm(t, v)))
+        host.run(0.02, each_tick=command)
         history = host.board.history()
         host.board.record(False)
         duty = float(history[:, 1].mean())

@@ -1,0 +1,177 @@
+"""The console against the real firmware: ``myohand serve --hand serial://PTY`` on the board.
+
+The paper's grasp (a sponge, the default object) with the slider and with scripted EMG (a
+realtime trial), run twice on the same scenario: over the simulated board (the firmware ELF
+on simavr) and over the Python emulator (``myohand emulate``'s). The true grip comes from the
+plant behind each (the board's and the emulator's ``SimulatedHand``); the set point map is
+the console's default, ``grip = 100 + 50 E`` N·mm.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from controller.devices.serial import Emulator, EmulatorSettings
+from controller.devices.simulated import SimulatedHand
+from controller.plant import TruePlantParams
+from firmware.sim import SimulatedBoard
+
+MYOHAND = Path(sys.executable).with_name("myohand")
+SPONGE = TruePlantParams()
+"""The paper's grasp: the default sponge (as ``myohand emulate``'s default)."""
+
+
+def _target_grip_nmm(level: float) -> float:
+    return 100.0 + 50.0 * level  # alpha = -(50 E + 100), the console's default map
+
+
+@dataclass
+class Segment:
+    """One hold of the scenario: the target grip, the step into it and the grip measured."""
+
+    name: str
+    target_nmm: float
+    step_nmm: float
+    grip_nmm: float = float("nan")
+
+    @property
+    def error_nmm(self) -> float:
+        return self.grip_nmm - self.target_nmm
+
+
+class _Serve:
+    """``myohand serve`` on a free loopback port, for the serial hand at ``device``."""
+
+    def __init__(self, device: str, data_dir: Path, log: Path) -> None:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = int(s.getsockname()[1])
+        self.base = f"http://127.0.0.1:{self.port}"
+        env = {k: v for k, v in os.environ.items() if k != "MYOHAND_TOKEN"}
+        argv = [str(MYOHAND), "serve", "--port", str(self.port), "--viser-port", "0",
+                "--data-dir", str(data_dir), "--hand", f"serial://{device}",
+                "--log-level", "warning"]  # fmt: skip
+        self.log = log
+        with log.open("wb") as out:
+            self.proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=env)
+
+    def healthy(self) -> bool:
+        assert self.proc.poll() is None, self.log.read_text()[-3000:]
+        try:
+            health = httpx.get(self.base + "/api/health", timeout=1).json()
+        except (httpx.HTTPError, ValueError):
+            return False
+        return bool(health.get("hand", {}).get("state") == "connected")
+
+    def get(self, path: str) -> dict:  # type: ignore[type-arg]
+        return httpx.get(self.base + path, timeout=5).json()  # type: ignore[no-any-return]
+
+    def post(self, path: str, **kwargs: object) -> httpx.Response:
+        r = httpx.post(self.base + path, timeout=10, **kwargs)  # type: ignore[arg-type]
+        assert r.is_success, r.text
+        return r
+
+    def put(self, path: str, **kwargs: object) -> httpx.Response:
+        r = httpx.put(self.base + path, timeout=10, **kwargs)  # type: ignore[arg-type]
+        assert r.is_success, r.text
+        return r
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def _wait(cond: Callable[[], bool], timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return cond()
+
+
+def _hold(grip: Callable[[], float], seconds: float, tail_s: float = 0.3) -> float:
+    """Sample the true grip every 5 ms for ``seconds``; the mean over the last ``tail_s``."""
+    samples: list[tuple[float, float]] = []
+    t0 = time.monotonic()
+    while (t := time.monotonic() - t0) < seconds:
+        samples.append((t, grip()))
+        time.sleep(0.005)
+    tail = np.array([g for t, g in samples if t >= seconds - tail_s])
+    return float(tail.mean())
+
+
+def _scenario(serve: _Serve, grip: Callable[[], float]) -> list[Segment]:
+    """Release, grasp with the slider at 1.0, then a scripted trial: E = 0.2, then 1.0."""
+    assert _wait(serve.healthy, 240.0), serve.log.read_text()[-3000:]  # bounds a failure only
+    serve.post("/api/reset")  # a trip while the hand was connecting
+    serve.put("/api/emg", json={"level": 1.0})
+    serve.post("/api/release")
+    released = Segment("released", 0.0, 0.0, _hold(grip, 1.0))
+    serve.post("/api/grasp")
+    slider = Segment("slider E=1.0", _target_grip_nmm(1.0), _target_grip_nmm(1.0))
+    slider.grip_nmm = _hold(grip, 2.5)
+    trial = {"duration_s": 5.0, "pace": "realtime",
+             "emg": {"kind": "steps", "steps": [[0.0, 0.2], [2.5, 1.0]]}}  # fmt: skip
+    serve.post("/api/trials", json=trial)
+    step = _target_grip_nmm(1.0) - _target_grip_nmm(0.2)
+    low = Segment("scripted E=0.2", _target_grip_nmm(0.2), step, _hold(grip, 2.5))
+    high = Segment("scripted E=1.0", _target_grip_nmm(1.0), step, _hold(grip, 2.5))
+    safety = serve.get("/api/health")["safety"]
+    assert not safety["tripped"], safety  # the whole scenario ran (no link loss, no trip)
+    return [released, slider, low, high]
+
+
+@pytest.fixture
+def on_board(firmware_elf: Path, tmp_path: Path) -> Iterator[list[Segment]]:
+    board = SimulatedBoard(firmware_elf, SPONGE, link_path=tmp_path / "board")
+    board.start()
+    serve = _Serve(str(tmp_path / "board"), tmp_path / "data-board", tmp_path / "board.log")
+    try:
+        yield _scenario(serve, lambda: board.grip_nmm)
+    finally:
+        serve.stop()
+        board.stop()
+
+
+@pytest.fixture
+def on_emulator(tmp_path: Path) -> Iterator[list[Segment]]:
+    hand = SimulatedHand(SPONGE, dt_s=1e-3, seed=0)
+    settings = EmulatorSettings(torque_limit_nmm=SPONGE.torque_limit_nmm)
+    emulator = Emulator(hand, settings=settings, link_path=tmp_path / "emu")
+    emulator.start()
+    serve = _Serve(str(tmp_path / "emu"), tmp_path / "data-emu", tmp_path / "emu.log")
+    try:
+        yield _scenario(serve, lambda: -hand.read().xi_true_nmm)
+    finally:
+        serve.stop()
+        emulator.stop()
+
+
+@pytest.mark.slow
+def test_the_paper_grasp_on_the_firmware_reaches_the_target_as_on_the_python_emulator(
+    on_emulator: list[Segment], on_board: list[Segment]
+) -> None:
+    for emu, board in zip(on_emulator, on_board, strict=True):
+        if emu.step_nmm == 0.0:  # released: the finger is off the sponge
+            assert abs(board.grip_nmm) < 1.0 and abs(emu.grip_nmm) < 1.0
+            continue
+        tol = 0.05 * emu.step_nmm
+        assert abs(emu.error_nmm) <= tol, emu
+        assert abs(board.error_nmm) <= tol, board
+        assert abs(board.grip_nmm - emu.grip_nmm) <= tol, (board, emu)
