@@ -15,7 +15,8 @@ between slices.
    ``HW_TORQUE_LIMIT_MNMM``);
 4. the plant (:func:`controller.plant.plant_advance`: eqs 31–35 with the same contact models
    as the simulated hand) advances one slice with that torque;
-5. the encoder moves to the new angle, its edges spread over the next slice;
+5. the encoder moves to the new angle (``EDGES_PER_REV``), its edges spread evenly over the
+   next slice;
 6. the bytes the firmware sent go to the pty.
 
 The simulation is locked to the wall clock: a slice never ends before its time, so the
@@ -59,8 +60,10 @@ DEFAULT_ELF = FIRMWARE_DIR / "myohand.elf"
 SHIM = FIRMWARE_DIR / "sim" / "build" / "libmyohandboard.so"
 F_CPU_HZ = 16_000_000
 """The board's clock (an Arduino Uno/Nano class ATmega328P)."""
-COUNTS_PER_REV = 65536
-"""The encoder's resolution at the finger, as ``ENCODER_COUNTS_PER_REV`` in ``main_avr.c``."""
+EDGES_PER_REV = 65536
+"""The encoder's quadrature edges (A and B) per finger revolution: 512 lines x 4 x 32:1 gear.
+This is the hardware; the firmware may count fewer of them (``ENCODER_COUNTS_PER_REV`` in
+``main_avr.c``, 2 per line if it decodes the edges of A only)."""
 FULL_DUTY_TORQUE_NMM = 600.0
 """Motor torque at 100 % PWM duty, as ``HW_TORQUE_LIMIT_MNMM`` in ``main_avr.c``."""
 
@@ -310,7 +313,7 @@ class SimulatedBoard:
         self._s = new_plant_state(self.params)
         self._rng = new_rng(seed)
         plant_reset(self._p, self._s, self._rng, 0.0)
-        self._counts_per_rad = COUNTS_PER_REV / (2.0 * math.pi)
+        self._edges_per_rad = EDGES_PER_REV / (2.0 * math.pi)
         self._lock = threading.Lock()  # inputs and the pty, set from other threads
         self._pty: _Pty | None = None
         self._pending = b""
@@ -459,7 +462,7 @@ class SimulatedBoard:
         pins = b.take()
         torque = pins.drive_duty * FULL_DUTY_TORQUE_NMM
         plant_advance(self._p, self._s, self._rng, torque, pins.slice_s)
-        counts = round(float(self._s[S_MEAS]) * self._counts_per_rad)
+        counts = round(float(self._s[S_MEAS]) * self._edges_per_rad)
         b.set_encoder(counts, self.slice_cycles)
         out = b.uart_read()
         with self._lock:

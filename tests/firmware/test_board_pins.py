@@ -16,21 +16,22 @@ from controller.devices.serial.protocol import (
     StatusFlags,
     Torque,
 )
-from firmware.sim.board import COUNTS_PER_REV, FULL_DUTY_TORQUE_NMM
+from firmware.sim.board import EDGES_PER_REV, FULL_DUTY_TORQUE_NMM
 from firmware.sim.lockstep import LockstepHost
 
 PWM_STEP = 1.0 / 256.0
 """One step of the 8-bit motor PWM (the firmware maps |torque| / 600 N·mm to 0..255)."""
 
 
-def _enable(host: LockstepHost) -> None:
+def _enable(host: LockstepHost) -> HelloReply:
     host.run(0.002)  # boot: bytes that arrive before the firmware enables its UART are lost
     host.send(Hello())
-    replies = host.run(0.005)
-    assert any(isinstance(m, HelloReply) for m in replies)
+    replies = [m for m in host.run(0.005) if isinstance(m, HelloReply)]
+    assert replies
     host.send(Enable(1))
     acks = [m for m in host.run(0.005) if isinstance(m, Ack)]
     assert acks and acks[-1].result == AckResult.OK
+    return replies[-1]
 
 
 def test_the_firmware_boots_and_streams_1khz_encoder_frames_with_its_own_clock(
@@ -46,7 +47,8 @@ def test_the_firmware_boots_and_streams_1khz_encoder_frames_with_its_own_clock(
     assert not hello  # nothing unasked
     host.send(Hello())
     hello = [m for m in host.run(0.005) if isinstance(m, HelloReply)]
-    assert hello and hello[0].counts_per_rev == COUNTS_PER_REV
+    # The firmware counts a whole number of the encoder's edges per count (4 or 2 per line).
+    assert hello and EDGES_PER_REV % hello[0].counts_per_rev == 0
     assert hello[0].torque_limit_mnmm == round(FULL_DUTY_TORQUE_NMM * 1000)
 
 
@@ -84,12 +86,13 @@ def test_disabled_the_driver_is_off_whatever_the_torque_frames_say(host: Lockste
 
 
 def test_the_encoder_edges_from_the_plant_are_the_firmware_s_counts(host: LockstepHost) -> None:
-    _enable(host)
+    hello = _enable(host)
     host.board.record()
     frames = host.encoders(host.run(0.5, each_tick=lambda: host.send(Torque.from_nmm(150.0))))
     history = host.board.history()
-    counts_per_rad = COUNTS_PER_REV / (2 * math.pi)
-    # Closing at ~5 rad/s (~57 counts a tick): when did the plant pass each reported count?
+    counts_per_rad = hello.counts_per_rev / (2 * math.pi)
+    edges_per_count = EDGES_PER_REV // hello.counts_per_rev
+    # Closing at ~5 rad/s (~57 edges a tick): when did the plant pass each reported count?
     # The firmware's clock starts at its Timer1 init (after the C start-up), the pins trail
     # the plant by a slice: a constant offset. A lost or extra edge would make it drift.
     moving = [f for f in frames if 20_000 < f.timestamp_us < 250_000]
@@ -100,6 +103,7 @@ def test_the_encoder_edges_from_the_plant_are_the_firmware_s_counts(host: Lockst
     # At rest on the closed stop, the count is the plant's angle, exactly.
     assert host.board.theta_rad > 1.59
     final = frames[-1].counts
-    assert host.board.last is not None and final == host.board.last.encoder_counts
+    assert host.board.last is not None
+    assert abs(final - host.board.last.encoder_counts / edges_per_count) <= 1.0
     assert abs(final - host.board.theta_rad * counts_per_rad) <= 1.0
     assert all(f.faults == 0 for f in frames)
