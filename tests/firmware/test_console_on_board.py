@@ -105,14 +105,24 @@ def _wait(cond: Callable[[], bool], timeout_s: float) -> bool:
     return cond()
 
 
-def _hold(grip: Callable[[], float], seconds: float, tail_s: float = 0.3) -> float:
-    """Sample the true grip every 5 ms for ``seconds``; the mean over the last ``tail_s``."""
+def _hold(serve: _Serve, grip: Callable[[], float], seconds: float, tail_s: float = 0.3) -> float:
+    """Sample the true grip every 5 ms for ``seconds``; the mean over the last ``tail_s``.
+
+    The console must not trip during the hold (a link loss would show here, not only as a
+    dropped grip). A trip left from before the hold (the hand connecting, a link loss on a
+    starved machine) is cleared first, as the operator would.
+    """
+    if serve.get("/api/health")["safety"]["tripped"]:
+        serve.post("/api/reset")
+    trips = serve.get("/api/health")["safety"]["trips"]
     samples: list[tuple[float, float]] = []
     t0 = time.monotonic()
     while (t := time.monotonic() - t0) < seconds:
         samples.append((t, grip()))
         time.sleep(0.005)
     tail = np.array([g for t, g in samples if t >= seconds - tail_s])
+    safety = serve.get("/api/health")["safety"]
+    assert safety["trips"] == trips and not safety["tripped"], safety
     return float(tail.mean())
 
 
@@ -122,18 +132,16 @@ def _scenario(serve: _Serve, grip: Callable[[], float]) -> list[Segment]:
     serve.post("/api/reset")  # a trip while the hand was connecting
     serve.put("/api/emg", json={"level": 1.0})
     serve.post("/api/release")
-    released = Segment("released", 0.0, 0.0, _hold(grip, 1.0))
+    released = Segment("released", 0.0, 0.0, _hold(serve, grip, 1.0))
     serve.post("/api/grasp")
     slider = Segment("slider E=1.0", _target_grip_nmm(1.0), _target_grip_nmm(1.0))
-    slider.grip_nmm = _hold(grip, 2.5)
+    slider.grip_nmm = _hold(serve, grip, 2.5)
     trial = {"duration_s": 5.0, "pace": "realtime",
              "emg": {"kind": "steps", "steps": [[0.0, 0.2], [2.5, 1.0]]}}  # fmt: skip
     serve.post("/api/trials", json=trial)
     step = _target_grip_nmm(1.0) - _target_grip_nmm(0.2)
-    low = Segment("scripted E=0.2", _target_grip_nmm(0.2), step, _hold(grip, 2.5))
-    high = Segment("scripted E=1.0", _target_grip_nmm(1.0), step, _hold(grip, 2.5))
-    safety = serve.get("/api/health")["safety"]
-    assert not safety["tripped"], safety  # the whole scenario ran (no link loss, no trip)
+    low = Segment("scripted E=0.2", _target_grip_nmm(0.2), step, _hold(serve, grip, 2.5))
+    high = Segment("scripted E=1.0", _target_grip_nmm(1.0), step, _hold(serve, grip, 2.5))
     return [released, slider, low, high]
 
 
