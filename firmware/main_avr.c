@@ -3,7 +3,8 @@
  * Hardware glue only; the protocol and session logic (protocol.c, hand_logic.c) are
  * unit-tested on the host. Pins:
  *   PD0/PD1  UART 1 Mbaud (U2X, UBRR0 = 1: exact at 16 MHz)
- *   PD2/PD3  quadrature encoder A/B (INT0/INT1, any edge: 4 counts per line)
+ *   PD2/PD3  quadrature encoder A/B (INT0 on either edge of A, B read for the direction:
+ *            2 counts per line; counting all four edges cost the CPU at a fast closing)
  *   PB3      motor PWM (OC2A, fast PWM 62.5 kHz), PB0 direction, PB1 driver enable
  *   PD6      vibrotactile motor PWM (OC0A)
  *   PC0      over-current comparator (active low), PC1 over-travel limit switch (active low)
@@ -22,7 +23,7 @@
 #include "hand_logic.h"
 #include "protocol.h"
 
-#define ENCODER_COUNTS_PER_REV 65536UL /* 512 lines x 4 edges x 32:1 gear to the finger */
+#define ENCODER_COUNTS_PER_REV 32768UL /* 512 lines x 2 edges (of A) x 32:1 gear to the finger */
 #define TICK_RATE_HZ 1000U
 #define HW_TORQUE_LIMIT_MNMM 600000L
 #define FEEDBACK_LEVELS 4U
@@ -91,36 +92,46 @@ static uint32_t micros(void) {
 /* ---- encoder ------------------------------------------------------------------------------ */
 static volatile int16_t encoder_delta; /* counts since the main loop last folded them */
 static int32_t encoder_counts;         /* main loop only */
-static volatile uint8_t encoder_state;
-static volatile uint8_t encoder_error;
 
-/* One ISR body for both edges (INT1 is an alias of INT0): at the fastest closing (22 rad/s,
- * ~230 000 edges/s) every cycle here counts (firmware/README.md, "Cycle budget"). */
+/* Either edge of A: after it, A != B means one step closing (the Gray sequence 00, 01, 11, 10
+ * with A as bit 0), A == B one step opening. Two counts per line, not four: at the fastest
+ * closing (22 rad/s, ~115 000 A edges/s) this ~40-cycle ISR takes ~30 % of the CPU, where
+ * decoding all four edges with a transition table took ~100 % (firmware/README.md, "Cycle
+ * budget"). A missed edge cannot be detected this way (F_ENCODER is never set). */
 ISR(INT0_vect) {
-    /* Gray-code transition table: +1, -1, 0, or 2 (an impossible jump: a missed edge). */
-    static const int8_t table[16] = {0, 1, -1, 2, -1, 0, 2, 1, 1, 2, 0, -1, 2, -1, 1, 0};
-    uint8_t ab = (uint8_t)((PIND >> 2) & 0x03U);
-    int8_t step = table[(encoder_state << 2) | ab];
-    encoder_state = ab;
-    if (step == 2) {
-        encoder_error = 1;
+    uint8_t pins = PIND;
+    if (((pins >> PD2) ^ (pins >> PD3)) & 1U) {
+        encoder_delta++;
     } else {
-        encoder_delta += step; /* 16 bits: half the work of a 32-bit add here */
+        encoder_delta--;
     }
 }
-ISR(INT1_vect, ISR_ALIASOF(INT0_vect));
 
 /* ---- outputs and fault inputs ------------------------------------------------------------- */
+/* Fast PWM holds OC2A high for OCR2A + 1 of every 256 timer counts, so the duty is d/256
+ * with d = OCR2A + 1 = 1..256, and d = 0 is the driver's enable pin off. d resolves 600/256 =
+ * 2.3 N.mm; the remainder of each tick's duty is carried to the next (first-order error
+ * feedback), so the torque averaged over a few ticks is exact (truncating to d/255 biased the
+ * settled grip by ~1 % of the step on the simulated board). */
+static uint32_t duty_remainder;
+
 static void drive_motor(int32_t torque_mnmm) {
     uint32_t magnitude = (uint32_t)(torque_mnmm < 0 ? -torque_mnmm : torque_mnmm);
-    uint32_t duty = magnitude * 255UL / (uint32_t)HW_TORQUE_LIMIT_MNMM;
+    uint32_t scaled = magnitude * 256UL + (torque_mnmm ? duty_remainder : 0UL);
+    uint32_t d = scaled / (uint32_t)HW_TORQUE_LIMIT_MNMM;
+    if (d > 256UL) {
+        d = 256UL;
+        duty_remainder = 0;
+    } else {
+        duty_remainder = scaled - d * (uint32_t)HW_TORQUE_LIMIT_MNMM;
+    }
     if (torque_mnmm < 0) {
         PORTB |= _BV(PB0);
     } else {
         PORTB &= (uint8_t)~_BV(PB0);
     }
-    OCR2A = (uint8_t)(duty > 255UL ? 255UL : duty);
-    if (torque_mnmm == 0) {
+    OCR2A = (uint8_t)(d ? d - 1UL : 0UL);
+    if (d == 0) {
         PORTB &= (uint8_t)~_BV(PB1);
     } else {
         PORTB |= _BV(PB1);
@@ -131,7 +142,6 @@ static uint8_t read_faults(void) {
     uint8_t f = 0;
     if (!(PINC & _BV(PC0))) f |= PROTO_F_OVER_CURRENT;
     if (!(PINC & _BV(PC1))) f |= PROTO_F_LIMIT_SWITCH;
-    if (encoder_error) f |= PROTO_F_ENCODER;
     return f;
 }
 
@@ -146,12 +156,11 @@ static void hardware_init(void) {
     TCCR1B = _BV(WGM12) | _BV(CS11);
     OCR1A = 1999;
     TIMSK1 = _BV(OCIE1A);
-    /* Encoder inputs with pull-ups, any-edge interrupts */
+    /* Encoder inputs with pull-ups, an interrupt on either edge of A */
     DDRD &= (uint8_t)~(_BV(PD2) | _BV(PD3));
     PORTD |= _BV(PD2) | _BV(PD3);
-    EICRA = _BV(ISC00) | _BV(ISC10);
-    EIMSK = _BV(INT0) | _BV(INT1);
-    encoder_state = (uint8_t)((PIND >> 2) & 0x03U);
+    EICRA = _BV(ISC00); /* INT0 on any change of A */
+    EIMSK = _BV(INT0);
     /* Motor: PB3 PWM (Timer2 fast PWM, no prescaler), PB0 direction, PB1 enable (off) */
     DDRB |= _BV(PB3) | _BV(PB0) | _BV(PB1);
     PORTB &= (uint8_t)~_BV(PB1);
@@ -187,6 +196,7 @@ int main(void) {
         while ((c = uart_getc()) >= 0) {
             if (proto_parser_feed(&parser, (uint8_t)c, &frame)) {
                 size_t n = hand_on_frame(&hand, &frame, micros(), read_faults(), out);
+                if (!hand.enabled) drive_motor(0); /* an e-stop acts now, not at the next tick */
                 if (n) uart_send(out, n);
             }
         }
