@@ -14,7 +14,10 @@ clock and ``spin_s=0``.
 Per tick: drain the mailbox -> ``hand.read()`` -> sensor check -> EMG poll (EMG watchdog) ->
 set point (target limits) -> controller step (``force_step``) -> supervisor (torque bounds,
 trips) -> ``hand.write`` (or ``hand.disable`` while tripped) -> ``hand.advance(dt)`` -> ring
-append -> watchdog heartbeat.
+append -> watchdog heartbeat. With a hand in onboard mode (``hand.onboard``, the serial hand
+with ``?mode=onboard``) the hand runs the controller: the loop sends ``alpha``
+(``hand.write_setpoint``), takes ``xi_hat`` and the torque from ``hand.onboard_sample``, and
+sends each (re)started design with ``hand.set_design``.
 
 A bad angle (non-finite, or beyond the joint limits by more than ``sensor_margin_rad``) trips
 ``sensor`` and the controller step is skipped that tick (zero torque, the estimate held), so
@@ -316,6 +319,9 @@ class ControlLoop:
         if abs(setpoint.dt_s - self.dt_s) > 1e-12:
             raise ValueError(f"setpoint dt_s {setpoint.dt_s} differs from the loop's {self.dt_s}")
 
+        # Onboard mode (docs/serial-protocol.md): the hand runs the controller; the loop sends
+        # the set point and reads the hand's estimate instead of stepping its own.
+        self._onboard = getattr(hand, "onboard", False) is True
         self._row = np.full(len(ring.columns), math.nan)
         try:
             self._ix = tuple(
@@ -510,7 +516,18 @@ class ControlLoop:
                 # The zero state is the hand at rest at theta = 0; anywhere else start
                 # bumplessly from zero torque.
                 self._pending_restart = (self._active, 0.0)
-        if sensor_ok:
+        onboard = self._onboard
+        if sensor_ok and onboard:
+            # The controller runs on the hand (onboard mode): it gets alpha below and reports
+            # its estimate and torque; the supervisor still trips on them (grip, bounds).
+            if self._pending_restart is not None:
+                self._complete_restart(theta, alpha)
+            sample = self.hand.onboard_sample  # type: ignore[attr-defined]
+            u, xi_hat = sample.torque_nmm, sample.xi_hat_nmm
+            if not math.isfinite(xi_hat):
+                xi_hat = self.last_xi_hat_nmm
+            sup.filter_torque(u, theta, xi_hat)
+        elif sensor_ok:
             if self._pending_restart is not None:
                 self._complete_restart(theta, alpha)
             u_cmd, xi_hat = force_step(
@@ -530,6 +547,9 @@ class ControlLoop:
                 self.hand.disable()
                 self._disabled = True
             u = 0.0
+        elif onboard:
+            self.hand.write_setpoint(alpha)  # type: ignore[attr-defined]
+            self._disabled = False
         else:
             self.hand.write(u, step)
             self._disabled = False
@@ -613,6 +633,13 @@ class ControlLoop:
         )
 
     def _install(self, active: ActiveController, z: NDArray[np.float64]) -> None:
+        if self._onboard:
+            # The hand runs the controller: send it the design (it swaps bumplessly at its
+            # own tick); a refusal keeps the hand on its previous design.
+            try:
+                self.hand.set_design(active.design)  # type: ignore[attr-defined]
+            except Exception as exc:
+                logger.error("onboard controller not sent to the hand: %s", exc)
         self._arrays = active.controller.arrays()
         self._z = np.ascontiguousarray(z, dtype=float)
         self._bd_v = np.ascontiguousarray(active.controller.Bd[:, 2])

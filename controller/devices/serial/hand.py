@@ -24,6 +24,7 @@ from collections.abc import Callable
 from urllib.parse import parse_qs, urlsplit
 
 from controller.core.imc import DiscreteForceController
+from controller.design.types import ImcDesign
 from controller.devices.base import HandReading, HandStatus
 from controller.devices.serial.onboard import onboard_block
 from controller.devices.serial.protocol import HelloReply, Setpoint, Torque, torque_to_wire
@@ -268,6 +269,14 @@ class SerialHand:
         settings = self.settings
         block = onboard_block(controller, settings.feedback, settings.link_loss)
         self._session.set_block(block, controller.n_states)
+
+    def set_design(self, design: ImcDesign) -> None:
+        """Onboard mode: run ``design``'s Fig. 2 controller on the hand, discretised at the
+        hand's controller period (``settings.onboard_period_s``); see :meth:`set_controller`.
+        """
+        from controller.core.imc import discretise_force_controller
+
+        self.set_controller(discretise_force_controller(design, self.settings.onboard_period_s))
 
     @property
     def onboard(self) -> bool:

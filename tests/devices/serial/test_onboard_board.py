@@ -187,7 +187,7 @@ def _run_grasp(host: Lockstep, ref: SimResult, *, onboard: bool) -> dict[str, ND
 def _settled(ref: SimResult, run: dict[str, NDArray[np.float64]]) -> list[tuple[float, ...]]:
     """Per EMG segment (its last 20 %): sim xi_hat, run xi_hat, sim grip, run grip."""
     t = ref.columns["t_s"]
-    out = []
+    out: list[tuple[float, ...]] = []
     for seg in ref.segments():
         sel = (t >= seg.t1_s - 0.2 * (seg.t1_s - seg.t0_s)) & (t < seg.t1_s - 1e-9)
         out.append(
@@ -230,17 +230,19 @@ def test_onboard_link_loss_holds_ramps_then_stops_the_motor(
     assert grip_before == pytest.approx(120.0, rel=0.05)
     lockstep.frames.clear()
     lockstep.slices(4 * 1000)  # the host falls silent for 1 s
-    phases = [OnboardPhase(f.phase) for f in lockstep.frames]
-    t_us = np.array([f.timestamp_us for f in lockstep.frames], dtype=float)
+    states = [f for f in lockstep.frames if isinstance(f, State)]
+    assert len(states) == len(lockstep.frames)
+    phases = [OnboardPhase(f.phase) for f in states]
+    t_us = np.array([f.timestamp_us for f in states], dtype=float)
     t_us -= t_us[0]
     first = {p: t_us[phases.index(p)] / 1e6 for p in OnboardPhase if p in phases}
     # The watchdog notices at 100 ms, holds 0.2 s, ramps 170 N·mm at 400 N·mm/s (0.43 s).
     assert first[OnboardPhase.HOLD] == pytest.approx(0.1, abs=0.01)
     assert first[OnboardPhase.RAMP] == pytest.approx(0.3, abs=0.01)
     assert first[OnboardPhase.OFF] == pytest.approx(0.3 + 170 / 400, abs=0.02)
-    hold = [f for f, p in zip(lockstep.frames, phases, strict=True) if p is OnboardPhase.HOLD]
+    hold = [f for f, p in zip(states, phases, strict=True) if p is OnboardPhase.HOLD]
     assert all(f.alpha_nmm == -120.0 for f in hold)  # the grip is held through the stall
-    off = [f for f, p in zip(lockstep.frames, phases, strict=True) if p is OnboardPhase.OFF]
+    off = [f for f, p in zip(states, phases, strict=True) if p is OnboardPhase.OFF]
     assert all(f.torque_mnmm == 0 and not f.status & StatusFlags.ENABLED for f in off)
     assert all(f.status & StatusFlags.WATCHDOG for f in off)
     # At the pins: the driver is off once the ramp ended.
