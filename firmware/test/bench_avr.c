@@ -5,6 +5,7 @@
  * at the CPU clock. Each tick's cost goes out on the UART as two bytes, little-endian; the
  * encoder count follows a closing ramp so the contact and free-motion paths both run.
  */
+#include <avr/interrupt.h>
 #include <avr/io.h>
 #include <string.h>
 
@@ -13,7 +14,10 @@
 #include "bench_block.h" /* BENCH_NZ, BENCH_FLOATS, BENCH_CRC, bench_block[] */
 
 #ifndef BENCH_PART
-#define BENCH_PART 0 /* 0 the whole hand_tick, 1 the controller step, 2 the feedback step */
+/* 0 the whole hand_tick (onboard), 1 the controller step, 2 the feedback step, 3 one encoder
+ * edge through the firmware's own INT0 handler (link with main_avr.c -Dmain=firmware_main),
+ * 4 the whole hand_tick in host mode */
+#define BENCH_PART 0
 #endif
 #ifndef BENCH_TICKS
 #define BENCH_TICKS 600u
@@ -28,7 +32,7 @@ static void put(uint8_t b) {
 static hand_state hand;
 static uint8_t out[PROTO_MAX_FRAME];
 
-static void frame(uint8_t type, const uint8_t *payload, uint8_t len) {
+__attribute__((unused)) static void frame(uint8_t type, const uint8_t *payload, uint8_t len) {
     static uint8_t seq;
     proto_frame f;
     f.type = type;
@@ -38,6 +42,43 @@ static void frame(uint8_t type, const uint8_t *payload, uint8_t len) {
     (void)hand_on_frame(&hand, &f, 0, 0, out);
 }
 
+#if BENCH_PART == 3
+/* Toggle PD2 (an output: the pin change still raises INT0) and time it with and without the
+ * interrupt enabled: the difference is the handler's cost per edge, entry and exit included. */
+static uint16_t time_edge(void) {
+    uint16_t t0 = TCNT1;
+    PIND = _BV(PD2);
+    __asm__ __volatile__("nop\n nop\n nop\n nop\n nop\n nop" ::);
+    return (uint16_t)(TCNT1 - t0);
+}
+
+int main(void) {
+    UCSR0A = _BV(U2X0);
+    UBRR0 = 1;
+    UCSR0B = _BV(TXEN0);
+    UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
+    TCCR1A = 0;
+    TCCR1B = _BV(CS10);
+    DDRD |= _BV(PD2);
+    EICRA = _BV(ISC00);
+    put(0xA5);
+    put(0);
+    put(0);
+    sei();
+    for (uint16_t k = 0; k < BENCH_TICKS; k++) {
+        EIMSK = 0;
+        uint16_t base = time_edge();
+        EIFR = _BV(INTF0);
+        EIMSK = _BV(INT0);
+        uint16_t dt = (uint16_t)(time_edge() - base);
+        put((uint8_t)dt);
+        put((uint8_t)(dt >> 8));
+    }
+    put(0x5A);
+    for (;;) {
+    }
+}
+#else
 int main(void) {
     UCSR0A = _BV(U2X0);
     UBRR0 = 1;
@@ -45,8 +86,12 @@ int main(void) {
     UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
     TCCR1A = 0;
     TCCR1B = _BV(CS10); /* count every CPU cycle */
-    hand_init(&hand, 65536UL, 1000U, 600000L, 4U);
+    hand_init(&hand, 32768UL, 1000U, 600000L, 4U);
     uint8_t pl[PROTO_MAX_PAYLOAD];
+    proto_put_u16(pl, 1000U); /* STATE every tick, a 5 s watchdog: the bench sends nothing */
+    proto_put_u16(pl + 2, 5000U);
+    proto_put_u32(pl + 4, 600000UL);
+    frame(PROTO_CONFIG, pl, 8);
     for (uint8_t off = 0; off < BENCH_FLOATS; off = (uint8_t)(off + 7u)) {
         uint8_t n = (uint8_t)(BENCH_FLOATS - off < 7u ? BENCH_FLOATS - off : 7u);
         pl[0] = off;
@@ -56,12 +101,20 @@ int main(void) {
     pl[0] = BENCH_NZ;
     proto_put_u16(pl + 1, BENCH_CRC);
     frame(PROTO_CTRL_COMMIT, pl, 3);
+#if BENCH_PART != 4
     pl[0] = PROTO_MODE_ONBOARD;
     frame(PROTO_MODE, pl, 1);
+#endif
     pl[0] = 1;
     frame(PROTO_ENABLE, pl, 1);
+#if BENCH_PART == 4
+    proto_put_u32(pl, (uint32_t)-150000L);
+    pl[4] = 1;
+    frame(PROTO_TORQUE, pl, 5);
+#else
     proto_put_f32(pl, -150.0f);
     frame(PROTO_SETPOINT, pl, 4);
+#endif
     {
         int32_t applied;
         uint8_t level;
@@ -85,14 +138,15 @@ int main(void) {
         (void)level;
         hand.ob.fb_step = onboard_feedback(&hand.ob.live, hand.ob.fb_step, hand.ob.xi_hat_nmm + (float)counts, 3);
 #else
-        (void)hand_tick(&hand, 0, counts, 0, &applied, &level, out);
+        (void)hand_tick(&hand, 1000UL * k, counts, 0, &applied, &level, out);
 #endif
         uint16_t dt = (uint16_t)(TCNT1 - t0);
         put((uint8_t)dt);
         put((uint8_t)(dt >> 8));
-        if (counts < 6000) counts += 12; /* closing at ~1.2 rad/s into the sponge */
+        if (counts < 3000) counts += 6; /* closing at ~1.2 rad/s into the sponge */
     }
     put(0x5A);
     for (;;) {
     }
 }
+#endif
