@@ -123,7 +123,7 @@ def test_emulate_firmware_prints_the_pty_serves_the_firmware_and_reports_on_exit
         hand.open()
         try:
             hello = hand.hello
-            assert hello is not None and hello.counts_per_rev == 65536  # the firmware's answer
+            assert hello is not None and hello.torque_limit_mnmm == 600_000  # the firmware's
             assert _drive(hand, 150.0, lambda: hand.read().theta_rad > 0.2)
         finally:
             hand.close()
