@@ -390,6 +390,9 @@ class SimulatedBoard:
         if self.link_path is not None:
             with contextlib.suppress(OSError):
                 self.link_path.unlink()
+        if thread is not None and thread.is_alive():
+            log.warning("the board's thread did not stop in 5 s; its core is left allocated")
+            return
         self.board.close()
 
     def __enter__(self) -> SimulatedBoard:
