@@ -69,7 +69,12 @@ def test_onboard_serial_hand_squeezes_reports_and_shows_link_loss(
         assert hand.read().status is HandStatus.OK
         hand.write(100.0, 0)  # never TORQUE in onboard mode
         assert hand.stats()["bad_commands"] == 1
-        _for_board_time(board, 1.5, lambda: (hand.write_setpoint(-120.0), hand.read()))
+
+        def squeeze() -> None:
+            hand.write_setpoint(-120.0)
+            hand.read()
+
+        _for_board_time(board, 1.5, squeeze)
         sample = hand.onboard_sample
         assert board.grip_nmm == pytest.approx(120.0, rel=0.05)
         assert sample.xi_hat_nmm == pytest.approx(-120.0, rel=0.05)
@@ -79,7 +84,7 @@ def test_onboard_serial_hand_squeezes_reports_and_shows_link_loss(
         assert stats["blocks_sent"] == 1
         # A re-tune goes to the board over the link; the grip goes on.
         hand.set_design(hand_design(rho=0.02))
-        _for_board_time(board, 0.5, lambda: (hand.write_setpoint(-120.0), hand.read()))
+        _for_board_time(board, 0.5, squeeze)
         assert hand.stats()["blocks_sent"] == 2
         assert board.grip_nmm == pytest.approx(120.0, rel=0.05)
         # The host's loop stalls (no read, no set point; the link thread keeps the link up):
