@@ -15,10 +15,23 @@ from pathlib import Path
 
 import pytest
 
+from controller.core.feedback import FeedbackParams
+from controller.core.imc import discretise_force_controller
+from controller.design.imc import hand_design
 from controller.devices.serial import Emulator
+from controller.devices.serial.onboard import (
+    LinkLossParams,
+    block_crc,
+    block_frames,
+    onboard_block,
+)
 from controller.devices.serial.protocol import (
     MESSAGE_TYPES,
+    Ack,
+    AckResult,
     Config,
+    CtrlCommit,
+    CtrlData,
     Enable,
     Encoder,
     FaultFlags,
@@ -26,6 +39,13 @@ from controller.devices.serial.protocol import (
     Heartbeat,
     Hello,
     HelloReply,
+    Message,
+    Mode,
+    ModeMsg,
+    MsgType,
+    Setpoint,
+    State,
+    StatusFlags,
     Torque,
     decode_message,
     encode_frame,
@@ -187,3 +207,67 @@ def test_c_session_matches_the_emulator(
     assert max(e.torque_mnmm for e in encoders) == 250_000
     assert any(e.torque_mnmm == -75_500 for e in encoders)
     assert any(e.status & 0x02 for e in encoders)  # the watchdog tripped once
+
+
+def _session_lines(harness: Path, lines: list[str]) -> list[Message]:
+    """Run the harness session on ``lines``; every frame it sent, decoded, in order."""
+    out = _run(harness, "session", ("\n".join(lines) + "\n").encode())
+    frames: list[Message] = []
+    for line in out.splitlines():
+        hexes = line.split()[-1]
+        if hexes != "-":
+            frames.extend(decode_message(f) for f in FrameParser().feed(bytes.fromhex(hexes)))
+    return frames
+
+
+def test_c_session_onboard_mode_rules(harness: Path) -> None:
+    ctrl = discretise_force_controller(hand_design(), 0.001)
+    block = onboard_block(ctrl, FeedbackParams(), LinkLossParams())
+    seq = iter(range(1, 256))
+    lines: list[str] = []
+
+    def rx(msg: Message, t_us: int = 0) -> None:
+        lines.append(f"rx {t_us} 0 {msg.encode(next(seq)).hex()}")  # type: ignore[union-attr]
+
+    rx(Hello(1))
+    rx(ModeMsg(Mode.ONBOARD))  # no design yet: refused
+    rx(Setpoint(-100.0))  # host mode: refused
+    for msg in block_frames(block):
+        rx(msg)
+    rx(CtrlData(250, (1.0, 2.0)))  # past the largest block: refused
+    rx(CtrlCommit(ctrl.n_states, block_crc(block) ^ 0x8000))  # wrong CRC: refused
+    for msg in block_frames(block):  # the bad slice above cancelled nothing committed
+        rx(msg)
+    rx(CtrlCommit(ctrl.n_states, block_crc(block)))
+    rx(ModeMsg(Mode.ONBOARD))
+    rx(Enable(1))
+    rx(Torque(50_000, 1))  # onboard: refused
+    rx(Setpoint(-100.0), 1000)
+    lines.append("tick 1000 0 0")
+    lines.append("tick 2000 100 0")
+    rx(Hello(1), 3000)  # a new session: host mode again, safe
+    lines.append("tick 3000 100 0")
+    frames = _session_lines(harness, lines)
+    acks = [
+        (MsgType(a.acked_type).name, AckResult(a.result).name) for a in frames if isinstance(a, Ack)
+    ]
+    n_data = len(block_frames(block))
+    assert acks == [
+        ("MODE", "REFUSED"),
+        ("SETPOINT", "REFUSED"),
+        *[("CTRL_DATA", "OK")] * n_data,
+        ("CTRL_DATA", "REFUSED"),
+        ("CTRL_COMMIT", "REFUSED"),
+        *[("CTRL_DATA", "OK")] * n_data,
+        ("CTRL_COMMIT", "OK"),
+        ("MODE", "OK"),
+        ("ENABLE", "OK"),
+        ("TORQUE", "REFUSED"),
+    ]
+    states = [f for f in frames if isinstance(f, State)]
+    assert len(states) == 2
+    assert all(s.status & StatusFlags.ONBOARD and s.status & StatusFlags.ENABLED for s in states)
+    assert states[0].alpha_nmm == -100.0 and states[1].counts == 100
+    assert states[1].torque_mnmm != 0  # the controller pushes toward alpha
+    (encoder,) = [f for f in frames if isinstance(f, Encoder)]  # after HELLO: host mode
+    assert encoder.torque_mnmm == 0 and not encoder.status & StatusFlags.ENABLED
