@@ -1,4 +1,5 @@
-"""``SerialHand`` in onboard mode against the simulated board running on its own thread.
+"""``SerialHand`` in onboard mode against the simulated board running on its own thread,
+then the console (``myohand serve``'s ``Console``) on it.
 
 The host driver end to end: the handshake uploads the controller block and selects onboard
 mode, ``write_setpoint`` squeezes, ``onboard_sample`` and ``stats()`` show the hand's estimate
@@ -17,9 +18,11 @@ import pytest
 
 from controller.design.imc import hand_design
 from controller.devices.base import HandStatus
+from controller.devices.emg.slider import SliderEmg
 from controller.devices.serial import SerialHand, SerialHandSettings
 from controller.devices.serial.onboard import LinkLossParams
 from controller.devices.serial.protocol import OnboardPhase
+from controller.runtime.console import Console, ConsoleConfig
 from firmware.sim import SimulatedBoard
 from firmware.sim.board import DEFAULT_ELF, FIRMWARE_DIR
 
@@ -101,3 +104,26 @@ def test_onboard_serial_hand_squeezes_reports_and_shows_link_loss(
         assert board.grip_nmm < 5.0  # released
     finally:
         hand.close()
+
+
+def test_console_in_onboard_mode_grasps_on_the_board(board: SimulatedBoard, tmp_path: Path) -> None:
+    settings = SerialHandSettings(link_timeout_s=0.5, handshake_timeout_s=5.0)
+    hand = SerialHand(f"serial://{tmp_path / 'hand'}?mode=onboard", settings=settings)
+    emg = SliderEmg()
+    console = Console(hand, emg, ConsoleConfig())
+    console.open()
+    try:
+        console.start()
+        emg.set_level(1.0)  # eq. 37: alpha = -150 N·mm
+        _for_board_time(board, 2.0, lambda: None)
+        assert board.grip_nmm == pytest.approx(150.0, abs=0.05 * 150.0)
+        latest = console.ring.latest()
+        assert latest is not None
+        _, row = latest
+        assert row["alpha_nmm"] == -150.0
+        assert row["xi_hat_nmm"] == pytest.approx(-150.0, abs=0.05 * 150.0)  # the board's
+        stats = hand.stats()
+        assert stats["bad_commands"] == 0  # the loop never wrote a torque
+        assert stats["onboard_phase"] == "track" and not console.supervisor.tripped
+    finally:
+        console.stop()
