@@ -29,7 +29,7 @@ SIM_LIBS := -lsimavr -lelf
 
 avr: myohand.hex
 
-myohand.elf: main_avr.c $(SRC) protocol.h hand_logic.h Makefile
+myohand.elf: main_avr.c $(SRC) $(wildcard *.h) Makefile
 	$(CC_AVR) $(CFLAGS_COMMON) $(CFLAGS_AVR) -mmcu=$(MCU) -DF_CPU=$(F_CPU) -o $@ main_avr.c $(SRC)
 
 myohand.hex: myohand.elf

@@ -53,18 +53,25 @@ def running_board(firmware_elf: Path, tmp_path: Path) -> Iterator[SimulatedBoard
 
 
 def test_the_board_never_runs_ahead_of_the_wall_clock_and_reports_its_lag(
-    running_board: SimulatedBoard,
+    firmware_elf: Path,
 ) -> None:
-    t0_board = running_board.board_time_s
-    t0 = time.monotonic()
-    time.sleep(1.0)
-    board_s = running_board.board_time_s - t0_board
-    wall_s = time.monotonic() - t0
-    stats = running_board.stats()
-    assert board_s <= wall_s + running_board.slice_s  # never faster than real time
+    board = SimulatedBoard(firmware_elf, FREE)
+    try:
+        t0 = time.monotonic()
+        board.start()  # the board's clock is anchored here, at board time 0
+        samples = []
+        for _ in range(100):  # 1 s
+            time.sleep(0.01)
+            samples.append((board.board_time_s, time.monotonic() - t0))
+        stats = board.stats()
+    finally:
+        board.stop()
+    # A slice's time is counted when it has run, then the board sleeps until the wall clock
+    # catches up: never more than one slice ahead of it, at any moment.
+    assert all(b <= w + board.slice_s for b, w in samples)
+    board_s, wall_s = samples[-1]
     # Whatever it fell behind is accounted for: slipped, or the current lag (< max_lag_s).
-    behind_s = wall_s - board_s
-    assert behind_s <= stats["slipped_s"] + running_board.max_lag_s + 0.05
+    assert wall_s - board_s <= stats["slipped_s"] + board.max_lag_s + 0.05
     assert stats["slices"] > 0 and 0.0 <= stats["lag_mean_s"] <= stats["lag_max_s"]
     assert board_s > 0.5 * wall_s  # and it keeps up on this machine (2 cores, shared)
 
