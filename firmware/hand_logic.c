@@ -34,6 +34,8 @@ void hand_init(hand_state *h, uint32_t counts_per_rev, uint16_t tick_rate_hz, in
     h->rad_per_count = 6.28318530718f / (float)(counts_per_rev ? counts_per_rev : 1u);
     h->dt_s = 1.0f / (float)(tick_rate_hz ? tick_rate_hz : 1u);
     onboard_init(&h->ob);
+    h->ob_u_nmm = 0.0f;
+    h->ob_u_mnmm = 0;
     h->mode = PROTO_MODE_HOST;
     hand_disable(h);
 }
@@ -174,7 +176,11 @@ size_t hand_tick(hand_state *h, uint32_t now_us, int32_t counts, uint8_t faults,
         float limit_nmm = h->enabled ? (float)h->limit_mnmm * 0.001f : 0.0f;
         float u = onboard_step(&h->ob, now_us, (float)counts * h->rad_per_count, limit_nmm,
                                h->dt_s, h->feedback_levels);
-        command = to_mnmm(u);
+        if (u != h->ob_u_nmm) { /* a held torque needs no new conversion */
+            h->ob_u_nmm = u;
+            h->ob_u_mnmm = to_mnmm(u);
+        }
+        command = h->ob_u_mnmm;
         if (h->ob.phase == ONBOARD_OFF && h->enabled) {
             /* the ramp to release is done and the host is still silent: the watchdog trips */
             h->watchdog_trips++;

@@ -263,7 +263,8 @@ float onboard_step(onboard_state *s, uint32_t now_us, float y_rad, float u_limit
         return 0.0f;
     }
     /* Due when the clock reaches the next step (half a tick early counts: ticks jitter). */
-    uint32_t tick_us = (uint32_t)(dt_s * 1e6f + 0.5f);
+    if (!s->tick_us) s->tick_us = (uint32_t)(dt_s * 1e6f + 0.5f);
+    uint32_t tick_us = s->tick_us;
     uint32_t period_us = tick_us * s->live.ticks_per_step;
     if (s->stepped && (int32_t)(now_us + tick_us / 2u - s->next_step_us) < 0) {
         /* between controller steps: hold the torque (within this tick's limit) */

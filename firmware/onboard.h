@@ -80,6 +80,7 @@ typedef struct {
     uint8_t phase;
     uint32_t hold_ticks; /* controller steps spent in HOLD */
     uint8_t stepped;     /* next_step_us is valid */
+    uint32_t tick_us;    /* dt_s in us, from the first call (no float work between steps) */
     uint32_t next_step_us;
 } onboard_state;
 
