@@ -272,8 +272,9 @@ def test_disable_latches_until_enable(
     hand.disable()
     hand.disable()  # idempotent
     assert hand.read().status is HandStatus.DISABLED
-    assert wait_until(lambda: not emulator.enabled)
-    assert emulator.applied_torque_nmm == 0.0
+    # The emulator turns the driver off when it handles the frame and applies zero at the
+    # end of that tick: wait for both (reading between the two raced).
+    assert wait_until(lambda: not emulator.enabled and emulator.applied_torque_nmm == 0.0)
     for _ in range(20):
         hand.write(80.0, 1)
     assert hand.read().status is HandStatus.DISABLED
