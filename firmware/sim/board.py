@@ -19,10 +19,11 @@ between slices.
    next slice;
 6. the bytes the firmware sent go to the pty.
 
-The simulation is locked to the wall clock: a slice never ends before its time, so the
-firmware never runs faster than real time. When the machine cannot keep up, the board falls
-behind; beyond ``max_lag_s`` it slips (re-anchors its clock, counted in ``stats()``) rather
-than bursting to catch up. ``stats()`` reports the lag.
+The simulation is locked to the wall clock: after each slice it sleeps until the wall clock has
+caught up, so the firmware is never more than one slice ahead of real time. When the machine
+cannot keep up, the board falls behind; beyond ``max_lag_s`` it slips (re-anchors its clock,
+counted in ``stats()``, with its lag) rather than bursting to catch up, and drops the host's
+bytes that arrived in the skipped time.
 """
 
 from __future__ import annotations
@@ -64,6 +65,12 @@ EDGES_PER_REV = 65536
 """The encoder's quadrature edges (A and B) per finger revolution: 512 lines x 4 x 32:1 gear.
 This is the hardware; the firmware may count fewer of them (``ENCODER_COUNTS_PER_REV`` in
 ``main_avr.c``, 2 per line if it decodes the edges of A only)."""
+UART_BYTE_CYCLES = 160
+"""One byte at 1 Mbaud, 8N1 (10 bits), in core cycles."""
+MAX_PENDING_BYTES = 65536
+"""Host bytes held for the UART at most (a second and a half at 1 Mbaud)."""
+SLIP_KEEP_BYTES = 64
+"""Host bytes kept across a slip (a few frames; the rest of the backlog is dropped)."""
 FULL_DUTY_TORQUE_NMM = 600.0
 """Motor torque at 100 % PWM duty, as ``HW_TORQUE_LIMIT_MNMM`` in ``main_avr.c``."""
 
@@ -317,6 +324,7 @@ class SimulatedBoard:
         self._lock = threading.Lock()  # inputs and the pty, set from other threads
         self._pty: _Pty | None = None
         self._pending = b""
+        self._uart_bytes_per_slice = self.slice_cycles // UART_BYTE_CYCLES + 4
         self._over_current = False
         self._limit_switch = False
         self._hang = False
@@ -325,7 +333,14 @@ class SimulatedBoard:
         self.last: PinReport | None = None
         self._history: list[tuple[float, float, float, float, float]] = []
         self._record = False
-        self._stats = {"slices": 0, "slips": 0, "slipped_s": 0.0, "lag_max_s": 0.0}
+        self._stats = {
+            "slices": 0,
+            "slips": 0,
+            "slipped_s": 0.0,
+            "lag_max_s": 0.0,
+            "slip_dropped_bytes": 0,
+            "rx_overflow_bytes": 0,
+        }
         self._lag_sum_s = 0.0
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -454,8 +469,13 @@ class SimulatedBoard:
             pty = self._pty
             if pty is not None:
                 self._pending += pty.read()
+                if len(self._pending) > MAX_PENDING_BYTES:  # a flood: a real UART loses it too
+                    self._stats["rx_overflow_bytes"] += len(self._pending) - MAX_PENDING_BYTES
+                    self._pending = self._pending[-MAX_PENDING_BYTES:]
             if self._pending:
-                n = b.uart_write(self._pending)
+                # No more than the UART can take in this slice: the backlog stays here, where
+                # a slip can drop it (below), not in the shim's queue.
+                n = b.uart_write(self._pending[: self._uart_bytes_per_slice])
                 self._pending = self._pending[n:]
             b.set_inputs(over_current=self._over_current, limit_switch=self._limit_switch)
             if self._hang:
@@ -495,7 +515,24 @@ class SimulatedBoard:
                     self._stats["slips"] += 1
                     self._stats["slipped_s"] += lag_s
                     t0 += lag_s
+                    self._drop_backlog()
             self._stats["slices"] += 1
+
+    def _drop_backlog(self) -> None:
+        """At a slip, the host's bytes that arrived during the skipped wall time never reach
+        the firmware (they would have been received in board time that does not exist): keep
+        the newest ``SLIP_KEEP_BYTES`` (the parser resyncs on them), drop the rest, count it.
+        Without this a board that fell behind would act on ever older commands."""
+        with self._lock:
+            if self._pty is not None:
+                for _ in range(64):  # bounded: the pty holds a few KiB
+                    data = self._pty.read()
+                    if not data:
+                        break
+                    self._pending += data
+            drop = max(len(self._pending) - SLIP_KEEP_BYTES, 0)
+            self._pending = self._pending[drop:]
+        self._stats["slip_dropped_bytes"] += drop
 
     def stats(self) -> dict[str, float]:
         """Slices run, lag behind the wall clock (mean over all slices, max), slips."""

@@ -1,14 +1,15 @@
 """The console against the real firmware: ``myohand serve --hand serial://PTY`` on the board.
 
-The paper's grasp (a sponge, the default object) with the slider and with scripted EMG (a
-realtime trial), run twice on the same scenario: over the simulated board (the firmware ELF
-on simavr) and over the Python emulator (``myohand emulate``'s). The true grip comes from the
-plant behind each (the board's and the emulator's ``SimulatedHand``); the set point map is
-the console's default, ``grip = 100 + 50 E`` N·mm.
+The paper's grasp (a sponge, the default object) with the slider and with scripted EMG (the
+console's ``script:FILE`` source), run twice on the same scenario: over the simulated board
+(the firmware ELF on simavr) and over the Python emulator (``myohand emulate``'s). The true
+grip comes from the plant behind each (the board's, and the emulator's ``SimulatedHand``); the
+set point map is the console's default, ``grip = 100 + 50 E`` N·mm.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -101,7 +102,7 @@ def _wait(cond: Callable[[], bool], timeout_s: float) -> bool:
     while time.monotonic() < deadline:
         if cond():
             return True
-        time.sleep(0.05)
+        time.sleep(0.02)
     return cond()
 
 
@@ -127,7 +128,7 @@ def _hold(serve: _Serve, grip: Callable[[], float], seconds: float, tail_s: floa
 
 
 def _scenario(serve: _Serve, grip: Callable[[], float]) -> list[Segment]:
-    """Release, grasp with the slider at 1.0, then a scripted trial: E = 0.2, then 1.0."""
+    """Release, grasp with the slider at 1.0, then scripted EMG: E = 0.2, then 1.0."""
     assert _wait(serve.healthy, 240.0), serve.log.read_text()[-3000:]  # bounds a failure only
     serve.post("/api/reset")  # a trip while the hand was connecting
     serve.put("/api/emg", json={"level": 1.0})
@@ -136,12 +137,15 @@ def _scenario(serve: _Serve, grip: Callable[[], float]) -> list[Segment]:
     serve.post("/api/grasp")
     slider = Segment("slider E=1.0", _target_grip_nmm(1.0), _target_grip_nmm(1.0))
     slider.grip_nmm = _hold(serve, grip, 2.5)
-    trial = {"duration_s": 5.0, "pace": "realtime",
-             "emg": {"kind": "steps", "steps": [[0.0, 0.2], [2.5, 1.0]]}}  # fmt: skip
-    serve.post("/api/trials", json=trial)
+    # Scripted EMG: the console's script source (steps from the first poll after the switch).
+    script = serve.log.with_suffix(".steps.json")
+    script.write_text(json.dumps({"steps": [[0.0, 0.2], [3.0, 1.0]]}))
+    serve.put("/api/emg/source", json={"url": f"script:{script}"})
     step = _target_grip_nmm(1.0) - _target_grip_nmm(0.2)
-    low = Segment("scripted E=0.2", _target_grip_nmm(0.2), step, _hold(serve, grip, 2.5))
-    high = Segment("scripted E=1.0", _target_grip_nmm(1.0), step, _hold(serve, grip, 2.5))
+    # Each tail ends ~0.3 s before the next step (the script starts at the loop's next poll).
+    low = Segment("scripted E=0.2", _target_grip_nmm(0.2), step, _hold(serve, grip, 2.7))
+    high = Segment("scripted E=1.0", _target_grip_nmm(1.0), step, _hold(serve, grip, 3.0))
+    serve.put("/api/emg/source", json={"url": "slider"})
     return [released, slider, low, high]
 
 
