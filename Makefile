@@ -60,7 +60,7 @@ contracts: deps web
 test: lint typecheck firmware pytest
 	@if [[ -d ../shared/checks ]]; then $(MAKE) --no-print-directory contracts; fi
 
-bench: deps
+bench: deps firmware
 	$(BIN)/python -m bench
 
 soak: deps
