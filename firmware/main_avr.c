@@ -72,10 +72,22 @@ static int uart_getc(void) {
 /* ---- clock and tick ---------------------------------------------------------------------- */
 static volatile uint32_t ms_count;
 static volatile uint8_t tick_pending;
+static volatile uint8_t ticks_unserved; /* ticks since the main loop last served one */
+
+/* More ticks unserved than this and the main loop is hung (or stalled far beyond any tick's
+ * work): the tick interrupt turns the driver off at once, instead of the motor keeping its
+ * last PWM until the AVR watchdog resets the chip 60 ms later. */
+#define MAX_TICKS_UNSERVED 3U
 
 ISR(TIMER1_COMPA_vect) {
     ms_count++;
     tick_pending = 1;
+    if (ticks_unserved < MAX_TICKS_UNSERVED) {
+        ticks_unserved++;
+    } else {
+        PORTB &= (uint8_t)~_BV(PB1); /* driver enable off */
+        OCR2A = 0;
+    }
 }
 
 static uint32_t micros(void) {
@@ -202,6 +214,7 @@ int main(void) {
         }
         if (tick_pending) {
             tick_pending = 0;
+            ticks_unserved = 0;
             int32_t counts;
             int16_t delta;
             ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {

@@ -15,9 +15,10 @@
  *                is bit 0), so the firmware's INT0/INT1 service every edge as on a real encoder;
  *   PC0/PC1      over-current comparator and limit switch (active low) driven from outside.
  * A watchdog reset of the core (its WDT firing with WDE set) is counted, with its cycle.
- * board_hang() parks the program counter on a self-jump in unused flash: the main loop stops
- * (interrupts keep running) without any test hook in the firmware; only the AVR's own watchdog
- * brings the board back.
+ * board_hang() parks the program counter on a self-jump in unused flash with interrupts
+ * enabled: the main loop stops, the interrupts keep running, without any test hook in the
+ * firmware; only the firmware's tick interrupt (driver off after 3 unserved ticks) and the
+ * AVR's own watchdog (reset) act.
  *
  * Nothing here is simavr's code: it is linked against Debian's libsimavr (-lsimavr -lelf).
  */
@@ -28,6 +29,7 @@
 #include <string.h>
 
 #include <simavr/avr_extint.h>
+#include <simavr/sim_core.h>
 #include <simavr/avr_ioport.h>
 #include <simavr/avr_timer.h>
 #include <simavr/avr_uart.h>
@@ -419,6 +421,10 @@ int board_hang(board *b) {
     avr->flash[addr] = 0xFFU; /* rjmp .-2 = 0xCFFF, little endian */
     avr->flash[addr + 1U] = 0xCFU;
     avr->pc = addr;
+    /* The main loop runs with interrupts on: a slice may have ended inside an ISR (I clear,
+     * its RETI never to run), which would hang the interrupts too; a hang of the main loop
+     * keeps them. */
+    avr_sreg_set(avr, S_I, 1);
     return 0;
 }
 

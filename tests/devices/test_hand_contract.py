@@ -1,8 +1,10 @@
-"""One contract for every ``Hand``: the simulated hand, and the serial hand over the emulator.
+"""One contract for every ``Hand``: the simulated hand, the serial hand over the Python
+emulator, and the serial hand over the reference firmware on the simulated board.
 
-Both run the same free plant (no object). The simulated hand moves one tick per ``advance``;
-the serial hand's emulator runs its own 1 kHz clock behind a pseudo-terminal, so the rig
-writes once per millisecond and waits (with a generous bound that only limits a failure).
+All run the same free plant (no object). The simulated hand moves one tick per ``advance``;
+the emulator and the board (``firmware/sim``: the firmware binary in simavr, locked to the
+wall clock) run their own 1 kHz clock behind a pseudo-terminal, so the rig writes once per
+millisecond and waits (with a generous bound that only limits a failure).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from controller.devices.base import Hand, HandReading, HandStatus
 from controller.devices.serial import Emulator, SerialHand
 from controller.devices.simulated import SimulatedHand
 from controller.plant import ContactParams, TruePlantParams
+from firmware.sim.board import DEFAULT_ELF, SimulatedBoard
 
 FREE = TruePlantParams(contact=ContactParams(kind="none"))
 DT_S = 0.001
@@ -25,10 +28,9 @@ DT_S = 0.001
 class Rig:
     """A hand and a way to let time pass: ``advance`` ticks (sim) or wall-clock ms (serial)."""
 
-    def __init__(self, hand: Hand, *, simulated: bool, emulator: Emulator | None = None) -> None:
+    def __init__(self, hand: Hand, *, simulated: bool) -> None:
         self.hand = hand
         self.simulated = simulated
-        self.emulator = emulator
 
     def run(
         self,
@@ -51,7 +53,7 @@ class Rig:
         return until(self.hand.read())
 
 
-@pytest.fixture(params=["sim", "serial"])
+@pytest.fixture(params=["sim", "serial", "board"])
 def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
     if request.param == "sim":
         hand = SimulatedHand(FREE, dt_s=DT_S)
@@ -59,15 +61,19 @@ def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
         yield Rig(hand, simulated=True)
         hand.close()
         return
-    emulator = Emulator(SimulatedHand(FREE, dt_s=DT_S))
-    path = emulator.start()
+    device: Emulator | SimulatedBoard
+    if request.param == "serial":
+        device = Emulator(SimulatedHand(FREE, dt_s=DT_S))
+    else:
+        device = SimulatedBoard(DEFAULT_ELF, FREE)  # make firmware builds the ELF
+    path = device.start()
     serial_hand = SerialHand(f"serial://{path}")
     try:
         serial_hand.open()
-        yield Rig(serial_hand, simulated=False, emulator=emulator)
+        yield Rig(serial_hand, simulated=False)
     finally:
         serial_hand.close()
-        emulator.stop()
+        device.stop()
 
 
 def test_protocol_and_kind(rig: Rig) -> None:

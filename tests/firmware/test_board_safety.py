@@ -113,8 +113,9 @@ def test_the_avr_watchdog_resets_a_hung_main_loop_and_the_board_comes_back_safe(
     reset_after_s = pins.last_reset_s - hang_s
     # The last wdt_reset() was at most a loop iteration before the hang.
     assert WDT_TIMEOUT_S - 0.002 <= reset_after_s <= WDT_TIMEOUT_S + host.board.slice_s
-    # Hung, the driver keeps the last PWM until the reset floats the pins: the hardware
-    # watchdog bounds it, the protocol watchdog (in the main loop) cannot.
+    # Hung, the main loop serves no tick: after 3 unserved ticks the tick interrupt turns the
+    # driver off, long before the reset (the protocol watchdog, in the main loop, cannot).
+    assert pins.last_drive_s - hang_s <= 0.0045
     assert pins.last_drive_s <= pins.last_reset_s + 1e-6
     # After the reset: a fresh firmware (its clock restarted), not enabled, torque ignored.
     assert frames[-1].timestamp_us < 50_000 and not frames[-1].status & StatusFlags.ENABLED
