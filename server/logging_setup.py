@@ -96,6 +96,9 @@ def configure_logging(
         root.removeHandler(old)
     root.addHandler(handler)
     root.setLevel(numeric)
+    # Python warnings (a device library's deprecation notice) become records of this format
+    # too, not stray lines on stderr.
+    logging.captureWarnings(True)
     return handler
 
 

@@ -575,6 +575,8 @@ def _child_main(
         root = logging.getLogger()
         root.addHandler(handler)
         root.setLevel(level)
+    # Python warnings (a device library's deprecation notice) are log records too: one format.
+    logging.captureWarnings(True)
     # The server forwards every event and logs it; the child's bus need not log them twice.
     logging.getLogger("controller.runtime.events").setLevel(logging.ERROR)
     # Ctrl-C reaches the whole process group: the server decides when the loop stops.

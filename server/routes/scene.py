@@ -22,7 +22,7 @@ Endpoints (JSON):
 - ``GET /api/scene/ticket``: ``{"ticket", "expires_s"}``, a single-use ticket the page puts
   in the 3D view's URL (``http://HOST:PORT/?ticket=T``) for the view's gate to trade for a
   session cookie (``server.security.tickets``); needs the token when one is configured
-  (401 otherwise), 503 without a 3D view. Never cached.
+  (401 otherwise), 404 without a 3D view. Never cached.
 
 State changes pass the app's one gate (``server.security``), as every PUT/DELETE does.
 """
@@ -374,7 +374,10 @@ class ViewTicket(BaseModel):
 @router.get(
     "/ticket",
     response_model=ViewTicket,
-    responses={401: {"model": Problem, "description": "the token is missing or wrong"}},
+    responses={
+        401: {"model": Problem, "description": "the token is missing or wrong"},
+        404: {"model": Problem, "description": "the console runs without a 3D view"},
+    },
 )
 def get_ticket(request: Request, response: Response, ctx: ContextDep) -> ViewTicket:
     """A ticket the page trades, in the 3D view's URL, for the view's session cookie.
@@ -395,10 +398,9 @@ def get_ticket(request: Request, response: Response, ctx: ContextDep) -> ViewTic
                 "a 3D-view ticket needs 'Authorization: Bearer <token>'",
                 headers={"WWW-Authenticate": "Bearer"},
             )
-    service = get_service(ctx, "scene")
-    tickets = getattr(service, "tickets", None)
+    tickets = getattr(ctx.services.get("scene"), "tickets", None)
     if tickets is None:
-        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "the 3D view is not running")
+        raise HTTPException(status.HTTP_404_NOT_FOUND, "this console has no 3D view")
     response.headers["Cache-Control"] = "no-store"
     return ViewTicket(ticket=tickets.issue(), expires_s=tickets.ticket_ttl_s)
 

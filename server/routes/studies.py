@@ -298,7 +298,7 @@ def create_study(
 def list_studies(
     service: Studies,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
 ) -> dict[str, Any]:
     """The studies, newest first (without their spec)."""
     studies = service._require()

@@ -232,7 +232,7 @@ def list_trials(
         str | None, Query(alias="status", description=f"exact status: {', '.join(STATUSES)}")
     ] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
 ) -> Any:
     """Trials, newest first: ids, status, progress and the metrics summary."""
     try:

@@ -70,6 +70,14 @@ __all__ = [
     "token_subprotocol",
 ]
 
+ANY_REQUEST_RESPONSES: dict[str, dict[str, str]] = {
+    "401": {"description": "a token is configured and the request did not send it"},
+    "403": {"description": "a browser Origin that is not allowed"},
+    "421": {"description": "the Host header does not name this console"},
+    "431": {"description": "request headers too large or too many"},
+}
+"""Answers :class:`SecurityMiddleware` may give to any request (reads included)."""
+
 SECURITY_RESPONSES: dict[str, dict[str, str]] = {
     "400": {"description": "the body could not be parsed, or its JSON is nested too deep"},
     "401": {"description": "a token is configured and the request did not send it"},
@@ -84,7 +92,8 @@ SECURITY_RESPONSES: dict[str, dict[str, str]] = {
 
 
 def document_security_responses(app: FastAPI) -> None:
-    """Add :data:`SECURITY_RESPONSES` to every state-changing operation of ``app.openapi()``."""
+    """Add :data:`SECURITY_RESPONSES` to every state-changing operation of ``app.openapi()``,
+    :data:`ANY_REQUEST_RESPONSES` to every other."""
     original = app.openapi
 
     def openapi() -> dict[str, Any]:
@@ -93,10 +102,13 @@ def document_security_responses(app: FastAPI) -> None:
         schema = original()
         for item in schema.get("paths", {}).values():
             for method, operation in item.items():
-                if method.upper() in SAFE_METHODS or not isinstance(operation, dict):
+                if not isinstance(operation, dict):
                     continue
                 responses = operation.setdefault("responses", {})
-                for code, spec in SECURITY_RESPONSES.items():
+                gate = (
+                    ANY_REQUEST_RESPONSES if method.upper() in SAFE_METHODS else SECURITY_RESPONSES
+                )
+                for code, spec in gate.items():
                     responses.setdefault(code, dict(spec))
         app.openapi_schema = schema
         return schema

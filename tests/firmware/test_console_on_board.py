@@ -59,6 +59,7 @@ class _Serve:
             s.bind(("127.0.0.1", 0))
             self.port = int(s.getsockname()[1])
         self.base = f"http://127.0.0.1:{self.port}"
+        self.data_dir = data_dir
         env = {k: v for k, v in os.environ.items() if k != "MYOHAND_TOKEN"}
         argv = [str(MYOHAND), "serve", "--port", str(self.port), "--viser-port", "0",
                 "--data-dir", str(data_dir), "--hand", f"serial://{device}",
@@ -158,9 +159,11 @@ def _scenario_once(serve: _Serve, grip: Callable[[], float]) -> list[Segment]:
     slider = Segment("slider E=1.0", _target_grip_nmm(1.0), _target_grip_nmm(1.0))
     slider.grip_nmm = _hold(serve, grip, 2.5)
     # Scripted EMG: the console's script source (steps from the first poll after the switch).
-    script = serve.log.with_suffix(".steps.json")
+    # (a file in the console's EMG script folder, <data-dir>/scripts: the API opens no other)
+    script = serve.data_dir / "scripts" / "steps.json"
+    script.parent.mkdir(parents=True, exist_ok=True)
     script.write_text(json.dumps({"steps": [[0.0, 0.2], [3.0, 1.0]]}))
-    serve.put("/api/emg/source", json={"url": f"script:{script}"})
+    serve.put("/api/emg/source", json={"url": "script:steps.json"})
     step = _target_grip_nmm(1.0) - _target_grip_nmm(0.2)
     # Each tail ends ~0.3 s before the next step (the script starts at the loop's next poll).
     low = Segment("scripted E=0.2", _target_grip_nmm(0.2), step, _hold(serve, grip, 2.7))

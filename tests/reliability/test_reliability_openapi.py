@@ -108,8 +108,13 @@ hit; each must get a documented 2xx/4xx, never a 5xx."""
 
 def test_edge_values_inside_the_documented_ranges(live_server: Any) -> None:
     base = live_server.base
-    # The fuzz may have left a lease behind (POST /api/operator/lease is fuzzed too).
-    lease = httpx.post(f"{base}/api/operator/takeover", json={"client_id": "edge-test"})
+    # The fuzz may have left a lease behind (POST /api/operator/lease is fuzzed too): it
+    # cannot be taken (no token: no administrator), it expires.
+    deadline = time.monotonic() + 60.0
+    lease = httpx.post(f"{base}/api/operator/lease", json={"client_id": "edge-test"})
+    while lease.status_code == 409 and time.monotonic() < deadline:
+        time.sleep(0.5)
+        lease = httpx.post(f"{base}/api/operator/lease", json={"client_id": "edge-test"})
     headers = {"X-Myohand-Lease": lease.json()["lease_id"]}
     answers = []
     for method, path, body in EDGE_REQUESTS:

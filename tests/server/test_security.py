@@ -621,7 +621,8 @@ def test_openapi_documents_the_refusals_of_state_changes() -> None:
     schema = app.openapi()
     put = schema["paths"]["/api/emg"]["put"]["responses"]
     assert {"400", "401", "403", "409", "413", "421", "429", "431"} <= set(put)
-    assert "429" not in schema["paths"]["/api/state"]["get"]["responses"]
+    get = schema["paths"]["/api/state"]["get"]["responses"]
+    assert "429" not in get and {"401", "403", "421", "431"} <= set(get)  # reads meet the gate too
     assert {"/api/operator/lease", "/api/operator/handover"} <= set(schema["paths"])
 
 

@@ -202,7 +202,9 @@ def test_record_replay_download(server: str, browser: Browser, tmp_path: Path) -
         expect(page.locator("#chart-mode")).to_have_text("live")
 
         # A fast trial posted through the API shows up in the page's list without a reload.
-        r = httpx.post(f"{server}/api/trials", json=_fast_document(), timeout=10.0)
+        # (as the page's operator: the page took the free lease when it loaded)
+        lease = {"X-Myohand-Lease": page.evaluate("sessionStorage.getItem('myohand.lease')")}
+        r = httpx.post(f"{server}/api/trials", json=_fast_document(), headers=lease, timeout=10.0)
         assert r.status_code == 201, r.text
         fast_id = str(r.json()["id"])
         assert r.headers["location"] == f"/api/trials/{fast_id}"
@@ -224,7 +226,7 @@ def test_record_replay_download(server: str, browser: Browser, tmp_path: Path) -
             "pace": "realtime",
             "emg": {"kind": "steps", "steps": [[0.0, 0.5]]},
         }
-        r = httpx.post(f"{server}/api/trials", json=realtime, timeout=10.0)
+        r = httpx.post(f"{server}/api/trials", json=realtime, headers=lease, timeout=10.0)
         assert r.status_code == 201, r.text
         rt_id = str(r.json()["id"])
         rt_row = _row(page, rt_id)
