@@ -79,6 +79,8 @@ def test_dns_rebinding_reaches_no_route(console: Console, name: str) -> None:
             ("POST", "/api/reset", None),
             ("PUT", "/api/controller", {"epsilon": 0.004, "rho": 0.015}),
             ("POST", "/api/operator/takeover", {"client_id": "evil"}),
+            ("GET", "/api/studies", None),
+            ("POST", "/api/studies", {"grid": {"epsilon": [0.004]}, "duration_s": 1.0}),
             ("GET", "/", None),
         ):
             r = httpx.request(method, console.base + path, json=body, headers=evil)
@@ -103,6 +105,8 @@ def test_cross_origin_websocket_and_requests_are_refused(console: Console) -> No
         assert r.status_code == 403 and r.json()["code"] == "origin"
         r = httpx.get(console.base + "/api/state", headers={"Origin": origin})
         assert r.status_code == 403
+        r = httpx.post(console.base + "/api/studies", json={}, headers={"Origin": origin})
+        assert r.status_code == 403 and r.json()["code"] == "origin"
     assert _handshake(console.port, host, f"http://127.0.0.1:{console.port}") == 101
 
 
