@@ -7,8 +7,8 @@ starts, in order, the viser scene on 127.0.0.1 at a browser-blocked port
 token is configured, view sessions from tickets), then the feeder; it stops them in
 reverse and frees both ports.
 
-The view's tickets (``GET /api/scene/ticket``) come from :attr:`SceneService.tickets`: the
-``Security`` object's ``view_tickets`` when it has one, else the service's own store.
+The view's tickets (``GET /api/scene/ticket``) come from :attr:`SceneService.tickets`, the
+app's ``Security.view_tickets``.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from typing import Any
 
 from server.deps import AppContext
 from server.routes import scene as scene_routes
+from server.security import Security, SecurityPolicy
 from server.security.hosts import HostPolicy
 from server.security.tickets import ViewTickets
 
@@ -45,21 +46,6 @@ def make_scene(ctx: AppContext) -> SceneService | None:
     return SceneService(scene_mod, gate_mod, ctx)
 
 
-def host_policy(ctx: AppContext) -> HostPolicy:
-    """The console's :class:`HostPolicy` (``ctx.security.hosts``), or one built from the
-    settings the same way when the app has no ``Security``."""
-    hosts = getattr(ctx.security, "hosts", None)
-    if isinstance(hosts, HostPolicy):
-        return hosts
-    settings = ctx.settings
-    return HostPolicy.build(
-        bind_host=settings.host,
-        ports=(settings.port, settings.viser_port),
-        allowed_hosts=getattr(settings, "allowed_hosts", ()) or (),
-        allowed_origins=getattr(settings, "allowed_origins", ()) or (),
-    )
-
-
 class SceneService:
     """``HandScene`` + ``ViewGate`` + ``SceneFeeder``; the feeder reads the app's
     ``SceneSource`` (live ring or replayed trial, ``server.routes.scene``)."""
@@ -69,13 +55,15 @@ class SceneService:
         settings = ctx.settings
         self._gate_mod = gate_mod
         self._settings = settings
-        self._security = ctx.security
+        # The app's gate (create_app always installs one); an app assembled without it gets
+        # the same policy from the settings, so the view is never less guarded than the API.
+        security = ctx.security or Security(SecurityPolicy.from_settings(settings))
+        self._security = security
         self.scene = scene_mod.HandScene(
             INTERNAL_HOST, None, full_scale_grip_nmm=console.config.feedback.full_scale_nmm
         )
-        tickets = getattr(ctx.security, "view_tickets", None)
-        self.tickets: ViewTickets = tickets if isinstance(tickets, ViewTickets) else ViewTickets()
-        self.hosts = host_policy(ctx)
+        self.tickets: ViewTickets = security.view_tickets
+        self.hosts: HostPolicy = security.hosts
         extra = tuple(o for o in self.hosts.extra_origins if o != "*")
         self.frame_ancestors = tuple(
             dict.fromkeys((*self.hosts.origins_for_port(settings.port), *extra))
@@ -91,13 +79,8 @@ class SceneService:
         self.feeder = scene_mod.SceneFeeder(self.scene, source.latest, source.object_info)
 
     def token_required(self) -> bool:
-        """Whether the view needs a session: a token is configured (fails closed: the
-        settings' token counts when the app's ``Security`` says nothing)."""
-        policy = getattr(self._security, "policy", None)
-        required = getattr(policy, "token_required", None)
-        if isinstance(required, bool):
-            return required or bool(self._settings.token)
-        return bool(self._settings.token)
+        """Whether the view needs a session: the console has a token."""
+        return self._security.policy.token_required
 
     def start(self) -> None:
         self.scene.start()
