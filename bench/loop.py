@@ -129,11 +129,13 @@ def bare_loop(
     return late, int(result["overruns"])
 
 
-def _phase(loop: Any, seconds: float) -> tuple[np.ndarray, int]:
-    overruns0 = loop.overruns
+def _phase(console: Any, seconds: float) -> tuple[np.ndarray, int]:
+    """Lateness of the ticks of the next ``seconds`` and the overruns among them (a
+    ``ConsolePort``, either mode)."""
+    overruns0 = console.loop_stats()["overruns"]
     time.sleep(seconds)
     window = int(seconds * RATE_HZ)
-    return loop.recent_lateness_s()[-window:], loop.overruns - overruns0
+    return console.recent_lateness_s()[-window:], console.loop_stats()["overruns"] - overruns0
 
 
 def _rt_allowed() -> bool:
@@ -185,9 +187,8 @@ def _server_phases(prefix: str, rt_priority: int, mode: str) -> list[tuple[str, 
             time.sleep(0.05)
         try:
             console = app.state.ctx.console
-            loop = console.loop
             time.sleep(1.0)  # warm-up
-            late, overruns = _phase(loop, PHASE_S)
+            late, overruns = _phase(console, PHASE_S)
             out += [
                 (f"{prefix}idle_lateness_p99_ms", _p(late, 99) * 1e3),
                 (f"{prefix}idle_overruns", overruns),
@@ -205,7 +206,6 @@ def _loaded_phase(
     console: Any, name: str, n_clients: int, port: int, viser_port: int
 ) -> list[tuple[str, object]]:
     """``n_clients`` websocket clients and a viser client in another process, one phase."""
-    loop = console.loop
     client = subprocess.Popen(
         [
             sys.executable,
@@ -226,7 +226,7 @@ def _loaded_phase(
     time.sleep(2.0)  # clients connected and streaming
     cpu0 = time.process_time()
     trips0 = console.safety().get("watchdog_trips", 0)
-    late, overruns = _phase(loop, PHASE_S)
+    late, overruns = _phase(console, PHASE_S)
     watchdog_trips = console.safety().get("watchdog_trips", 0) - trips0
     server_cpu = (time.process_time() - cpu0) / PHASE_S
     children0 = resource.getrusage(resource.RUSAGE_CHILDREN)

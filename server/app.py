@@ -1,9 +1,10 @@
 """The FastAPI application factory: ``create_app(settings)`` assembles, the lifespan runs.
 
 The app is a list of :class:`Component` s — a router and/or a service with a lifecycle.
-The lifespan builds the :class:`~controller.runtime.console.Console` (hand, the EMG manager,
-control loop), starts each service in order, then opens the devices and starts the loop;
-shutdown stops the services in reverse, then the loop and the devices.
+The lifespan builds the console (:mod:`server.consoles`: a
+:class:`~controller.runtime.port.ConsolePort` with hand, the EMG manager and control loop),
+starts each service in order, then opens the devices and starts the loop; shutdown stops the
+services in reverse, then the loop and the devices.
 Adding a feature is one line in :data:`COMPONENTS` (or the ``components`` argument)::
 
     Component("trials", trials.router, service=trials.make_service)
@@ -38,21 +39,9 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
-from controller.core.feedback import FeedbackParams
-from controller.core.setpoint import SetpointParams
-from controller.devices.emg.manager import EmgManager
-from controller.plant.contact import ContactParams
-from controller.plant.true_plant import TruePlantParams
-from controller.runtime.console import Console, ConsoleConfig
-from controller.runtime.factory import make_hand
-from controller.runtime.process import (
-    LoopProcessError,
-    ProcessConsole,
-    build_process_console,
-    plan_loop_cpu,
-)
-from controller.runtime.supervisor import SafetyLimits
+from controller.runtime.process import LoopProcessError, plan_loop_cpu
 from server import ws
+from server.consoles import ConsoleFactory, select_console_factory
 from server.deps import AppContext, jsonable
 from server.metrics import install_metrics
 from server.routes import commands, controller, emg, health, state, studies, trials
@@ -66,7 +55,6 @@ logger = logging.getLogger(__name__)
 
 WEB_DIST = web_dist()
 
-ConsoleFactory = Callable[[Settings], Console | ProcessConsole]
 ServiceFactory = Callable[[AppContext], Any]
 
 
@@ -104,62 +92,6 @@ COMPONENTS: tuple[Component, ...] = (
     Component("scene_source", scene_routes.router, service=scene_routes.make_source),
     Component("scene", service=make_scene),
 )
-
-
-def console_config(settings: Settings) -> ConsoleConfig:
-    """The console's configuration from the server settings."""
-    return ConsoleConfig(
-        rate_hz=settings.rate_hz,
-        spin_s=settings.spin_s,
-        epsilon=settings.epsilon,
-        rho=settings.rho,
-        setpoint=SetpointParams(
-            gain_nmm=settings.setpoint_gain_nmm,
-            offset_nmm=settings.setpoint_offset_nmm,
-            mode=settings.setpoint_mode,
-        ),
-        feedback=FeedbackParams(),
-        limits=SafetyLimits(
-            torque_limit_nmm=settings.torque_limit_nmm,
-            grip_limit_nmm=settings.grip_limit_nmm,
-            grip_trip_nmm=settings.grip_trip_nmm,
-            theta_min_rad=settings.theta_min_rad,
-            theta_max_rad=settings.theta_max_rad,
-            joint_margin_rad=settings.joint_margin_rad,
-            alpha_slew_nmm_per_s=settings.alpha_slew_nmm_per_s,
-            watchdog_s=settings.watchdog_s,
-            emg_timeout_s=settings.emg_timeout_s,
-            emg_stale_action=settings.emg_stale_action,
-        ),
-        ring_capacity=settings.ring_capacity,
-        rt_priority=settings.loop_rt_priority,
-    )
-
-
-def build_console(settings: Settings) -> Console:
-    """Hand, EMG source and loop from the settings (devices built, not opened)."""
-    plant = TruePlantParams(
-        theta_min_rad=settings.theta_min_rad,
-        theta_max_rad=settings.theta_max_rad,
-        contact=ContactParams(
-            kind=settings.object_kind,
-            contact_rad=settings.object_contact_rad,
-            stiffness_nmm_per_rad=settings.object_stiffness_nmm_per_rad,
-            damping_nmms_per_rad=settings.object_damping_nmms_per_rad,
-        ),
-    )
-    hand = make_hand(settings.hand, plant=plant, seed=settings.seed, dt_s=settings.dt_s)
-    # The manager is the loop's EMG source and switches the device behind it at run time
-    # (PUT /api/emg/source); its slider is what PUT /api/emg sets.
-    emg_source = EmgManager(url=settings.emg)
-    return Console(hand, emg_source, console_config(settings), plant=plant)
-
-
-def select_console_factory(settings: Settings) -> ConsoleFactory:
-    """The console for ``settings``: the loop in its own process (the default,
-    :func:`controller.runtime.process.build_process_console`) or, with
-    ``loop_process=False``, as a thread of the server (:func:`build_console`)."""
-    return build_process_console if settings.loop_process else build_console
 
 
 async def _maybe_await(result: Any) -> None:
@@ -208,13 +140,11 @@ def create_app(
         # the event loop can hold it (CPython's default is 5 ms, five ticks).
         sys.setswitchinterval(settings.gil_switch_interval_s)
         ctx = AppContext(settings=settings, console=console, security=app.state.security)
-        # The EMG service: the manager itself, or its proxy when the loop runs in its own
-        # process. A console without one (a test's fake) makes the EMG routes answer 503.
-        manager = getattr(console, "emg_manager", None)
-        events = getattr(console, "events", None)
-        if events is not None:
-            # Count every safety trip from the start, not from the first scrape of /metrics.
-            app.state.metrics_collector.trips.attach(events)
+        # The EMG service: the manager itself, or its remote face when the loop runs in its
+        # own process; a console with a fixed source has none (the EMG routes answer 503).
+        manager = console.emg_manager
+        # Count every safety trip from the start, not from the first scrape of /metrics.
+        app.state.metrics_collector.trips.attach(console.events)
         started: list[tuple[str, Any]] = []
         try:
             # Services first, then the devices and the loop together: starting a service

@@ -1,5 +1,5 @@
 """The ``myohand`` command line: ``serve``, ``design``, ``simulate``, ``trial``, ``sweep``,
-``emulate``.
+``emulate``, ``config``.
 
 Exit codes: 0 success, 1 a run that failed, 2 bad input (with a message naming the field).
 """
@@ -21,6 +21,7 @@ COMMANDS = {
     "trial": "trial",
     "sweep": "sweep",
     "emulate": "emulate",
+    "config": "config",
 }
 
 

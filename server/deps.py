@@ -20,8 +20,7 @@ from typing import Annotated, Any
 from fastapi import Depends, HTTPException, Request, WebSocket, status
 from pydantic import BaseModel
 
-from controller.runtime.console import Console
-from controller.runtime.process import ProcessConsole
+from controller.runtime.port import ConsolePort
 from server.settings import Settings
 
 
@@ -31,8 +30,8 @@ class AppContext:
     app's gate (``server.security.Security``, ``None`` in an app assembled without it)."""
 
     settings: Settings
-    console: Console | ProcessConsole
-    """The loop as a thread of the server, or in its own process (the same public surface)."""
+    console: ConsolePort
+    """The loop as a thread of the server, or in its own process (the one console type)."""
     services: dict[str, Any] = field(default_factory=dict)
     security: Any = None
 
@@ -44,7 +43,7 @@ def get_context(request: Request) -> AppContext:
     return ctx
 
 
-def get_console(ctx: Annotated[AppContext, Depends(get_context)]) -> Console | ProcessConsole:
+def get_console(ctx: Annotated[AppContext, Depends(get_context)]) -> ConsolePort:
     return ctx.console
 
 
@@ -132,5 +131,5 @@ def jsonable(value: Any) -> Any:
     return value
 
 
-ConsoleDep = Annotated[Console, Depends(get_console)]
+ConsoleDep = Annotated[ConsolePort, Depends(get_console)]
 ContextDep = Annotated[AppContext, Depends(get_context)]

@@ -170,9 +170,9 @@ class ConsoleCollector(Collector):
     # ------------------------------------------------------------------ console
     def _console_metrics(self, ctx: Any) -> Iterator[Metric]:
         console = ctx.console
-        if not self.trips.attached and getattr(console, "events", None) is not None:
+        if not self.trips.attached:
             self.trips.attach(console.events)
-        yield from _loop_metrics(console.loop.stats())
+        yield from _loop_metrics(console.loop_stats())
         safety = console.safety()
         yield from _safety_metrics(safety, self.trips.snapshot())
         yield from _hand_metrics(console.hand_info())

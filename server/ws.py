@@ -57,8 +57,7 @@ from pydantic import BaseModel, ConfigDict, Field, Strict, TypeAdapter, Validati
 from starlette.websockets import WebSocketState
 
 from controller.devices.emg.slider import MAX_LEVEL
-from controller.runtime.console import Console, NotSupported
-from controller.runtime.process import ProcessConsole
+from controller.runtime.port import ConsolePort, NotSupported
 from server.deps import AppContext, jsonable, websocket_context
 from server.security import WS_SUBPROTOCOL
 from server.security.limits import MAX_JSON_DEPTH, json_depth
@@ -200,7 +199,7 @@ class TelemetryHub:
 
     Parameters
     ----------
-    console : Console or ProcessConsole
+    console : ConsolePort
         Source of samples, status and events.
     frame_hz, status_hz : float
         Rates of samples and status frames, Hz.
@@ -213,7 +212,7 @@ class TelemetryHub:
 
     def __init__(
         self,
-        console: Console | ProcessConsole,
+        console: ConsolePort,
         *,
         frame_hz: float,
         status_hz: float,

@@ -1,6 +1,12 @@
-"""The two device protocols every backend implements, and the readings they return.
+"""The device protocols every backend implements, and the readings they return.
 
-``Hand``: a motor with an encoder (and, in simulation, the true reflection torque).
+``Hand``: a motor with an encoder (and, in simulation, the true reflection torque) — only
+what real hardware has. A simulated hand steps its own physics inside ``read`` (as
+ros2_control's mock hardware does), so the loop drives every hand the same way.
+``SimulationControls``: what only a simulated hand has (its object and physics); the console
+asks for it explicitly and answers ``NotSupported`` (HTTP 409) without it.
+``OnboardController``: a hand that runs the Fig. 2 controller itself (the serial hand in
+onboard mode, docs/serial-protocol.md); the loop sends it the set point.
 ``EmgSource``: a normalised EMG level ``E`` with its age and rate, for the set point.
 
 Methods marked *hot path* run on the control thread at the loop rate and must not block
@@ -12,7 +18,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
+
+if TYPE_CHECKING:
+    from controller.design.types import ImcDesign
+    from controller.devices.serial.session import OnboardSample
+    from controller.plant.contact import ContactParams
+    from controller.plant.true_plant import TruePlantParams
 
 
 class HandStatus(StrEnum):
@@ -49,7 +61,7 @@ class Hand(Protocol):
     def close(self) -> None: ...
 
     def read(self) -> HandReading:
-        """Latest encoder reading (hot path)."""
+        """Latest encoder reading (hot path; called once per tick, before ``write``)."""
         ...
 
     def write(self, torque_nmm: float, feedback_level: int) -> None:
@@ -64,12 +76,47 @@ class Hand(Protocol):
         """Leave the safe state: later writes apply torque again (after an explicit reset)."""
         ...
 
-    def advance(self, dt_s: float) -> None:
-        """Advance simulated physics by one tick; a no-op on hardware (hot path)."""
-        ...
-
     def stats(self) -> dict[str, object]:
         """Link statistics for ``/api/health`` (any thread)."""
+        ...
+
+
+@runtime_checkable
+class SimulationControls(Protocol):
+    """The simulated hand's object and physics (any thread; applied at the next tick)."""
+
+    @property
+    def params(self) -> TruePlantParams:
+        """The physics in force."""
+        ...
+
+    def set_params(self, params: TruePlantParams) -> None:
+        """Swap in new physics (model mismatch, object, imperfections)."""
+        ...
+
+    def set_object(self, contact: ContactParams) -> None:
+        """Swap in a new object, keeping the rest of the physics."""
+        ...
+
+
+@runtime_checkable
+class OnboardController(Protocol):
+    """A hand that runs the controller itself; ``onboard`` says whether it does now."""
+
+    @property
+    def onboard(self) -> bool: ...
+
+    @property
+    def onboard_sample(self) -> OnboardSample:
+        """The hand's newest ``xi_hat``, torque and feedback level (hot path)."""
+        ...
+
+    def write_setpoint(self, alpha_nmm: float) -> None:
+        """Send the set point ``alpha`` (hot path, instead of ``write``)."""
+        ...
+
+    def set_design(self, design: ImcDesign) -> None:
+        """Send a (re)started design; the hand swaps it in bumplessly at its own tick."""
         ...
 
 

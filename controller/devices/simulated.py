@@ -1,10 +1,13 @@
 """The simulated hand: the true-plant kernel of :mod:`controller.plant.true_plant` behind the
-``Hand`` protocol, for the live console and for tests.
+``Hand`` protocol (and ``SimulationControls``), for the live console and for tests.
 
-Each :meth:`SimulatedHand.advance` steps the physics by exactly one fixed tick ``dt_s`` with the
-last written torque held, whatever the wall-clock jitter of the caller, so a run is
-deterministic per tick. :meth:`set_object` and :meth:`set_params` may be called from any
-thread; the change is swapped in atomically at the start of the next ``advance``.
+It steps itself, as ros2_control's mock hardware does: each :meth:`SimulatedHand.read`
+completes the tick in progress — the physics steps by exactly one fixed tick ``dt_s`` with the
+torque last written (zero while disabled) — and then reads the sensor; the first read after
+construction reads the initial state. The loop reads once per tick, so a run is deterministic
+per tick whatever the wall-clock jitter. :meth:`peek` reads without stepping (tests, tools).
+:meth:`set_object` and :meth:`set_params` may be called from any thread; the change is swapped
+in atomically at the start of the next step.
 """
 
 from __future__ import annotations
@@ -79,9 +82,10 @@ class SimulatedHand:
         self._feedback_level = 0
         self._enabled = True
         self._open = False
+        self.seed = seed
         self._ticks = 0
         self._writes = 0
-        self._dt_mismatch = 0
+        self._started = False
         theta0 = min(max(0.0, self._params.theta_min_rad), self._params.theta_max_rad)
         plant_reset(self._p, self._s, self._rng, theta0)
 
@@ -105,7 +109,15 @@ class SimulatedHand:
 
     # hot path ----------------------------------------------------------------------------
     def read(self) -> HandReading:
-        """The measured angle (delay, noise, quantisation applied) and the true reflection."""
+        """Complete the tick in progress (:meth:`step`; not on the first read), then the
+        measured angle (delay, noise, quantisation applied) and the true reflection."""
+        if self._started:
+            self.step()
+        self._started = True
+        return self.peek()
+
+    def peek(self) -> HandReading:
+        """The reading :meth:`read` last returned (after any :meth:`step`), without stepping."""
         status = HandStatus.OK if self._enabled else HandStatus.DISABLED
         return HandReading(
             theta_rad=float(self._s[S_MEAS]), xi_true_nmm=float(self._s[S_XI]), status=status
@@ -130,14 +142,10 @@ class SimulatedHand:
         """Leave the safe state: later writes apply torque again."""
         self._enabled = True
 
-    def advance(self, dt_s: float) -> None:
-        """Step the physics by exactly one tick of :attr:`dt_s` with the last torque held.
-
-        ``dt_s`` is the caller's measured period; the physics ignores it (determinism) and
-        only counts how often it differs from the fixed tick by more than half a tick.
-        """
-        if abs(dt_s - self.dt_s) > 0.5 * self.dt_s:
-            self._dt_mismatch += 1
+    def step(self) -> None:
+        """Step the physics by exactly one tick of :attr:`dt_s` with the last torque held
+        (zero while disabled); :meth:`read` calls it. A pending object or physics change is
+        swapped in first."""
         pending = self._pending
         if pending is not None:
             with self._lock:
@@ -195,7 +203,6 @@ class SimulatedHand:
             "feedback_level": self._feedback_level,
             "theta_true_rad": float(self._s[S_THETA]),
             "object": self._params.contact.kind,
-            "dt_mismatch": self._dt_mismatch,
         }
 
     @property

@@ -1,10 +1,11 @@
 """The running console: hand, EMG source, control loop, telemetry, supervisor, as one unit.
 
-:class:`Console` is what the server (and a script) drives: it builds the loop from a
-:class:`ConsoleConfig`, starts and stops it with its helper threads, and turns operator
-requests into loop commands. Every request is validated *before* it reaches the loop, so a bad
-one raises here (``ValueError``, ``DesignError``, :class:`NotSupported`) and the loop keeps
-running with what it had.
+:class:`Console` implements :class:`~controller.runtime.port.ConsolePort` with the loop as a
+thread of the caller (``controller.runtime.process`` runs this very class in a child process
+for the server). It builds the loop from a :class:`ConsoleConfig`, starts and stops it with its
+helper threads, and turns operator requests into loop commands. Every request is validated
+*before* it reaches the loop, so a bad one raises here (``ValueError``, ``DesignError``,
+:class:`NotSupported`) and the loop keeps running with what it had.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from controller.core.feedback import FeedbackMap, FeedbackParams
 from controller.core.imc import discretise_force_controller
@@ -41,18 +43,17 @@ from controller.runtime.mailbox import (
     SetPlant,
     SwapController,
 )
+from controller.runtime.port import NotSupported
 from controller.runtime.supervisor import LoopWatchdog, SafetyLimits, SafetySupervisor
 from controller.runtime.telemetry import DEFAULT_CAPACITY, TelemetryRing
 from controller.sim.samples import SAMPLE_COLUMNS
+
+__all__ = ["COMMAND_TIMEOUT_S", "Console", "ConsoleConfig", "NotSupported", "build_controller"]
 
 logger = logging.getLogger(__name__)
 
 COMMAND_TIMEOUT_S = 1.0
 """How long a request waits for the loop to apply its command."""
-
-
-class NotSupported(RuntimeError):
-    """The request does not apply to this console (e.g. a plant change on a serial hand)."""
 
 
 @dataclass(frozen=True)
@@ -166,7 +167,7 @@ class Console:
         self.config = ConsoleConfig() if config is None else config
         self.hand = hand
         self.emg = emg
-        self.plant = plant if plant is not None else TruePlantParams()
+        self._plant = plant if plant is not None else TruePlantParams()
         self.events = EventBus()
         self.supervisor = SafetySupervisor(self.config.limits, self.events)
         self.watchdog = LoopWatchdog(self.supervisor, self._watchdog_disable, clock=clock)
@@ -239,11 +240,10 @@ class Console:
         self.hand.disable()
 
     # ------------------------------------------------------------------ commands
-    def _post(self, command: Command, wait: bool) -> Command:
+    def _post(self, command: Command, wait: bool) -> None:
         self.mailbox.post(command)
         if wait and self.loop.running and not command.wait(COMMAND_TIMEOUT_S):
             raise TimeoutError(f"the control loop did not apply {type(command).__name__}")
-        return command
 
     @property
     def emg_settable(self) -> bool:
@@ -263,33 +263,53 @@ class Console:
             )
         setter(level)
 
-    def release(self, wait: bool = False) -> Command:
-        """Open the hand (set point to the release level) until a grasp or a fresh contraction."""
-        return self._post(Release(), wait)
+    def emg_level(self) -> float | None:
+        """The slider's level while it is the source, else the newest sample's ``E``;
+        ``None`` before the first tick."""
+        for source in (self.emg, getattr(self.emg, "slider", None)):
+            level = getattr(source, "level", None)
+            if self.emg_settable and isinstance(level, int | float):
+                return float(level)
+        latest = self.ring.latest()
+        return None if latest is None else float(latest[1]["emg"])
 
-    def grasp(self, wait: bool = False) -> Command:
+    @property
+    def released(self) -> bool:
+        """Whether the hand is held open by a release."""
+        return bool(self.loop.setpoint.released)
+
+    def release(self, wait: bool = False) -> None:
+        """Open the hand (set point to the release level) until a grasp or a fresh contraction."""
+        self._post(Release(), wait)
+
+    def grasp(self, wait: bool = False) -> None:
         """End a release: the set point follows the EMG level again."""
-        return self._post(Grasp(), wait)
+        self._post(Grasp(), wait)
 
     def estop(self, cause: str = "operator") -> None:
         """Latch the emergency stop now (the next tick writes zero torque and disables the hand)."""
         self.supervisor.estop(cause)
 
-    def reset(self, wait: bool = True) -> Command:
+    def reset(self, wait: bool = True) -> None:
         """Clear latched trips; the controller restarts bumplessly from zero torque."""
-        return self._post(Reset(), wait)
+        self._post(Reset(), wait)
+
+    @property
+    def plant(self) -> TruePlantParams:
+        """The simulated hand's physics as last set (the configured ones on hardware)."""
+        return self._plant
 
     @property
     def simulated(self) -> bool:
-        return getattr(self.hand, "kind", None) == "sim"
+        """Whether the hand has simulation controls (its object and physics can change)."""
+        return self.loop.simulation is not None
 
-    def set_object(self, contact: ContactParams, wait: bool = True) -> Command:
+    def set_object(self, contact: ContactParams, wait: bool = True) -> None:
         """Put another object in the simulated hand (``NotSupported`` on hardware)."""
         if not self.simulated:
             raise NotSupported("the object can only be changed on the simulated hand")
-        cmd = self._post(SetObject(contact=contact), wait)
-        self.plant = dataclasses.replace(self.plant, contact=contact)
-        return cmd
+        self._post(SetObject(contact=contact), wait)
+        self._plant = dataclasses.replace(self._plant, contact=contact)
 
     def set_plant(self, k_scale: float, c_scale: float, wait: bool = True) -> TruePlantParams:
         """Change the simulated hand's true spring and damping (model mismatch)."""
@@ -297,7 +317,7 @@ class Console:
             raise NotSupported("model mismatch can only be set on the simulated hand")
         params = dataclasses.replace(self.plant, k_scale=k_scale, c_scale=c_scale)
         self._post(SetPlant(params=params), wait)
-        self.plant = params
+        self._plant = params
         return params
 
     def redesign(self, epsilon: float, rho: float, wait: bool = True) -> dict:
@@ -330,16 +350,52 @@ class Console:
         """
         design = self.loop.active.design
         return {
-            "loop": self.loop.stats(),
+            "loop": self.loop_stats(),
             "safety": self.safety(),
-            "released": self.loop.setpoint.released,
+            "released": self.released,
             "controller": {"epsilon": design.epsilon, "rho": design.rho},
             "emg_settable": self.emg_settable,
             "simulated": self.simulated,
         }
 
+    def loop_stats(self) -> dict[str, Any]:
+        """:meth:`ControlLoop.stats`: running, ticks, overruns, lateness, rate, ``t_s``."""
+        return self.loop.stats()
+
+    def recent_lateness_s(self) -> NDArray[np.float64]:
+        """Lateness of the loop's last ticks, oldest first, s (benchmarks)."""
+        return self.loop.recent_lateness_s()
+
     def safety(self) -> dict[str, Any]:
         return {**self.supervisor.state(), "watchdog_trips": self.watchdog.trips}
+
+    def snapshot(self) -> dict[str, Any]:
+        """What a trial records about the console: devices, seed, object (simulated hand),
+        design report, set point and feedback parameters, and the status calls' answers."""
+        out: dict[str, Any] = {
+            "rate_hz": float(self.config.rate_hz),
+            "hand_kind": getattr(self.hand, "kind", None),
+            "emg_kind": getattr(self.emg, "kind", None),
+            "seed": getattr(self.hand, "seed", None),
+        }
+        calls = (
+            ("hand", self.hand_info),
+            ("emg", self.emg_info),
+            ("controller", self.controller_info),
+            ("safety", self.safety),
+        )
+        for key, call in calls:
+            try:
+                out[key] = call()
+            except Exception:
+                logger.exception("snapshot: %s() failed", key)
+        if self.simulated:
+            out["plant"] = dataclasses.asdict(self.plant)
+            out["object"] = dataclasses.asdict(self.plant.contact)
+        out["design"] = dict(self._report)
+        out["setpoint"] = dataclasses.asdict(self.loop.setpoint.params)
+        out["feedback"] = dataclasses.asdict(self.loop.feedback.params)
+        return out
 
     def controller_info(self) -> dict[str, Any]:
         design = self.loop.active.design

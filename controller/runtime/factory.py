@@ -3,12 +3,16 @@
 ``sim`` is the simulated hand (``controller.devices.simulated``); ``serial://DEVICE`` (a path
 or a pyserial URL such as ``serial://loop://``) is the serial hand
 (``controller.devices.serial``). EMG URLs go to ``controller.devices.emg.factory``.
+:class:`ConsoleSpec` and :func:`console_from_spec` build a whole console from such URLs.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 from controller.devices.base import EmgSource, Hand
 from controller.plant.true_plant import TruePlantParams
+from controller.runtime.console import Console, ConsoleConfig
 
 
 def make_hand(
@@ -57,3 +61,35 @@ def make_emg(url: str) -> EmgSource:
     from controller.devices.emg.factory import make_emg_source
 
     return make_emg_source(url)
+
+
+@dataclass(frozen=True)
+class ConsoleSpec:
+    """A console described by device URLs (scripts and tests; the server uses its settings).
+
+    Parameters
+    ----------
+    hand : str
+        ``"sim"`` or ``"serial://DEVICE"`` (:func:`make_hand`).
+    emg : str
+        EMG source URL (``"slider"``, ...).
+    config : ConsoleConfig
+        Rates, design, set point, limits.
+    plant : TruePlantParams
+        The simulated hand's physics.
+    seed : int
+        Seed of the simulated hand's noise.
+    """
+
+    hand: str = "sim"
+    emg: str = "slider"
+    config: ConsoleConfig = field(default_factory=ConsoleConfig)
+    plant: TruePlantParams = field(default_factory=TruePlantParams)
+    seed: int = 0
+
+
+def console_from_spec(spec: ConsoleSpec) -> Console:
+    """The console a :class:`ConsoleSpec` describes (devices built, not opened); a factory
+    for :class:`controller.runtime.process.ProcessConsole` as well."""
+    hand = make_hand(spec.hand, plant=spec.plant, seed=spec.seed, dt_s=spec.config.dt_s)
+    return Console(hand, make_emg(spec.emg), spec.config, plant=spec.plant)

@@ -13,11 +13,13 @@ clock and ``spin_s=0``.
 
 Per tick: drain the mailbox -> ``hand.read()`` -> sensor check -> EMG poll (EMG watchdog) ->
 set point (target limits) -> controller step (``force_step``) -> supervisor (torque bounds,
-trips) -> ``hand.write`` (or ``hand.disable`` while tripped) -> ``hand.advance(dt)`` -> ring
-append -> watchdog heartbeat. With a hand in onboard mode (``hand.onboard``, the serial hand
-with ``?mode=onboard``) the hand runs the controller: the loop sends ``alpha``
+trips) -> ``hand.write`` (or ``hand.disable`` while tripped) -> ring append -> watchdog
+heartbeat. A simulated hand steps its physics inside ``read`` (the tick the previous ``write``
+began). With an :class:`~controller.devices.base.OnboardController` hand in onboard mode (the
+serial hand with ``?mode=onboard``) the hand runs the controller: the loop sends ``alpha``
 (``hand.write_setpoint``), takes ``xi_hat`` and the torque from ``hand.onboard_sample``, and
-sends each (re)started design with ``hand.set_design``.
+sends each (re)started design with ``hand.set_design``. Object and physics changes go to a
+hand with :class:`~controller.devices.base.SimulationControls`; without them they are refused.
 
 A bad angle (non-finite, or beyond the joint limits by more than ``sensor_margin_rad``) trips
 ``sensor`` and the controller step is skipped that tick (zero torque, the estimate held), so
@@ -55,7 +57,13 @@ from controller.core.setpoint import (
     setpoint_step,
 )
 from controller.design.types import DesignError, ImcDesign
-from controller.devices.base import EmgSource, Hand, HandStatus
+from controller.devices.base import (
+    EmgSource,
+    Hand,
+    HandStatus,
+    OnboardController,
+    SimulationControls,
+)
 from controller.plant.true_plant import (
     TruePlantParams,
     new_plant_state,
@@ -321,7 +329,13 @@ class ControlLoop:
 
         # Onboard mode (docs/serial-protocol.md): the hand runs the controller; the loop sends
         # the set point and reads the hand's estimate instead of stepping its own.
-        self._onboard = getattr(hand, "onboard", False) is True
+        self._onboard: OnboardController | None = (
+            hand if isinstance(hand, OnboardController) and hand.onboard else None
+        )
+        self.simulation: SimulationControls | None = (
+            hand if isinstance(hand, SimulationControls) else None
+        )
+        """The hand's simulation controls, ``None`` on hardware."""
         self._row = np.full(len(ring.columns), math.nan)
         try:
             self._ix = tuple(
@@ -459,7 +473,7 @@ class ControlLoop:
         start, lateness = self.pacer.wait()
         measured = start - self._last_start_s if self._last_start_s is not None else 0.0
         self._last_start_s = start
-        self.step_once(start, measured if measured > 0.0 else self.dt_s)
+        self.step_once(start)
         self._timing.record(lateness, measured, self._clock() - start)
 
     @property
@@ -468,12 +482,11 @@ class ControlLoop:
         return self.pacer.overruns
 
     # ------------------------------------------------------------------ one tick
-    def step_once(self, now_s: float | None = None, period_s: float | None = None) -> None:
+    def step_once(self, now_s: float | None = None) -> None:
         """One control tick (hot path: control thread; allocates no arrays on the normal path).
 
-        ``now_s`` is the clock's time of the tick, used for EMG ages; ``period_s`` the measured
-        period, passed to ``hand.advance`` (a simulated hand still steps one fixed tick). The
-        sample time is ``ticks * dt_s``.
+        ``now_s`` is the clock's time of the tick, used for EMG ages. The sample time is
+        ``ticks * dt_s`` (a simulated hand steps one fixed tick per read).
         """
         now = self._clock() if now_s is None else now_s
         dt = self.dt_s
@@ -517,12 +530,12 @@ class ControlLoop:
                 # bumplessly from zero torque.
                 self._pending_restart = (self._active, 0.0)
         onboard = self._onboard
-        if sensor_ok and onboard:
+        if sensor_ok and onboard is not None:
             # The controller runs on the hand (onboard mode): it gets alpha below and reports
             # its estimate and torque; the supervisor still trips on them (grip, bounds).
             if self._pending_restart is not None:
                 self._complete_restart(theta, alpha)
-            sample = self.hand.onboard_sample  # type: ignore[attr-defined]
+            sample = onboard.onboard_sample
             u, xi_hat = sample.torque_nmm, sample.xi_hat_nmm
             if not math.isfinite(xi_hat):
                 xi_hat = self.last_xi_hat_nmm
@@ -547,13 +560,12 @@ class ControlLoop:
                 self.hand.disable()
                 self._disabled = True
             u = 0.0
-        elif onboard:
-            self.hand.write_setpoint(alpha)  # type: ignore[attr-defined]
+        elif onboard is not None:
+            onboard.write_setpoint(alpha)
             self._disabled = False
         else:
             self.hand.write(u, step)
             self._disabled = False
-        self.hand.advance(dt if period_s is None else period_s)
 
         row, ix = self._row, self._ix
         row[ix[0]] = t_s
@@ -580,9 +592,7 @@ class ControlLoop:
                 self.supervisor.estop(command.cause)
             elif isinstance(command, Reset):
                 if self.supervisor.reset():
-                    enable = getattr(self.hand, "enable", None)
-                    if callable(enable):
-                        enable()
+                    self.hand.enable()
                     self._disabled = False
                     # Restart from zero torque with the estimate the observer kept honest.
                     self._restart(self._active, u_nmm=0.0)
@@ -593,9 +603,9 @@ class ControlLoop:
             elif isinstance(command, SwapController):
                 self._restart(command.active, u_nmm=self.last_u_nmm)
             elif isinstance(command, SetObject):
-                _call(self.hand, "set_object", command.contact)
+                self._simulation_controls().set_object(command.contact)
             elif isinstance(command, SetPlant):
-                _call(self.hand, "set_params", command.params)
+                self._simulation_controls().set_params(command.params)
             else:
                 raise TypeError(f"unknown command {type(command).__name__}")
         except Exception as exc:
@@ -603,6 +613,15 @@ class ControlLoop:
             logger.warning("command %s refused: %s", type(command).__name__, exc)
         command.applied_tick = self.ticks
         command.done.set()
+
+    def _simulation_controls(self) -> SimulationControls:
+        # The console refuses these on hardware (NotSupported) before they get here.
+        if self.simulation is None:
+            kind = getattr(self.hand, "kind", type(self.hand).__name__)
+            raise TypeError(
+                f"the {kind} hand has no simulation controls; this needs the simulated hand"
+            )
+        return self.simulation
 
     def _restart(self, active: ActiveController, *, u_nmm: float) -> None:
         """Start ``active`` bumplessly in this tick, once its ``y`` and ``alpha`` are known."""
@@ -633,11 +652,11 @@ class ControlLoop:
         )
 
     def _install(self, active: ActiveController, z: NDArray[np.float64]) -> None:
-        if self._onboard:
+        if self._onboard is not None:
             # The hand runs the controller: send it the design (it swaps bumplessly at its
             # own tick); a refusal keeps the hand on its previous design.
             try:
-                self.hand.set_design(active.design)  # type: ignore[attr-defined]
+                self._onboard.set_design(active.design)
             except Exception as exc:
                 logger.error("onboard controller not sent to the hand: %s", exc)
         self._arrays = active.controller.arrays()
@@ -682,11 +701,3 @@ class ControlLoop:
         }
         out.update(self._timing.summary())
         return out
-
-
-def _call(target: object, method: str, arg: object) -> None:
-    fn = getattr(target, method, None)
-    if fn is None:
-        kind = getattr(target, "kind", type(target).__name__)
-        raise TypeError(f"the {kind} hand has no {method}; this needs the simulated hand")
-    fn(arg)

@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 import controller
+from controller.runtime.port import ConsolePort
 from controller.trials.metrics import (
     all_segment_metrics,
     protocol_segments,
@@ -460,91 +461,37 @@ class FastRunner:
 
 
 class LiveLink:
-    """What a live trial needs from the running console.
+    """What a live trial needs from the running console (a
+    :class:`~controller.runtime.port.ConsolePort`, thread or process): its ring, its rate,
+    the slider (scripted trials set it), its events and its snapshot."""
 
-    ``live`` is a :class:`controller.runtime.console.Console` (what the server has) or a bare
-    :class:`controller.runtime.loop.ControlLoop`. Used: ``ring`` (telemetry), the loop's
-    ``rate_hz``, the EMG source's ``set_level`` (the slider; scripted trials need it), the
-    event bus (``console.events`` or ``loop.supervisor.events``) and, for the snapshot, the
-    design report, plant, hand, EMG and controller information.
-    """
-
-    def __init__(self, live: Any) -> None:
-        self.live = live
-        inner = getattr(live, "loop", None)
-        self.loop = inner if inner is not None and hasattr(inner, "ring") else live
-        self.ring = live.ring
-        self.rate_hz = float(self.loop.rate_hz)
+    def __init__(self, console: ConsolePort) -> None:
+        self.console = console
+        self.ring = console.ring
+        self.rate_hz = float(console.config.rate_hz)
 
     @property
     def emg_settable(self) -> bool:
         """Whether the EMG level can be set (the slider is the active source)."""
-        return callable(getattr(self.loop.emg, "set_level", None))
+        return self.console.emg_settable
 
     def set_emg(self, level: float) -> None:
         """Set the EMG level the loop polls (any thread; the next tick uses it)."""
-        setter = getattr(self.loop.emg, "set_level", None)
-        if not callable(setter):
+        if not self.console.emg_settable:
             raise RuntimeError("the active EMG source cannot be set (it is not the slider)")
-        setter(float(level))
+        self.console.set_emg_level(float(level))
 
     def emg_level(self) -> float | None:
         """The slider's level now (to restore after a scripted trial)."""
-        emg = self.loop.emg
-        for source in (emg, getattr(emg, "slider", None)):
-            level = getattr(source, "level", None)
-            if isinstance(level, int | float) and not isinstance(level, bool):
-                return float(level)
-        latest = self.ring.latest()
-        return None if latest is None else float(latest[1]["emg"])
+        return self.console.emg_level()
 
     def subscribe(self, listener: Callable[[dict[str, Any]], None]) -> Callable[[], None]:
         """Receive safety and runtime events (on the event dispatcher thread)."""
-        events = getattr(self.live, "events", None)
-        if events is None:
-            events = getattr(getattr(self.loop, "supervisor", None), "events", None)
-        subscribe = getattr(events, "subscribe", None)
-        if not callable(subscribe):
-            return lambda: None
-        unsubscribe: Callable[[], None] = subscribe(listener)
-        return unsubscribe
+        return self.console.events.subscribe(listener)
 
     def snapshot(self) -> dict[str, Any]:
         """The live session's parameters: hand, plant, object, design, set point, version."""
-        live, loop = self.live, self.loop
-        hand = getattr(loop, "hand", None)
-        out: dict[str, Any] = {
-            "software_version": controller.__version__,
-            "rate_hz": self.rate_hz,
-            "hand_kind": getattr(hand, "kind", None),
-            "emg_kind": getattr(getattr(loop, "emg", None), "kind", None),
-            "seed": getattr(hand, "seed", None),
-        }
-        for key, method in (("hand", "hand_info"), ("emg", "emg_info"),
-                            ("controller", "controller_info"), ("safety", "safety")):  # fmt: skip
-            fn = getattr(live, method, None)
-            if callable(fn):
-                try:
-                    out[key] = fn()
-                except Exception:
-                    log.exception("snapshot: %s() failed", method)
-        plant = getattr(live, "plant", None)
-        if plant is not None and out["hand_kind"] == "sim":
-            out["plant"] = _asdict_or_none(plant)
-            out["object"] = _asdict_or_none(getattr(plant, "contact", None))
-        report = getattr(live, "design_report", None)
-        if isinstance(report, Mapping):
-            out["design"] = dict(report)
-        else:
-            try:
-                out["design"] = _design_report(loop.active.design)
-            except Exception:
-                log.exception("could not snapshot the live controller design")
-        for attr in ("setpoint", "feedback"):
-            params = getattr(getattr(loop, attr, None), "params", None)
-            if params is not None:
-                out[attr] = _asdict_or_none(params)
-        return json_safe(out)
+        return json_safe({"software_version": controller.__version__, **self.console.snapshot()})
 
 
 class LiveRun:

@@ -1,11 +1,12 @@
 """The trial service behind ``/api/trials`` and ``myohand trial``: create, list, read, export,
 abort, stop, markers, delete.
 
-Lifecycle: ``TrialService(store, loop)`` then :meth:`start` (the writer thread; the fast
+Lifecycle: ``TrialService(store, console)`` then :meth:`start` (the writer thread; the fast
 worker process starts with the first fast trial, or at once with ``warm_fast_worker``) and
 :meth:`stop` (ends live trials as ``interrupted``, writes what is queued, stops the worker if
-one started); both idempotent. ``loop`` is the console's running ``ControlLoop``, or ``None``
-(no live session: realtime trials and recordings are refused).
+one started); both idempotent. ``console`` is the running
+:class:`~controller.runtime.port.ConsolePort`, or ``None`` (no live session: realtime trials
+and recordings are refused).
 
 Errors: :class:`TrialNotFound` (HTTP 404), :class:`TrialConflict` (409: a second live trial,
 no live session, deleting a running trial), ``pydantic.ValidationError`` /
@@ -33,6 +34,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from controller.runtime.port import ConsolePort
 from controller.sim.samples import samples_to_csv_text
 from controller.trials.runner import (
     FastRunner,
@@ -129,7 +131,7 @@ class TrialService:
     ----------
     store : TrialStore
         The open store (the service does not close it).
-    loop : ControlLoop or None
+    console : ConsolePort or None
         The live session, or ``None``.
     fast_mode : {"process", "thread"}
         How fast trials run (see :class:`~controller.trials.runner.FastRunner`).
@@ -146,7 +148,7 @@ class TrialService:
     def __init__(
         self,
         store: TrialStore,
-        loop: Any | None = None,
+        console: ConsolePort | None = None,
         *,
         fast_mode: str = "process",
         flush_interval_s: float = 0.25,
@@ -155,7 +157,7 @@ class TrialService:
     ) -> None:
         self.store = store
         self.limits = limits if limits is not None else TrialLimits()
-        self.loop = loop
+        self.console = console
         self.writer = SampleWriter(store, flush_interval_s=flush_interval_s)
         self.fast = FastRunner(store, mode=fast_mode)
         self.warm_fast_worker = warm_fast_worker
@@ -260,12 +262,7 @@ class TrialService:
 
     def _loop_rate_hz(self) -> float | None:
         """The live loop's rate (as :class:`LiveLink` finds it), ``None`` without a loop."""
-        if self.loop is None:
-            return None
-        inner = getattr(self.loop, "loop", None)
-        loop = inner if inner is not None and hasattr(inner, "ring") else self.loop
-        rate = getattr(loop, "rate_hz", None)
-        return float(rate) if isinstance(rate, int | float) and rate > 0 else None
+        return None if self.console is None else float(self.console.config.rate_hz)
 
     def _check_live_duration(self, field: str, duration_s: float) -> None:
         longest = self.limits.max_recording_s
@@ -333,9 +330,9 @@ class TrialService:
         steps: list[tuple[float, float]] | None,
         duration_s: float | None,
     ) -> TrialRecord:
-        if self.loop is None:
+        if self.console is None:
             raise TrialConflict("no live control loop: realtime trials need `myohand serve`")
-        link = LiveLink(self.loop)
+        link = LiveLink(self.console)
         if steps is not None and not link.emg_settable:
             raise TrialConflict(
                 "a realtime trial sets the EMG level, but the active EMG source is not the "

@@ -14,9 +14,21 @@ import os
 import sys
 from typing import Any
 
-from pydantic import ValidationError
+from server.commands import UsageError, load_settings
 
-from server.commands import UsageError
+SERVE_OPTIONS = (
+    "host",
+    "port",
+    "viser_port",
+    "hand",
+    "emg",
+    "data_dir",
+    "rate_hz",
+    "token",
+    "lsl_outlet",
+    "log_format",
+)
+"""The settings ``myohand serve`` (and ``myohand config``) take as options."""
 
 WS_MAX_SIZE_BYTES = 64 * 1024
 """uvicorn closes a websocket with 1009 on a message beyond this (smaller ones are checked
@@ -29,8 +41,16 @@ def add_parser(sub: Any) -> None:
         "serve",
         help="run the operator console",
         description="Run the operator console: http://HOST:PORT (page and API), viser on "
-        "VISER_PORT, the control loop on its own thread.",
+        "VISER_PORT, the control loop in its own process. Every setting can also come from "
+        "the MYOHAND_* environment; `myohand config` shows them all.",
     )
+    add_setting_options(p)
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.set_defaults(run=run)
+
+
+def add_setting_options(p: argparse.ArgumentParser) -> None:
+    """The options of :data:`SERVE_OPTIONS` (``serve`` and ``config`` share them)."""
     p.add_argument("--host", help="interface to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=int, help="HTTP port (default 8000)")
     p.add_argument("--viser-port", type=int, help="viser 3D view port (default 8080; 0 = off)")
@@ -49,38 +69,16 @@ def add_parser(sub: Any) -> None:
         default=None,
         help="publish grip, target, angle and feedback level as an LSL stream 'myohand'",
     )
-    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument(
         "--log-format", choices=["text", "json"], help="log lines as text (default) or JSON"
     )
-    p.set_defaults(run=run)
 
 
 def settings_from_args(args: argparse.Namespace) -> Any:
     """``Settings`` from the environment with the given options on top (``UsageError`` if bad)."""
     from server.security import BindRefused, check_bind_allowed
-    from server.settings import Settings
 
-    keys = (
-        "host",
-        "port",
-        "viser_port",
-        "hand",
-        "emg",
-        "data_dir",
-        "rate_hz",
-        "token",
-        "lsl_outlet",
-        "log_format",
-    )
-    overrides = {key: getattr(args, key, None) for key in keys}
-    try:
-        settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
-    except ValidationError as exc:
-        problems = "; ".join(
-            f"{'.'.join(str(p) for p in e['loc']) or 'settings'}: {e['msg']}" for e in exc.errors()
-        )
-        raise UsageError(problems) from None
+    settings = load_settings(**{key: getattr(args, key, None) for key in SERVE_OPTIONS})
     try:
         check_bind_allowed(settings.host, settings.token)
     except BindRefused as exc:

@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from server.commands import UsageError
+from server.commands import UsageError, load_settings
 
 
 def _floats(name: str) -> Any:
@@ -206,14 +206,12 @@ def _write(path: str, rows: list[dict[str, Any]]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import os
-
     from controller.trials.study import format_summary, study_points, summarize_rows
     from controller.trials.sweep import format_table, run_points
 
     if not 1 <= args.jobs <= 64:
         raise UsageError("--jobs: must be between 1 and 64")
-    scheduler = args.scheduler or os.environ.get("MYOHAND_STUDY_SCHEDULER") or None
+    scheduler = args.scheduler or load_settings().study_scheduler
     if scheduler is not None and not scheduler.startswith(("tcp://", "tls://", "inproc://")):
         raise UsageError(f"--scheduler: expected tcp://HOST:PORT, got {scheduler!r}")
     base = _base(args)
@@ -260,7 +258,7 @@ def run(args: argparse.Namespace) -> int:
         from controller.trials.store import TrialStore
         from controller.trials.studies import StudyStore
 
-        data_dir = args.data_dir or os.environ.get("MYOHAND_DATA_DIR") or "data"
+        data_dir = args.data_dir or load_settings().data_dir
         with TrialStore(data_dir, recover=False) as store:
             studies = StudyStore(store)
             sid = studies.create(spec, status="running")

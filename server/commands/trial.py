@@ -28,7 +28,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from server.commands import UsageError
+from server.commands import UsageError, load_settings
 
 FINAL = ("done", "aborted", "interrupted", "failed")
 
@@ -79,7 +79,7 @@ def add_parser(sub: Any) -> None:
 
 
 def _data_dir(args: argparse.Namespace) -> Path:
-    return Path(args.data_dir or os.environ.get("MYOHAND_DATA_DIR") or "./data")
+    return Path(args.data_dir) if args.data_dir else Path(load_settings().data_dir)
 
 
 def _open_store(args: argparse.Namespace, *, must_exist: bool) -> Any:
@@ -98,7 +98,7 @@ def _client(args: argparse.Namespace) -> Any:
     import httpx
 
     headers = {}
-    token = args.token or os.environ.get("MYOHAND_TOKEN")
+    token = args.token or load_settings().token
     if token:
         headers["Authorization"] = f"Bearer {token}"
     base = args.server.rstrip("/")

@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, Strict
 
 from controller.devices.emg.slider import MAX_LEVEL
 from controller.plant.contact import ContactParams
-from controller.runtime.console import NotSupported
+from controller.runtime.port import NotSupported
 from server.deps import ConsoleDep, jsonable, problem_responses, unprocessable
 
 router = APIRouter(tags=["commands"], responses=problem_responses(409, 422, 503))
@@ -75,14 +75,14 @@ def put_emg(body: EmgLevel, console: ConsoleDep) -> Response:
 def release(console: ConsoleDep) -> dict[str, Any]:
     """The set point goes to the release level (the hand opens) until a grasp."""
     console.release(wait=True)
-    return {"released": console.loop.setpoint.released}
+    return {"released": console.released}
 
 
 @router.post("/api/grasp", summary="End a release")
 def grasp(console: ConsoleDep) -> dict[str, Any]:
     """The set point follows the EMG level again."""
     console.grasp(wait=True)
-    return {"released": console.loop.setpoint.released}
+    return {"released": console.released}
 
 
 @router.post("/api/estop", summary="Emergency stop (latched)")

@@ -54,7 +54,7 @@ def health(ctx: ContextDep, request: Request) -> JSONResponse:
     show the live hand (torque, angle, EMG level), which is the operator's data.
     """
     console = ctx.console
-    loop = console.loop.stats()
+    loop = console.loop_stats()
     code = 200 if loop["running"] else 503
     security = ctx.security
     if security is not None and not security.token_ok(presented_token(request.headers)):

@@ -197,10 +197,10 @@ def make_service(ctx: Any) -> StudyService:
     settings = ctx.settings
     return StudyService(
         Path(settings.data_dir),
-        getattr(ctx.console, "events", None),
-        jobs=int(getattr(settings, "study_jobs", 1)),
-        scheduler=getattr(settings, "study_scheduler", None),
-        max_runs=int(getattr(settings, "max_study_runs", 100_000)),
+        ctx.console.events,
+        jobs=settings.study_jobs,
+        scheduler=settings.study_scheduler,
+        max_runs=settings.max_study_runs,
     )
 
 

@@ -26,7 +26,7 @@ DT_S = 0.001
 
 
 class Rig:
-    """A hand and a way to let time pass: ``advance`` ticks (sim) or wall-clock ms (serial)."""
+    """A hand and a way to let time pass: one tick per read (sim) or wall-clock ms (serial)."""
 
     def __init__(self, hand: Hand, *, simulated: bool) -> None:
         self.hand = hand
@@ -43,7 +43,6 @@ class Rig:
         for _ in range(max_ticks):
             if torque_nmm is not None:
                 self.hand.write(torque_nmm, 1)
-            self.hand.advance(DT_S)
             if not self.simulated:
                 time.sleep(DT_S)
             if until(self.hand.read()):
@@ -125,7 +124,6 @@ def test_close_is_idempotent_and_read_survives(rig: Rig) -> None:
     reading = rig.hand.read()
     assert reading.status is not HandStatus.OK
     rig.hand.write(10.0, 0)
-    rig.hand.advance(DT_S)
     rig.hand.disable()
     rig.hand.open()
     assert rig.hand.read().status is HandStatus.OK

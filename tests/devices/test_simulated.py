@@ -24,17 +24,20 @@ def test_implements_the_protocol_and_starts_at_rest() -> None:
         assert hand.stats()["ticks"] == 0
 
 
-def test_one_tick_per_advance_whatever_the_measured_period() -> None:
+def test_one_tick_per_read_as_the_loop_reads() -> None:
+    # The loop's pattern: read (completes the tick the last write began), then write.
     a = SimulatedHand(TruePlantParams(contact=ContactParams(kind="none")))
     b = SimulatedHand(TruePlantParams(contact=ContactParams(kind="none")))
-    for k in range(200):
+    assert a.read().theta_rad == 0.0  # the first read: the initial state, no step
+    for _ in range(200):
         a.write(3.0, 0)
+        a.read()
         b.write(3.0, 0)
-        a.advance(0.001)
-        b.advance(0.001 * (1 + 0.9 * np.sin(k)))  # jittery clock
-    assert a.read().theta_rad == b.read().theta_rad
+        b.step()
+    assert a.peek().theta_rad == b.peek().theta_rad
     expected = 3.0 / 6.0 * (1 - np.exp(-6.0 * 0.2 / 27.5))
-    assert a.read().theta_rad == pytest.approx(expected, abs=1e-12)
+    assert a.peek().theta_rad == pytest.approx(expected, abs=1e-12)
+    assert a.stats()["ticks"] == 200
 
 
 def test_torque_is_clipped_and_disable_is_the_safe_state() -> None:
@@ -46,13 +49,13 @@ def test_torque_is_clipped_and_disable_is_the_safe_state() -> None:
     assert hand.torque_nmm == 0.0
     hand.write(50.0, 0)
     hand.disable()
-    assert hand.torque_nmm == 0.0 and hand.read().status == HandStatus.DISABLED
+    assert hand.torque_nmm == 0.0 and hand.peek().status == HandStatus.DISABLED
     hand.write(50.0, 0)
-    hand.advance(0.001)
+    hand.step()
     assert hand.theta_true_rad == 0.0  # disabled: writes do not move the motor
     hand.enable()
     hand.write(50.0, 0)
-    hand.advance(0.001)
+    hand.step()
     assert hand.theta_true_rad > 0.0
     hand.close()
 
@@ -67,7 +70,6 @@ def test_live_loop_reproduces_the_fast_simulator() -> None:
     for k in range(1000):
         u, xi_hat[k] = ctrl.step(hand.read().theta_rad, -150.0)
         hand.write(u, 0)
-        hand.advance(0.001)
     np.testing.assert_array_equal(xi_hat, fast.columns["xi_hat_nmm"])
 
 
@@ -75,25 +77,25 @@ def test_object_and_params_swap_at_the_next_tick_from_another_thread() -> None:
     hand = SimulatedHand(TruePlantParams(contact=ContactParams(kind="none")))
     for _ in range(300):
         hand.write(100.0, 0)
-        hand.advance(0.001)
-    assert hand.read().xi_true_nmm == 0.0  # free, still closing (about 1 rad)
+        hand.step()
+    assert hand.peek().xi_true_nmm == 0.0  # free, still closing (about 1 rad)
     worker = threading.Thread(
         target=hand.set_object, args=(ContactParams(kind="rigid", contact_rad=0.1),)
     )
     worker.start()
     worker.join(timeout=5)
-    assert hand.params.contact.kind == "none"  # not yet: applied at the next advance
-    hand.advance(0.001)
+    assert hand.params.contact.kind == "none"  # not yet: applied at the next step
+    hand.step()
     assert hand.params.contact.kind == "rigid"
     for _ in range(50):
-        hand.advance(0.001)
-    assert hand.read().xi_true_nmm == pytest.approx(-(100.0 - 6.0 * hand.theta_true_rad), rel=1e-6)
+        hand.step()
+    assert hand.peek().xi_true_nmm == pytest.approx(-(100.0 - 6.0 * hand.theta_true_rad), rel=1e-6)
     hand.set_params(
         TruePlantParams(delay_ticks=5, contact=ContactParams(kind="rigid", contact_rad=0.1))
     )
-    hand.advance(0.001)
+    hand.step()
     assert len(hand.delay_line) == 6
-    assert hand.read().theta_rad == pytest.approx(hand.theta_true_rad, abs=1e-6)
+    assert hand.peek().theta_rad == pytest.approx(hand.theta_true_rad, abs=1e-6)
 
 
 def test_bad_arguments_are_refused() -> None:

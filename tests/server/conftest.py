@@ -93,12 +93,11 @@ def wait_for(predicate: Callable[[], bool], timeout_s: float = 10.0) -> bool:
 def make_settings(tmp_path: Path, **overrides: Any) -> Settings:
     """Settings for a test: free port, no 3D view, data under ``tmp_path``, lax watchdog.
 
-    The loop runs as a thread of the server here (``loop_process=False``), so a test can look
-    at the console's objects directly; tests/server/test_process_mode.py runs the default
-    (the loop in its own process) through the same public surface.
+    The console is the default one, the loop in its own process; a test that needs to see
+    the thread-mode console's objects asks for ``loop_process=False`` (both modes meet one
+    contract suite: tests/controller/runtime/test_console_contract.py).
     """
     values: dict[str, Any] = {
-        "loop_process": False,
         "port": free_port(),
         "viser_port": 0,
         "data_dir": tmp_path / "data",

@@ -69,7 +69,7 @@ def test_bad_emg_levels_are_422_and_change_nothing(fresh: LiveServer, content: s
     )
     assert r.status_code == 422, r.text
     assert "detail" in r.json()
-    assert fresh.console.emg.slider.level == 0.4
+    assert fresh.console.emg_level() == 0.4
     assert wait_for(lambda: fresh.ticks() > ticks + 20)
 
 
@@ -185,7 +185,7 @@ def test_a_serial_like_hand_refuses_simulation_changes(server: Any, settings_for
     from controller.devices.base import HandReading
     from controller.devices.emg.slider import SliderEmg
     from controller.runtime.console import Console
-    from server.app import console_config
+    from server.consoles import console_config
 
     class StillHand:
         kind = "serial"
@@ -202,8 +202,6 @@ def test_a_serial_like_hand_refuses_simulation_changes(server: Any, settings_for
         def disable(self) -> None: ...
 
         def enable(self) -> None: ...
-
-        def advance(self, dt_s: float) -> None: ...
 
         def stats(self) -> dict[str, object]:
             return {"link": "fake"}

@@ -30,7 +30,8 @@ def _free_port() -> int:
 
 def test_viser_serves_while_running_and_every_port_is_freed(server: Any, settings_for: Any) -> None:
     viser_port = _free_port()
-    settings = settings_for(viser_port=viser_port)
+    # Thread mode: the loop's own thread is then one of this process's.
+    settings = settings_for(viser_port=viser_port, loop_process=False)
     with server(settings) as srv:
         assert httpx.get(f"http://127.0.0.1:{viser_port}/", timeout=10).status_code == 200
         health = httpx.get(srv.base + "/api/health").json()
@@ -54,11 +55,11 @@ def test_a_component_with_a_service_is_one_line(server: Any, settings_for: Any) 
 
         async def start(self) -> None:
             # Services start before the loop (a slow start must not stall it)...
-            calls.append(f"start, loop running: {self.console.loop.running}")
+            calls.append(f"start, loop running: {self.console.loop_stats()['running']}")
 
         def stop(self) -> None:
             # ...and stop while it still runs.
-            calls.append(f"stop, loop running: {self.console.loop.running}")
+            calls.append(f"stop, loop running: {self.console.loop_stats()['running']}")
 
         def stats(self) -> dict[str, object]:
             return {"alive": True}

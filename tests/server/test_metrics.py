@@ -111,7 +111,7 @@ def test_serial_link_errors_and_emg_dropouts() -> None:
         "frames_rx": 1000,
     }
     console = SimpleNamespace(
-        loop=SimpleNamespace(stats=lambda: {"running": True, "ticks": 5, "overruns": 1}),
+        loop_stats=lambda: {"running": True, "ticks": 5, "overruns": 1},
         safety=lambda: {"tripped": False, "trips": 0, "watchdog_trips": 0},
         hand_info=lambda: serial_stats,
         emg_info=lambda: {"kind": "lsl", "dropouts": 9, "errors": 2},
@@ -144,7 +144,7 @@ def test_a_failing_stats_call_does_not_break_the_scrape(caplog: pytest.LogCaptur
     def broken() -> dict[str, Any]:
         raise RuntimeError("stats exploded")
 
-    console = SimpleNamespace(loop=SimpleNamespace(stats=broken), events=EventBus())
+    console = SimpleNamespace(loop_stats=broken, events=EventBus())
     registry, _ = build_registry(lambda: SimpleNamespace(console=console, services={}))
     with caplog.at_level(logging.ERROR, logger="server.metrics"):
         got = scrape(registry)

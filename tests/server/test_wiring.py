@@ -20,13 +20,12 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from controller.devices.base import Hand
 from controller.devices.emg.manager import EmgManager
-from controller.runtime.process import build_process_console
-from server.app import build_console, create_app, select_console_factory
+from server.app import create_app
 from server.cli import build_parser, main
 from server.commands import UsageError
 from server.commands.serve import settings_from_args
+from server.consoles import build_console, build_process_console, select_console_factory
 from server.settings import Settings
 from tests.server.conftest import wait_for
 
@@ -60,7 +59,9 @@ def wired(settings_for: Any) -> Iterator[tuple[TestClient, TestClient]]:
 def test_the_emg_manager_is_the_loop_source_and_switches_at_run_time(
     server: Any, settings_for: Any
 ) -> None:
-    with server(settings_for()) as srv:
+    # Thread mode, to see the objects themselves (in process mode the manager is in the
+    # loop's process and the routes get its remote face: tests/controller/runtime).
+    with server(settings_for(loop_process=False)) as srv:
         base = srv.base
         console = srv.console
         manager = srv.app.state.emg_manager
@@ -250,18 +251,18 @@ def test_one_gate_for_rest_emg_trials_and_websocket_commands(
         lease = remote.post("/api/operator/lease", json={"client_id": "remote-page"}).json()
         ws.send_json({"type": "lease", "lease_id": lease["lease_id"]})
         ws.send_json({"type": "emg", "level": 0.7})
-        assert wait_for(lambda: console.emg.slider.level == 0.7)
+        assert wait_for(lambda: console.emg_level() == 0.7)
     section = local.get("/api/health").json()["security"]
     assert section["lease_holder"] == "remote-page" and section["token_required"] is False
     with local.websocket_connect("/ws/telemetry") as ws:
         ws.send_json({"type": "release"})  # the lease is held by the remote page
         assert "'remote-page'" in _next(ws, "error")["message"]
         ws.send_json({"type": "estop"})  # stopping is never gated by the lease
-        assert wait_for(lambda: console.supervisor.state()["tripped"] is True)
+        assert wait_for(lambda: console.safety()["tripped"] is True)
     with remote.websocket_connect(f"/ws/telemetry?lease={lease['lease_id']}") as ws:
         ws.send_json({"type": "reset"})
-        assert wait_for(lambda: console.supervisor.state()["tripped"] is False)
-    assert console.emg.slider.level == 0.7
+        assert wait_for(lambda: console.safety()["tripped"] is False)
+    assert console.emg_level() == 0.7
     refusals = local.get("/api/health").json()["security"]["refusals"]
     assert refusals["observer"] == 8 and refusals["lease_held"] == 1
     # The trip was counted from the lifespan on, not from the first scrape.
@@ -358,7 +359,7 @@ def test_health_has_every_section_the_page_and_operators_read(
     assert security["lease_holder"] is None and security["token_required"] is False
     assert "lsl_outlet" not in health
     console = local.app.state.ctx.console  # type: ignore[attr-defined]
-    assert isinstance(console.hand, Hand) and callable(console.hand.enable)
+    assert health["hand"]["kind"] == "sim" and console.hand_info()["kind"] == "sim"
 
 
 # ---------------------------------------------------------------------------- console choice

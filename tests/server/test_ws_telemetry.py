@@ -60,12 +60,12 @@ async def test_keeping_up_client_gets_every_sample_despite_a_stalled_one(live: L
     try:
         async with connect(live.ws_url, max_size=2**24) as ws:
             first = await _next_frame(ws, "samples")
-            ticks0 = live.console.loop.ticks
+            ticks0 = live.console.loop_stats()["ticks"]
             frames = [first]
             t0 = time.monotonic()
             while time.monotonic() - t0 < 5.0:
                 frames.append(await _next_frame(ws, "samples"))
-            ticks1 = live.console.loop.ticks
+            ticks1 = live.console.loop_stats()["ticks"]
             health = httpx.get(live.base + "/api/health").json()
             assert health["clients"] == 2
     finally:
@@ -98,7 +98,7 @@ async def test_emg_command_changes_alpha_in_the_following_frames(fresh: LiveServ
         assert -150.0 in seen
         after = (await _next_frame(ws, "samples"))["alpha_nmm"]
         assert after == [-150.0] * len(after)
-        assert fresh.console.emg.slider.level == 1.0
+        assert fresh.console.emg_level() == 1.0
 
 
 @pytest.mark.parametrize(
@@ -126,7 +126,7 @@ async def test_bad_messages_get_an_error_frame_and_the_socket_stays_open(
 ) -> None:
     fresh.console.set_emg_level(0.2)
     async with connect(fresh.ws_url) as ws:
-        ticks = fresh.console.loop.ticks
+        ticks = fresh.console.loop_stats()["ticks"]
         await ws.send(message)
         error = await _next_frame(ws, "error")
         assert expect in error["message"]
@@ -134,12 +134,12 @@ async def test_bad_messages_get_an_error_frame_and_the_socket_stays_open(
         await _next_frame(ws, "samples")
         await ws.send(json.dumps({"type": "emg", "level": 0.3}))
         deadline = time.monotonic() + 3.0
-        while fresh.console.emg.slider.level != 0.3 and time.monotonic() < deadline:
+        while fresh.console.emg_level() != 0.3 and time.monotonic() < deadline:
             await asyncio.sleep(0.01)
-        assert fresh.console.emg.slider.level == 0.3
-        while fresh.console.loop.ticks <= ticks and time.monotonic() < deadline:
+        assert fresh.console.emg_level() == 0.3
+        while fresh.console.loop_stats()["ticks"] <= ticks and time.monotonic() < deadline:
             await asyncio.sleep(0.01)
-        assert fresh.console.loop.ticks > ticks
+        assert fresh.console.loop_stats()["ticks"] > ticks
 
 
 async def test_binary_and_huge_messages(live: LiveServer) -> None:
@@ -151,7 +151,7 @@ async def test_binary_and_huge_messages(live: LiveServer) -> None:
             for _ in range(1000):
                 await asyncio.wait_for(ws.recv(), 5.0)
         assert info.value.rcvd is not None and info.value.rcvd.code == 1009
-    assert live.console.loop.running
+    assert live.console.loop_stats()["running"]
     assert httpx.get(live.base + "/api/health").json()["status"] == "ok"
 
 
@@ -216,9 +216,9 @@ async def test_the_socket_needs_the_token_when_one_is_set(server: Any, settings_
         async with connect(srv.ws_url + "?token=tok") as ws:  # older clients
             await ws.send(json.dumps({"type": "emg", "level": 1.0}))
             deadline = time.monotonic() + 3.0
-            while srv.console.emg.slider.level != 1.0 and time.monotonic() < deadline:
+            while srv.console.emg_level() != 1.0 and time.monotonic() < deadline:
                 await asyncio.sleep(0.01)
-            assert srv.console.emg.slider.level == 1.0
+            assert srv.console.emg_level() == 1.0
 
 
 async def test_command_flood_is_rate_limited(live: LiveServer) -> None:
@@ -229,7 +229,7 @@ async def test_command_flood_is_rate_limited(live: LiveServer) -> None:
             await ws.send('{"type": "grasp"}')
         error = await _next_frame(ws, "error")
         assert "too many commands" in error["message"]
-    assert live.console.loop.running
+    assert live.console.loop_stats()["running"]
 
 
 # ---------------------------------------------------------------- pure parts of the hub

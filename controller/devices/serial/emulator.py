@@ -2,8 +2,8 @@
 
 Per tick (``1 / rate_hz``): read the host's bytes and act on its frames, run the torque
 watchdog, apply the last torque command (zero when disabled or faulted, clipped to the
-limit), advance the plant one tick, send the ENCODER frame. The plant is any ``Hand``
-(by default :class:`controller.devices.simulated.SimulatedHand`, the same plant and
+limit), advance the plant one tick, send the ENCODER frame. The plant is a
+:class:`controller.devices.simulated.SimulatedHand` (the same plant and
 object models the console simulates).
 
 The byte stream is a pseudo-terminal (``Emulator.open_pty``: the host opens the printed
@@ -32,7 +32,6 @@ from typing import Protocol
 
 import serial
 
-from controller.devices.base import Hand
 from controller.devices.serial.protocol import (
     MESSAGE_TYPES,
     PROTOCOL_VERSION,
@@ -56,6 +55,7 @@ from controller.devices.serial.protocol import (
     torque_from_wire,
     torque_to_wire,
 )
+from controller.devices.simulated import SimulatedHand
 
 log = logging.getLogger(__name__)
 
@@ -178,8 +178,9 @@ class Emulator:
 
     Parameters
     ----------
-    hand : Hand, optional
-        The plant; a default ``SimulatedHand`` (sponge) at the tick rate when omitted.
+    hand : SimulatedHand, optional
+        The plant (stepped one tick per emulated firmware tick); a default one (sponge) at
+        the tick rate when omitted.
     settings : EmulatorSettings, optional
         Firmware parameters.
     port : str, optional
@@ -194,7 +195,7 @@ class Emulator:
 
     def __init__(
         self,
-        hand: Hand | None = None,
+        hand: SimulatedHand | None = None,
         *,
         settings: EmulatorSettings | None = None,
         port: str | None = None,
@@ -206,8 +207,6 @@ class Emulator:
         self.settings = settings or EmulatorSettings()
         self.dt_s = 1.0 / self.settings.tick_rate_hz
         if hand is None:
-            from controller.devices.simulated import SimulatedHand
-
             hand = SimulatedHand(dt_s=self.dt_s)
         self.hand = hand
         self._port_name = port
@@ -379,8 +378,8 @@ class Emulator:
             status |= StatusFlags.ENABLED
         self._applied_mnmm = applied
         self.hand.write(torque_from_wire(applied), self._level if self._enabled else 0)
-        self.hand.advance(self.dt_s)
-        reading = self.hand.read()
+        self.hand.step()  # the physics under the emulated firmware: one tick, this torque
+        reading = self.hand.peek()
         counts = round(reading.theta_rad * self._counts_per_rad)
         self._ticks += 1
         self._counters["ticks"] += 1

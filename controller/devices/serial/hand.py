@@ -304,9 +304,6 @@ class SerialHand:
         if session.state is LinkState.CONNECTED:
             session.request_enable(self._clock())
 
-    def advance(self, dt_s: float) -> None:
-        """No-op: the real hand moves by itself."""
-
     # -- extras ---------------------------------------------------------------------------
 
     @property

@@ -18,8 +18,8 @@ import pytest
 from controller.design.types import DesignError
 from controller.runtime.console import ConsoleConfig, NotSupported
 from controller.runtime.cpuidle import NO_IDLE, CpuIdleHold, qos_path
+from controller.runtime.factory import ConsoleSpec, console_from_spec
 from controller.runtime.process import (
-    ConsoleSpec,
     LoopProcessError,
     ProcessConsole,
     ProcessOptions,
@@ -28,7 +28,7 @@ from controller.runtime.process import (
 from controller.runtime.telemetry import TelemetryRing
 from controller.trials.runner import LiveLink
 
-FACTORY = "controller.runtime.process:console_from_spec"
+FACTORY = console_from_spec
 OPTIONS = ProcessOptions(nice=0, ready_timeout_s=120.0)
 DT_S = 1.0 / 1000.0
 
@@ -97,12 +97,12 @@ def test_the_child_ticks_at_the_loop_rate_into_shared_memory(console: ProcessCon
     assert np.array_equal(seqs, np.arange(start, start + seqs.size))
     # The loop stamps t_s = tick * dt: the ring holds every tick, in order, none skipped.
     np.testing.assert_array_equal(cols["t_s"], seqs * DT_S)
-    stats = console.loop.stats()
+    stats = console.loop_stats()
     assert stats["running"] is True
     assert stats["target_rate_hz"] == 1000.0
     assert stats["ticks"] >= start + seqs.size
     assert stats["process"]["alive"] is True and stats["process"]["pid"] != os.getpid()
-    assert console.loop.rate_hz == 1000.0 and console.config.rate_hz == 1000.0
+    assert console.loop_stats()["target_rate_hz"] == 1000.0 and console.config.rate_hz == 1000.0
     assert console.ring.shared_name is not None
 
 
@@ -112,7 +112,7 @@ def test_emg_level_moves_alpha_in_the_ring(console: ProcessConsole) -> None:
         _wait(partial(_alpha_is, console, alpha), f"alpha {alpha}")
         latest = console.ring.latest()
         assert latest is not None and latest[1]["emg"] == level
-    assert console.loop.emg.level == 0.0
+    assert console.emg_level() == 0.0
     with pytest.raises(ValueError, match="between 0 and 2"):
         console.set_emg_level(5.0)
     _advance(console, 5)  # the refusal did not stop the loop
@@ -162,7 +162,7 @@ def test_design_refusal_raises_design_error_and_keeps_the_controller(
     assert console.design_report == before
     report = console.redesign(0.005, 0.015)
     assert report["epsilon"] == 0.005
-    _wait(lambda: console.loop.active.design.epsilon == 0.005, "the swap")
+    _wait(lambda: console.controller_info()["epsilon"] == 0.005, "the swap")
     assert console.controller_info()["epsilon"] == 0.005
     console.redesign(0.00408, 0.015)
 
@@ -226,13 +226,13 @@ def test_a_dead_child_is_noticed(tmp_path: Path) -> None:
     name = c.ring.shared_name
     try:
         c.start()
-        assert not c.emg_settable and c.loop.emg.set_level is None
+        assert not c.emg_settable
         with pytest.raises(NotSupported, match="script"):
             c.set_emg_level(0.3)
         _advance(c, 20)
         os.kill(c.pid, signal.SIGKILL)
         _wait(lambda: "loop_died" in recorder.causes("trip"), "the loop_died event")
-        stats = c.loop.stats()
+        stats = c.loop_stats()
         assert stats["running"] is False and stats["process"]["alive"] is False
         safety = c.safety()
         assert safety["tripped"] is True and safety["cause"] == "loop_died"

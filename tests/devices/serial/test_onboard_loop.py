@@ -53,9 +53,6 @@ class FakeOnboardHand:
     def enable(self) -> None:
         self.sim.enable()
 
-    def advance(self, dt_s: float) -> None:
-        self.sim.advance(dt_s)
-
     def stats(self) -> dict[str, object]:
         return {"kind": self.kind}
 

@@ -387,7 +387,6 @@ def test_close_is_idempotent_and_reopen_works(
     wait_until: Callable[..., bool],
 ) -> None:
     emulator, hand = running
-    hand.advance(0.001)  # no-op
     hand.close()
     hand.close()
     assert hand.state is LinkState.CLOSED
