@@ -233,7 +233,10 @@ def test_deep_json_oversize_and_header_floods(console: Console) -> None:
         ws.send("[" * 1500 + "]" * 1500)  # under the 4 KiB message cap
         assert "nested deeper" in _recv_json(ws, "error")["message"]
         ws.send(json.dumps({"type": "subscribe", "decimate": 10}))
-        assert _recv_json(ws, "samples")["decimate"] == 10  # the socket is still usable
+        # The socket is still usable: the subscription takes effect (a frame published
+        # before it was applied may still be on its way).
+        frames = [_recv_json(ws, "samples") for _ in range(3)]
+        assert frames[-1]["decimate"] == 10, [f["decimate"] for f in frames]
     assert "Traceback" not in console.log_text()
 
 
