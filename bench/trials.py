@@ -82,7 +82,7 @@ def _cpu_s() -> float:
 
 
 def _worker_start(data_dir: Path) -> Iterator[tuple[str, float]]:
-    from controller.trials.runner import FastRunner
+    from controller.trials.fast_runner import FastRunner
     from controller.trials.service import TrialService
     from controller.trials.store import TrialStore
 

@@ -36,6 +36,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from controller.jsonsafe import json_safe
+
 SETTLED_FRACTION = 0.2
 SETTLING_BAND = 0.05
 MIN_STEP_NMM = 1.0
@@ -75,9 +77,8 @@ class SegmentMetrics:
     grip_est_std_nmm: float
 
     def as_dict(self) -> dict[str, Any]:
-        out = asdict(self)
-        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                for k, v in out.items()}  # fmt: skip
+        out: dict[str, Any] = json_safe(asdict(self))
+        return out
 
 
 def segments_from_steps(steps: Sequence[Sequence[float]], duration_s: float) -> list[Segment]:
@@ -282,6 +283,21 @@ def protocol_segments(
             duration = float(t[-1])
         return segments_from_steps(emg["steps"], duration)
     return segments_from_alpha(columns["t_s"], columns["alpha_nmm"])
+
+
+def compute_metrics(
+    protocol: Mapping[str, Any], columns: Mapping[str, NDArray[np.float64]]
+) -> dict[str, Any]:
+    """Per-segment metrics and the summary of a stored trial's samples (JSON-safe)."""
+    return json_safe(trial_metrics(columns, protocol_segments(protocol, columns)))
+
+
+def compute_summary(
+    protocol: Mapping[str, Any], columns: Mapping[str, NDArray[np.float64]]
+) -> dict[str, Any]:
+    """The trial summary alone: ``compute_metrics(protocol, columns)["summary"]``, without
+    building the per-segment dicts."""
+    return json_safe(summarize(all_segment_metrics(columns, protocol_segments(protocol, columns))))
 
 
 METRIC_TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (

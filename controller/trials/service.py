@@ -34,14 +34,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from controller.sim.samples import samples_to_csv_text
-from controller.trials.runner import (
-    FastRunner,
-    FastRunnerStopped,
-    LiveLink,
-    LiveRun,
-    execute_fast_trial,
-    scenario_snapshot,
-)
+from controller.trials.fast_runner import FastRunner, FastRunnerStopped
+from controller.trials.fast_worker import execute_fast_trial
+from controller.trials.live import LiveLink, LiveRun
+from controller.trials.snapshot import scenario_snapshot
 from controller.trials.store import (
     FINAL_STATUSES,
     STATUSES,
@@ -132,7 +128,7 @@ class TrialService:
     loop : ControlLoop or None
         The live session, or ``None``.
     fast_mode : {"process", "thread"}
-        How fast trials run (see :class:`~controller.trials.runner.FastRunner`).
+        How fast trials run (see :class:`~controller.trials.fast_runner.FastRunner`).
     flush_interval_s : float
         The writer's longest wait before a commit, s.
     warm_fast_worker : bool

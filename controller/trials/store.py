@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import sqlite3
 import threading
 import uuid
@@ -44,6 +43,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from controller.jsonsafe import json_safe
 
 log = logging.getLogger(__name__)
 
@@ -317,21 +318,6 @@ def _loads(text: str | None) -> Any:
 def _dumps(value: Any) -> str | None:
     # allow_nan=False: NaN is not JSON; callers pass None for "not available".
     return None if value is None else json.dumps(value, allow_nan=False, sort_keys=True)
-
-
-def json_safe(value: Any) -> Any:
-    """Replace non-finite floats (and numpy scalars) by JSON-safe values (NaN/inf -> None)."""
-    if isinstance(value, Mapping):
-        return {str(k): json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return json_safe(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 class TrialStore:

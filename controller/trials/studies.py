@@ -26,7 +26,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
-from controller.trials.store import TrialStore, json_safe, new_trial_id, utc_now
+from controller.jsonsafe import json_safe
+from controller.trials.store import TrialStore, new_trial_id, utc_now
 from controller.trials.study import StudySpec, study_points, summarize_rows
 from controller.trials.sweep import (
     PARAM_FIELDS,

@@ -116,7 +116,7 @@ def run_point(index: int, doc: Mapping[str, Any], point: Mapping[str, float]) ->
     comes from this process's cache."""
     from controller.sim.scenario import Scenario
     from controller.sim.simulate import prepare
-    from controller.trials.runner import compute_summary
+    from controller.trials.metrics import compute_summary
 
     t0 = time.perf_counter()
     row: dict[str, Any] = {"run": index, **point}

@@ -372,7 +372,7 @@ def test_a_recording_without_max_duration_stops_at_max_recording_s(
 def test_queued_trials_are_bounded(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import threading
 
-    from controller.trials import runner
+    from controller.trials import fast_runner
 
     release = threading.Event()
 
@@ -380,7 +380,7 @@ def test_queued_trials_are_bounded(tmp_path: Path, monkeypatch: pytest.MonkeyPat
         release.wait(30)
         return 0
 
-    monkeypatch.setattr(runner, "execute_fast_trial", held)
+    monkeypatch.setattr(fast_runner, "execute_fast_trial", held)
     a = _App(tmp_path / "data", None, TrialLimits(max_queued=2))
     client = a.start()
     doc = {"duration_s": 1.0, "pace": "fast"}

@@ -26,7 +26,7 @@ from controller.runtime.process import (
     plan_loop_cpu,
 )
 from controller.runtime.telemetry import TelemetryRing
-from controller.trials.runner import LiveLink
+from controller.trials.live import LiveLink
 
 FACTORY = "controller.runtime.process:console_from_spec"
 OPTIONS = ProcessOptions(nice=0, ready_timeout_s=120.0)

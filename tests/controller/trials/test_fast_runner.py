@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from controller.sim import PRESETS, simulate
-from controller.trials.runner import FastRunner, FastRunnerStopped
+from controller.trials.fast_runner import FastRunner, FastRunnerStopped
 from controller.trials.service import TrialConflict, TrialService
 from controller.trials.store import FINAL_STATUSES, TrialRecord, TrialStore
 
@@ -118,7 +118,7 @@ def test_the_first_trial_starts_one_worker_that_later_trials_reuse(store: TrialS
 def test_a_killed_worker_fails_its_trial_and_is_replaced(
     store: TrialStore, caplog: pytest.LogCaptureFixture
 ) -> None:
-    caplog.set_level(logging.INFO, logger="controller.trials.runner")
+    caplog.set_level(logging.INFO, logger="controller.trials.fast_runner")
     runner = FastRunner(store, mode="process")
     runner.start()
     try:

@@ -8,7 +8,7 @@ import pytest
 
 from controller.sim import PRESETS, simulate
 from controller.trials import sweep
-from controller.trials.runner import compute_metrics
+from controller.trials.metrics import compute_metrics
 from controller.trials.sweep import (
     SUMMARY_FIELDS,
     Cancelled,

@@ -241,7 +241,7 @@ class _StillLink:
 
 
 def test_a_stalled_loop_fails_the_trial(store: TrialStore) -> None:
-    from controller.trials.runner import LiveRun
+    from controller.trials.live import LiveRun
     from controller.trials.writer import SampleWriter
 
     link = _StillLink()
@@ -259,7 +259,7 @@ def test_a_stalled_loop_fails_the_trial(store: TrialStore) -> None:
 
 
 def test_a_ring_overrun_is_recorded_as_a_gap(store: TrialStore) -> None:
-    from controller.trials.runner import LiveRun
+    from controller.trials.live import LiveRun
     from controller.trials.writer import SampleWriter
 
     link = _StillLink(capacity=100)
@@ -282,7 +282,7 @@ def test_a_ring_overrun_is_recorded_as_a_gap(store: TrialStore) -> None:
 
 
 def test_a_queued_fast_trial_aborted_never_runs(store: TrialStore) -> None:
-    from controller.trials.runner import execute_fast_trial
+    from controller.trials.fast_worker import execute_fast_trial
 
     doc = _paper_doc(duration_s=1.0)
     tid = store.create_trial(doc, pace="fast")
