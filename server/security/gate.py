@@ -183,7 +183,7 @@ class Security:
         self.limiter = RateLimiter(policy.commands, clock=clock)
         self.connections = ConnectionLimiter(policy.connections)
         self.view_tickets = ViewTickets()
-        """The 3D view's one-time tickets and sessions (``server.scene_gate``)."""
+        """The 3D view's one-time tickets and sessions (``server.view.gate``)."""
         self.refusals: dict[str, int] = {}
         self._clock = clock
         self._logged_s: dict[str, float] = {}

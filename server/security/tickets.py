@@ -7,7 +7,7 @@ send neither a header nor the token. So (``MYOHAND_TOKEN`` set):
 1. the page asks ``GET /api/scene/ticket`` (with its ``Authorization: Bearer`` header) and
    gets a **ticket**: random, single use, valid :attr:`ViewTickets.ticket_ttl_s` (30 s);
 2. it points the iframe at ``http://HOST:VIEW_PORT/?ticket=T``; the view's gate
-   (:mod:`server.scene_gate`) redeems it (:meth:`ViewTickets.redeem`) for a **view session**
+   (:mod:`server.view.gate`) redeems it (:meth:`ViewTickets.redeem`) for a **view session**
    id, sets it as an ``HttpOnly; SameSite=Strict`` cookie and redirects to ``/``;
 3. every later request of that frame (the page, its websocket handshake) carries the cookie,
    which :meth:`ViewTickets.session_ok` checks (and extends: sessions slide).

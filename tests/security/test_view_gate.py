@@ -1,7 +1,7 @@
 """The 3D view behind the console's gate (issue 11, item 5), against a running ``myohand serve``.
 
 viser listens on 127.0.0.1 at a browser-blocked port; the public 3D-view port is the gate of
-``server.scene_gate``. Each test is a real request: rebinding ``Host`` names → 421 / refused
+``server.view.gate``. Each test is a real request: rebinding ``Host`` names → 421 / refused
 handshake; foreign ``Origin`` → refused; an allowed viewer gets the scene; an oversized
 client message closes the socket (1009); a GUI update or a share-URL request from one viewer
 never reaches viser (another viewer sees nothing, the share handler never runs) — while the
@@ -459,7 +459,7 @@ def test_the_same_messages_straight_to_the_internal_port_show_what_the_gate_stop
 ) -> None:
     """A local program can reach viser's internal port (the documented "local program"
     adversary): there the GUI update does reach other viewers — the gate's filter is what
-    stops it — while the share-URL request still meets the refusal in ``server.scene``."""
+    stops it — while the share-URL request still meets the refusal in ``server.view.scene``."""
     assert served.internal_port in (1719, 1720, 1723, 2049, 3659, 4045, 4190, 5060, 5061, 6000)
     with (
         viewer(served.internal_port, origin=None) as local,

@@ -1,6 +1,6 @@
 """The viser scene: page served and port freed, poses from theta, object squeeze and colour,
 the feeder thread; viser on a browser-blocked port with its share URL refused, and the 3D
-view's gate (``server.scene_gate``) started and stopped around it."""
+view's gate (``server.view.gate``) started and stopped around it."""
 
 from __future__ import annotations
 
@@ -17,16 +17,13 @@ import pytest
 import viser
 from scipy.spatial.transform import Rotation
 
-from server.scene import (
-    BROWSER_BLOCKED_PORTS,
-    HandGeometry,
-    HandScene,
-    SceneFeeder,
-    ScenePortInUseError,
-)
-from server.scene_gate import ViewGate, ViewGateApp, client_message_allowed
 from server.security.hosts import HostPolicy
 from server.security.tickets import ViewTickets
+from server.view.feeder import SceneFeeder
+from server.view.gate import ViewGate, ViewGateApp, client_message_allowed
+from server.view.kinematics import HandGeometry
+from server.view.scene import HandScene
+from server.view.viser_server import BROWSER_BLOCKED_PORTS, ScenePortInUseError
 
 pytestmark = pytest.mark.timeout(60)
 

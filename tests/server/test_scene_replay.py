@@ -18,8 +18,8 @@ from scipy.spatial.transform import Rotation
 
 from controller.sim import read_csv
 from server.app import COMPONENTS, create_app
-from server.routes import scene as scene_routes
 from server.settings import Settings
+from server.view import routes as scene_routes
 
 # A loopback client is the operator while nobody holds the lease (server.security).
 CLIENT = ("127.0.0.1", 50000)
@@ -193,7 +193,7 @@ def test_the_viser_scene_draws_the_replayed_sample(tmp_path: Path) -> None:
         scene = scene_service.scene
         theta = float(csv["theta_rad"][nearest_row(csv, 0.8)])
         q1, _, _ = scene.geometry.joint_angles_rad(theta)
-        # The proximal joint turns by -q1 about y (server/scene.py), scalar-first quaternion.
+        # The proximal joint turns by -q1 about y (server/view/kinematics.py), scalar first.
         x, y, z, w = Rotation.from_euler("y", -q1).as_quat()
         expected = np.array([w, x, y, z])
         # The feeder runs at 40 Hz on its own thread: wait (bounded) for its next frame.

@@ -1,9 +1,9 @@
 """The gate of the 3D view: the public 3D-view port, in front of the internal viser server.
 
 viser has no hook to check ``Host``/``Origin`` on its own listener, so it listens where no
-browser can reach it (127.0.0.1, a Fetch-standard blocked port: ``server.scene``) and this
-small ASGI app, under its own ``uvicorn.Server`` on its own thread and event loop, serves the
-3D-view port (``viser_port``, 8080 by default) instead:
+browser can reach it (127.0.0.1, a Fetch-standard blocked port:
+``server.view.viser_server``) and this small ASGI app, under its own ``uvicorn.Server``
+on its own thread and event loop, serves the 3D-view port (``viser_port``, 8080 by default) instead:
 
 - **Host** and **Origin** are checked with the console's :class:`HostPolicy` (the same list
   as the API's): a wrong ``Host`` is refused with 421 over HTTP, and a wrong ``Host`` or
@@ -54,9 +54,9 @@ from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
-from server.scene import ScenePortInUseError
 from server.security.hosts import HostPolicy
 from server.security.tickets import SESSION_COOKIE, ViewTickets
+from server.view.viser_server import ScenePortInUseError
 
 __all__ = [
     "ALLOWED_CLIENT_MESSAGES",
@@ -465,9 +465,9 @@ async def _redirect(send: Send, headers: list[tuple[bytes, bytes]]) -> None:
 class ViewGate:
     """:class:`ViewGateApp` served on ``host:port`` by uvicorn on its own thread and loop.
 
-    ``start()`` binds the port (raising ``server.scene.ScenePortInUseError`` if taken) and returns
-    once uvicorn serves; ``stop()`` closes the websockets and frees the port. Both are
-    idempotent.
+    ``start()`` binds the port (raising ``server.view.viser_server.ScenePortInUseError`` if
+    taken) and returns once uvicorn serves; ``stop()`` closes the websockets and frees the
+    port. Both are idempotent.
     """
 
     def __init__(self, app: ViewGateApp, host: str, port: int) -> None:
