@@ -78,7 +78,9 @@ def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
 
 def test_protocol_and_kind(rig: Rig) -> None:
     assert isinstance(rig.hand, Hand)
-    assert rig.hand.kind in ("sim", "serial")
+    # A simulated hand says "sim"; the emulator and the firmware's board speak the serial
+    # protocol, so their hand says "serial".
+    assert rig.hand.kind == ("sim" if isinstance(rig.hand, SimulatedHand) else "serial")
     stats = rig.hand.stats()
     assert isinstance(stats, dict)
     assert stats["kind"] == rig.hand.kind

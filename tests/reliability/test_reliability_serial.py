@@ -5,12 +5,16 @@ between them and any split of the stream into reads.
 
 from __future__ import annotations
 
+import binascii
+import struct
+
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from controller.devices.serial.protocol import (
     MAX_FRAME_SIZE,
     MAX_PAYLOAD,
+    SYNC,
     Frame,
     FrameParser,
     ProtocolError,
@@ -52,26 +56,46 @@ def _is_subsequence(needle: list[Frame], haystack: list[Frame]) -> bool:
 
 
 @PROPERTY
-@given(chunks=st.lists(st.binary(max_size=300), max_size=30))
-def test_arbitrary_bytes_never_raise_and_never_grow_the_buffer(chunks: list[bytes]) -> None:
+@given(chunks=st.lists(st.binary(max_size=300), max_size=30), last=FRAME)
+def test_arbitrary_bytes_never_raise_and_never_grow_the_buffer(
+    chunks: list[bytes], last: tuple[int, int, bytes]
+) -> None:
+    # The arbitrary bytes end with one frame built here, after a frame's worth of zeros
+    # (they end any candidate the garbage left waiting): at least that frame comes out.
+    msg_type, seq, payload = last
+    body = bytes((len(payload), msg_type, seq)) + payload
+    chunks = [
+        *chunks,
+        bytes(MAX_FRAME_SIZE),
+        SYNC + body + struct.pack("<H", binascii.crc_hqx(body, 0xFFFF)),
+    ]
     parser = FrameParser()
+    n_frames = frame_bytes = 0
+    frames: list[Frame] = []
     for chunk in chunks:
         frames = parser.feed(chunk)
         assert parser.buffered <= MAX_FRAME_SIZE
         for frame in frames:
-            # Whatever comes out is CRC-valid and re-encodes to itself.
+            # Whatever comes out re-encodes to a frame whose CRC-16/CCITT-FALSE (computed
+            # here, not by the module) covers length, type, sequence and payload.
             assert len(frame.payload) <= MAX_PAYLOAD
-            assert (
-                encode_frame(frame.type, frame.seq, frame.payload)[2:-2]
-                == bytes((len(frame.payload), frame.type, frame.seq)) + frame.payload
-            )
+            body = bytes((len(frame.payload), frame.type, frame.seq)) + frame.payload
+            crc = struct.pack("<H", binascii.crc_hqx(body, 0xFFFF))
+            encoded = encode_frame(frame.type, frame.seq, frame.payload)
+            assert encoded == SYNC + body + crc
+            n_frames += 1
+            frame_bytes += len(encoded)
             try:
                 decode_message(frame)
             except ProtocolError:
                 pass  # a clear refusal; anything else would propagate and fail
+    assert frames[-1:] == [Frame(msg_type, seq, payload)]
     stats = parser.stats()
-    assert all(v >= 0 for v in stats.values())
-    assert stats["frames"] >= 0
+    # Every byte fed is in a frame, counted as dropped, or still buffered.
+    assert stats["frames"] == n_frames
+    assert frame_bytes + stats["dropped_bytes"] + parser.buffered == sum(map(len, chunks))
+    assert stats["crc_errors"] + stats["length_errors"] <= stats["dropped_bytes"]
+    assert stats["resyncs"] <= stats["dropped_bytes"]
 
 
 @PROPERTY
