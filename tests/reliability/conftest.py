@@ -7,7 +7,6 @@ from __future__ import annotations
 import importlib.util
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -18,6 +17,8 @@ from typing import Any
 
 import httpx
 import pytest
+
+from bench._serve import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 SERVE = Path(__file__).resolve().parent / "serve_app.py"
@@ -36,12 +37,6 @@ def build_console_app() -> Callable[..., Any]:
     """``serve_app.build_app(data_dir, **settings)``: the console app with the gate and metrics."""
     build: Callable[..., Any] = _serve_app().build_app
     return build
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass

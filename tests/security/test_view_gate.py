@@ -33,6 +33,7 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from server.security.tickets import ViewTickets
+from tests.viser_wire import camera_message
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "web"))
 
@@ -98,24 +99,6 @@ def served_token(console_token: Any) -> Served:
 
 
 # -- wire helpers ----------------------------------------------------------------------------
-
-
-def camera_message() -> bytes:
-    """What viser's client sends when its camera moves (msgpack map, ``type`` = class name)."""
-    return msgspec.msgpack.encode(
-        {
-            "type": "ViewerCameraMessage",
-            "wxyz": [1.0, 0.0, 0.0, 0.0],
-            "position": [0.2, -0.26, 0.2],
-            "fov": 1.0,
-            "near": 0.01,
-            "far": 100.0,
-            "image_height": 480,
-            "image_width": 640,
-            "look_at": [0.0, 0.0, 0.05],
-            "up_direction": [0.0, 0.0, 1.0],
-        }
-    )
 
 
 def decode_frame(frame: bytes | str) -> list[dict[str, Any]]:

@@ -8,6 +8,7 @@ from typing import Any
 
 import httpx
 
+from bench._serve import free_port
 from server.app import COMPONENTS, Component, create_app
 
 
@@ -22,14 +23,8 @@ def _port_free(port: int) -> bool:
         return True
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_viser_serves_while_running_and_every_port_is_freed(server: Any, settings_for: Any) -> None:
-    viser_port = _free_port()
+    viser_port = free_port()
     settings = settings_for(viser_port=viser_port)
     with server(settings) as srv:
         assert httpx.get(f"http://127.0.0.1:{viser_port}/", timeout=10).status_code == 200

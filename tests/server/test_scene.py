@@ -17,6 +17,7 @@ import pytest
 import viser
 from scipy.spatial.transform import Rotation
 
+from bench._serve import free_port
 from server.security.hosts import HostPolicy
 from server.security.tickets import ViewTickets
 from server.view.feeder import SceneFeeder
@@ -24,16 +25,11 @@ from server.view.gate import ViewGate, ViewGateApp, client_message_allowed
 from server.view.kinematics import HandGeometry
 from server.view.scene import HandScene
 from server.view.viser_server import BROWSER_BLOCKED_PORTS, ScenePortInUseError
+from tests.viser_wire import CAMERA
 
 pytestmark = pytest.mark.timeout(60)
 
 CONTACT_RAD = 0.8
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def can_bind(port: int) -> bool:
@@ -204,18 +200,7 @@ def test_the_gate_serves_the_view_and_frees_its_port_at_stop(scene: HandScene) -
 def test_the_gate_lets_camera_poses_through_and_nothing_else() -> None:
     import msgspec
 
-    camera = {
-        "type": "ViewerCameraMessage",
-        "wxyz": [1.0, 0.0, 0.0, 0.0],
-        "position": [0.2, -0.26, 0.2],
-        "fov": 1.0,
-        "near": 0.01,
-        "far": 100.0,
-        "image_height": 480,
-        "image_width": 640,
-        "look_at": [0.0, 0.0, 0.05],
-        "up_direction": [0.0, 0.0, 1.0],
-    }
+    camera = dict(CAMERA)
     assert client_message_allowed(msgspec.msgpack.encode(camera)) is None
     refused = {
         "GuiUpdateMessage": {"type": "GuiUpdateMessage", "uuid": "x", "updates": {"value": 1}},

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import io
 import math
-import socket
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,6 +15,7 @@ import pytest
 from fastapi.testclient import TestClient
 from scipy.spatial.transform import Rotation
 
+from bench._serve import free_port
 from controller.sim import read_csv
 from server.app import COMPONENTS, create_app
 from server.settings import Settings
@@ -33,12 +33,6 @@ TRIAL_DOC: dict[str, Any] = {
     "object": {"kind": "rigid", "contact_rad": 0.5},
     "emg": {"kind": "steps", "steps": [[0, 0.3], [0.4, 0.9]]},
 }
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_done(client: TestClient, tid: str) -> dict[str, Any]:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -20,18 +19,14 @@ from pathlib import Path
 import httpx
 import pytest
 
+from bench._serve import free_port
+
 MYOHAND = Path(sys.executable).with_name("myohand")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class _Server:
     def __init__(self, data_dir: Path, log: Path) -> None:
-        self.port = _free_port()
+        self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}/api"
         self.log = log.open("ab")
         self.proc = subprocess.Popen(

@@ -8,7 +8,6 @@ driven by Playwright's sync API (never a downloaded browser).
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -20,6 +19,8 @@ from typing import Any
 import httpx
 import pytest
 from playwright.sync_api import ConsoleMessage, Page
+
+from bench._serve import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 DIST = ROOT / "web" / "dist"
@@ -36,13 +37,6 @@ CHROMIUM_ARGS = [
 SERVER_START_TIMEOUT_S = 60.0
 CSV_HEADER = "t_s,emg,alpha_nmm,xi_hat_nmm,xi_true_nmm,theta_rad,torque_nmm,feedback_level"
 """The sample columns of ``myohand simulate --out`` and ``GET /api/trials/{id}/samples``."""
-
-
-def free_port() -> int:
-    """A TCP port nobody listens on now (bound to port 0 and released)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _myohand() -> list[str]:
