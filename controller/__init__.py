@@ -3,4 +3,7 @@
 Headless: nothing under ``controller`` imports fastapi, viser or ``server``.
 """
 
-__version__ = "0.1.0"
+from importlib.metadata import version
+
+__version__ = version("myohand")
+"""The installed distribution's version (``pyproject.toml`` is its one source)."""

@@ -13,13 +13,13 @@ via :func:`unprocessable`).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request, WebSocket, status
 from pydantic import BaseModel
 
+from controller.jsonsafe import json_safe
 from controller.runtime.console import Console
 from controller.runtime.process import ProcessConsole
 from server.settings import Settings
@@ -119,17 +119,8 @@ def unprocessable(message: str, field: str | None = None) -> HTTPException:
     )
 
 
-def jsonable(value: Any) -> Any:
-    """``value`` with every non-finite float replaced by ``None`` (JSON has no NaN)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [jsonable(v) for v in value]
-    if hasattr(value, "item") and callable(value.item):  # numpy scalars
-        return jsonable(value.item())
-    return value
+jsonable = json_safe
+"""JSON-safe conversion for responses (:func:`controller.jsonsafe.json_safe`)."""
 
 
 ConsoleDep = Annotated[Console, Depends(get_console)]

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import sys
 from datetime import UTC, datetime
 from typing import IO, Any, Literal
 
+from controller.jsonsafe import json_safe
 from server.security.redact import install_redaction
 
 LogFormat = Literal["text", "json"]
@@ -27,18 +27,6 @@ TEXT_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 _RESERVED = frozenset(
     vars(logging.LogRecord("x", logging.INFO, "x", 0, "x", None, None)).keys()
 ) | {"message", "asctime", "taskName"}
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, str | int | float | bool) or value is None:
-        return value
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    return repr(value)
 
 
 class JsonFormatter(logging.Formatter):
@@ -56,12 +44,13 @@ class JsonFormatter(logging.Formatter):
         }
         for key, value in vars(record).items():
             if key not in _RESERVED and key not in out:
-                out[key] = _jsonable(value)
+                out[key] = json_safe(value)
         if record.exc_info:
             out["exc"] = self.formatException(record.exc_info)
         elif record.exc_text:
             out["exc"] = record.exc_text
-        return json.dumps(out, ensure_ascii=False, allow_nan=False)
+        # Objects JSON has no form for (an exception, a path in ``extra=``) go out as repr.
+        return json.dumps(out, ensure_ascii=False, allow_nan=False, default=repr)
 
 
 def configure_logging(

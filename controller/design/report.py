@@ -16,7 +16,6 @@ Keys (DESIGN.md §7 and more): ``epsilon``, ``rho``, ``relative_degrees``, ``F_e
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import cast
 
@@ -39,6 +38,7 @@ from controller.design.transfer import (
     model_sigma_f,
 )
 from controller.design.types import DesignError, ImcDesign, Matrix
+from controller.jsonsafe import json_safe
 from controller.plant.hand import HandModel
 
 __all__ = ["design_report", "format_report"]
@@ -174,7 +174,7 @@ def _design_report(
         )
         report["estimation_bias"] = _estimation_bias(design, A_t, B_t, C_t)
         report["bode"] = _bode(design, (A_t, B_t, C_t))
-    return cast(dict[str, object], _jsonable(report))
+    return cast(dict[str, object], json_safe(report))
 
 
 def _true_matrices(design: ImcDesign, plant: TruePlant) -> tuple[Matrix, Matrix, Matrix]:
@@ -363,19 +363,3 @@ def _short(M: np.ndarray) -> str:
     if arr.size == 1:
         return f"{float(arr.reshape(-1)[0]):.4g}"
     return np.array2string(arr, precision=4)
-
-
-def _jsonable(obj: object) -> object:
-    """Plain Python types only; non-finite floats become ``None``."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, bool | np.bool_):
-        return bool(obj)
-    if isinstance(obj, int | np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        value = float(obj)
-        return value if math.isfinite(value) else None
-    return obj

@@ -14,10 +14,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 ContactKind = Literal["none", "sponge", "rigid"]
-CONTACT_KINDS: tuple[str, ...] = ("none", "sponge", "rigid")
+CONTACT_KINDS: tuple[str, ...] = get_args(ContactKind)
+"""The object kinds (``none``: free closing to the stop)."""
 
 SPONGE_STIFFNESS_NMM_PER_RAD = 300.0
 """Default stiffness of the sponge, N·mm/rad."""

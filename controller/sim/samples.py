@@ -1,4 +1,4 @@
-"""The sample columns (DESIGN.md §7) and their CSV form.
+"""The sample columns (:mod:`controller.columns`) in their CSV form.
 
 In memory a run is a dict of equal-length numpy columns; on disk a CSV with a header line.
 A NaN (``xi_true_nmm`` on real hardware) is an empty cell; floats are written with ``%.9g``
@@ -15,16 +15,9 @@ from typing import TextIO
 import numpy as np
 from numpy.typing import NDArray
 
-SAMPLE_COLUMNS: tuple[str, ...] = (
-    "t_s",
-    "emg",
-    "alpha_nmm",
-    "xi_hat_nmm",
-    "xi_true_nmm",
-    "theta_rad",
-    "torque_nmm",
-    "feedback_level",
-)
+from controller.columns import SAMPLE_COLUMNS
+
+__all__ = ["SAMPLE_COLUMNS", "read_csv", "samples_to_csv_text", "write_csv"]
 
 
 def _format_column(values: NDArray[np.generic]) -> list[str]:

@@ -21,6 +21,7 @@ from controller.plant.contact import (
     CONTACT_RAD_RANGE,
     DAMPING_MAX_NMMS_PER_RAD,
     STIFFNESS_MAX_NMM_PER_RAD,
+    ContactKind,
     ContactParams,
 )
 from controller.plant.true_plant import (
@@ -74,7 +75,7 @@ class HandSpec(_Model):
 class ObjectSpec(_Model):
     """``object``: the grasped object (DESIGN.md §3)."""
 
-    kind: Literal["none", "sponge", "rigid"] = "sponge"
+    kind: ContactKind = "sponge"
     contact_rad: FiniteFloat = Field(default=0.35, ge=CONTACT_RAD_RANGE[0], le=CONTACT_RAD_RANGE[1])
     stiffness_nmm_per_rad: FiniteFloat | None = Field(
         default=None, gt=0, le=STIFFNESS_MAX_NMM_PER_RAD

@@ -44,28 +44,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from controller.columns import SAMPLE_COLUMNS
 from controller.jsonsafe import json_safe
 
 log = logging.getLogger(__name__)
 
 DB_FILENAME = "trials.sqlite3"
 
-STORED_COLUMNS: tuple[str, ...] = (
-    "t_s",
-    "emg",
-    "alpha_nmm",
-    "xi_hat_nmm",
-    "xi_true_nmm",
-    "theta_rad",
-    "torque_nmm",
-    "feedback_level",
-)
-"""Sample columns of the ``samples`` table, frozen with schema version 1.
-
-A migration is a snapshot: this tuple is spelled out here rather than imported, so that a
-change of the live column list needs a new migration. A test checks it equals
-``controller.sim.samples.SAMPLE_COLUMNS``.
-"""
+STORED_COLUMNS: tuple[str, ...] = SAMPLE_COLUMNS
+"""Sample columns of the ``samples`` table: the live sample columns, which schema version 1
+stores. Changing :data:`controller.columns.SAMPLE_COLUMNS` changes the table: it needs a
+new schema version and a migration."""
 
 STATUSES = ("queued", "running", "done", "aborted", "interrupted", "failed")
 FINAL_STATUSES = frozenset({"done", "aborted", "interrupted", "failed"})

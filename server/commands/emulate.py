@@ -19,6 +19,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from controller.plant.contact import CONTACT_KINDS
 from server.commands import UsageError
 
 log = logging.getLogger(__name__)
@@ -45,7 +46,7 @@ def add_parser(sub: Any) -> None:
     parser.add_argument("--baudrate", type=int, default=1_000_000, help="baud rate of --port")
     parser.add_argument(
         "--object",
-        choices=("none", "sponge", "rigid"),
+        choices=CONTACT_KINDS,
         default="sponge",
         help="object between the fingers (default sponge)",
     )

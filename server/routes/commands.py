@@ -8,13 +8,13 @@ gets a 409 with the reason. Who may send them is the gate's business (``server.s
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Response, status
 from pydantic import BaseModel, ConfigDict, Field, Strict
 
 from controller.devices.emg.slider import MAX_LEVEL
-from controller.plant.contact import ContactParams
+from controller.plant.contact import ContactKind, ContactParams
 from controller.runtime.console import NotSupported
 from server.deps import ConsoleDep, jsonable, problem_responses, unprocessable
 
@@ -36,7 +36,7 @@ class EmgLevel(_Body):
 class ObjectBody(_Body):
     """The simulated object (DESIGN.md §3)."""
 
-    kind: Literal["none", "sponge", "rigid"] = "sponge"
+    kind: ContactKind = "sponge"
     contact_rad: Annotated[Number, Field(ge=0.0, le=3.2)] = 0.35
     stiffness_nmm_per_rad: Annotated[Number, Field(gt=0.0, le=1e7)] | None = None
     damping_nmms_per_rad: Annotated[Number, Field(ge=0.0, le=1e4)] = 0.2

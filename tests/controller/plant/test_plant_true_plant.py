@@ -21,6 +21,7 @@ from controller.plant import (
     plant_advance,
     plant_reset,
 )
+from controller.plant.contact import CONTACT_KINDS
 from controller.plant.true_plant import S_MEAS, S_TAU, S_THETA, S_XI, SCALE_RANGE
 
 K = 6.0  # 2 k r^2, N·mm/rad
@@ -235,7 +236,7 @@ def test_the_scale_bounds_themselves_are_accepted() -> None:
 
 CONTACTS = st.builds(
     ContactParams,
-    kind=st.sampled_from(["none", "sponge", "rigid"]),
+    kind=st.sampled_from(CONTACT_KINDS),
     contact_rad=st.floats(-10.0, 10.0),
     stiffness_nmm_per_rad=st.none() | st.floats(5e-324, 1e8),
     damping_nmms_per_rad=st.floats(0.0, 1e5),

@@ -8,19 +8,11 @@ import numpy as np
 import pytest
 from emg_rigs import unique, wait_until
 
+from controller.columns import SAMPLE_COLUMNS
 from controller.devices.lsl_outlet import LslOutlet
 from controller.runtime.telemetry import TelemetryRing
 
-COLUMNS = (
-    "t_s",
-    "emg",
-    "alpha_nmm",
-    "xi_hat_nmm",
-    "xi_true_nmm",
-    "theta_rad",
-    "torque_nmm",
-    "feedback_level",
-)
+COLUMNS = SAMPLE_COLUMNS
 
 
 def _append(ring: TelemetryRing, i: int) -> None:
