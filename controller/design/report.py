@@ -32,7 +32,6 @@ from controller.design.transfer import (
     H_y_xi,
     H_yr,
     dc_gain,
-    frequency_response,
     loop_gain_hinf,
     loop_gain_hinf_control,
     model_sigma_f,
@@ -285,7 +284,7 @@ def _estimation_bias(design: ImcDesign, A_t: Matrix, B_t: Matrix, C_t: Matrix) -
     fig1 = fig1_closed_loop(design, A_t, B_t, C_t)
     m = design.n_inputs
     fig1_stable = classify(fig1.A).asymptotically_stable
-    h0 = dc_gain(control.ss(fig1.A, fig1.B[:, m:], fig1.C[m:], fig1.D[m:, m:]))
+    h0 = dc_gain(fig1[m:, m:])
     sigma_model = dc_gain(model_sigma_f(design))
     a_ft = A_t + B_t @ design.F_eps
     sigma_true = dc_gain(control.ss(a_ft, B_t, C_t, np.zeros((m, m))))
@@ -324,8 +323,7 @@ def _bode(design: ImcDesign, true_plant: tuple[Matrix, Matrix, Matrix] | None) -
     m = design.n_inputs
     for suffix, plant in plants:
         fig1 = fig1_closed_loop(design, *(plant if plant is not None else (None, None, None)))
-        sys = control.ss(fig1.A, fig1.B[:, m:], fig1.C[m:], fig1.D[m:, m:])
-        resp = frequency_response(sys, omega)
+        resp = fig1[m:, m:](1j * omega, squeeze=False)
         mags = [(20.0 * np.log10(np.abs(resp[i, i]))).tolist() for i in range(m)]
         phases = [np.degrees(np.unwrap(np.angle(resp[i, i]))).tolist() for i in range(m)]
         out["magnitude_db" + suffix] = mags[0] if m == 1 else mags

@@ -58,16 +58,6 @@ def _trim(coeffs: np.ndarray) -> np.ndarray:
     return coeffs[k:]
 
 
-def frequency_response(sys: control.StateSpace, omega_rad_s: np.ndarray) -> np.ndarray:
-    """``C (j w I - A)^-1 B + D`` at each frequency; shape (p, m, len(omega))."""
-    A, B, C, D = (np.asarray(M, dtype=float) for M in (sys.A, sys.B, sys.C, sys.D))
-    n = A.shape[0]
-    out = np.empty((C.shape[0], B.shape[1], len(omega_rad_s)), dtype=complex)
-    for k, w in enumerate(np.asarray(omega_rad_s, dtype=float)):
-        out[:, :, k] = D + (C @ np.linalg.solve(1j * w * np.eye(n) - A, B) if n else 0.0)
-    return out
-
-
 def model_sigma_f(design: ImcDesign) -> control.StateSpace:
     """``Sigma_bar_f = C (sI - A_f)^-1 B`` (eq. 2), from ``v`` to ``y_bar``."""
     return control.ss(design.A_f, design.B, design.C, np.zeros((design.n_inputs,) * 2))
@@ -97,7 +87,7 @@ def loop_gain_hinf(design: ImcDesign) -> float:
     log_omega = np.linspace(-3.0, 3.0, 400) + np.log10(fastest)
 
     def gain(omega: float) -> float:
-        return float(np.linalg.norm(frequency_response(sys, np.array([omega]))[:, :, 0], 2))
+        return float(np.linalg.norm(sys(1j * omega, squeeze=False), 2))
 
     values = [gain(10.0**lw) for lw in log_omega]
     best = int(np.argmax(values))
@@ -122,7 +112,7 @@ def H_yr(
 ) -> control.TransferFunction:
     """Eq. 7 ``H_yr``: set point ``r`` to output ``y`` of Fig. 1 (true plant default: model)."""
     sys, m = fig1_closed_loop(design, A_true, B_true, C_true), design.n_inputs
-    return tf_from_ss(control.ss(sys.A, sys.B[:, :m], sys.C[:m], sys.D[:m, :m]))
+    return tf_from_ss(sys[:m, :m])
 
 
 def H_y_xi(
@@ -133,7 +123,7 @@ def H_y_xi(
 ) -> control.TransferFunction:
     """Eq. 7 ``H_y_xi``: disturbance ``xi`` to output ``y`` of Fig. 1."""
     sys, m = fig1_closed_loop(design, A_true, B_true, C_true), design.n_inputs
-    return tf_from_ss(control.ss(sys.A, sys.B[:, m:], sys.C[:m], sys.D[:m, m:]))
+    return tf_from_ss(sys[:m, m:])
 
 
 def H_xihat_xi(
@@ -144,9 +134,9 @@ def H_xihat_xi(
 ) -> control.TransferFunction:
     """Eq. 7 / eq. 23 ``H_xihat_xi``: disturbance ``xi`` to estimate ``xi_hat`` of Fig. 1."""
     sys, m = fig1_closed_loop(design, A_true, B_true, C_true), design.n_inputs
-    return tf_from_ss(control.ss(sys.A, sys.B[:, m:], sys.C[m:], sys.D[m:, m:]))
+    return tf_from_ss(sys[m:, m:])
 
 
 def dc_gain(sys: control.StateSpace) -> Matrix:
-    """``-C A^-1 B + D`` (requires ``A`` nonsingular)."""
-    return np.asarray(sys.D - sys.C @ np.linalg.solve(sys.A, sys.B), dtype=float)
+    """``-C A^-1 B + D`` as a (p, m) real matrix (``inf`` where ``A`` is singular)."""
+    return np.real(sys(0.0, squeeze=False))

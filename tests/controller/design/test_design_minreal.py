@@ -6,7 +6,6 @@ import control
 import numpy as np
 
 from controller.design.minreal import is_controllable, is_observable, minimal_realisation
-from controller.design.transfer import frequency_response
 
 
 def test_removes_uncontrollable_and_unobservable_states() -> None:
@@ -27,8 +26,8 @@ def test_removes_uncontrollable_and_unobservable_states() -> None:
     np.testing.assert_allclose(q.B @ q.C, [[1.0]], atol=1e-12)
     np.testing.assert_allclose(q.D, D)
     omega = np.array([0.0, 0.3, 1.0, 10.0, 100.0])
-    full = frequency_response(control.ss(At, Bt, Ct, D), omega)
-    reduced = frequency_response(control.ss(q.A, q.B, q.C, q.D), omega)
+    full = control.ss(At, Bt, Ct, D)(1j * omega, squeeze=False)
+    reduced = control.ss(q.A, q.B, q.C, q.D)(1j * omega, squeeze=False)
     expected = 0.5 + 1.0 / (1j * omega + 1.0)
     np.testing.assert_allclose(full[0, 0], expected, rtol=1e-12)
     np.testing.assert_allclose(reduced[0, 0], expected, rtol=1e-12)
