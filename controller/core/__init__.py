@@ -13,7 +13,6 @@ from controller.core.imc import (
     force_step,
     imc_step,
     imc_step_vector,
-    tracking_step,
 )
 from controller.core.setpoint import SetpointMap, SetpointParams, setpoint_step
 
@@ -31,5 +30,4 @@ __all__ = [
     "imc_step",
     "imc_step_vector",
     "setpoint_step",
-    "tracking_step",
 ]

@@ -418,10 +418,7 @@ def imc_step_vector(
 
 
 force_step = imc_step
-"""The Fig. 2 force-control tick: ``force_step(arrays, z, y_rad, alpha_nmm, u_limit_nmm)``."""
-
-tracking_step = imc_step
-"""The Fig. 1 tracking tick: ``tracking_step(arrays, z, y_rad, r_rad, u_limit_nmm)``."""
+"""Another name of :func:`imc_step`, kept while ``controller.runtime.loop`` imports it."""
 
 
 class ImcController:

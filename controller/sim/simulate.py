@@ -1,7 +1,7 @@
 """The fast closed-loop simulator: plant + Fig. 2 controller + set point + feedback.
 
 One numba-jitted loop calls the same step kernels the live loop uses
-(:func:`controller.plant.true_plant.plant_advance`, :func:`controller.core.imc.force_step`,
+(:func:`controller.plant.true_plant.plant_advance`, :func:`controller.core.imc.imc_step`,
 :func:`controller.core.setpoint.setpoint_step`, :func:`controller.core.feedback.feedback_step`)
 and writes preallocated columns. Sample ``i`` is at ``t_s = i / rate_hz``: the angle measured at
 that tick, the true reflection torque at that instant, and the set point, estimate, torque and
@@ -26,7 +26,7 @@ from controller.core.imc import (
     ControllerArrays,
     DiscreteForceController,
     discretise_force_controller,
-    force_step,
+    imc_step,
 )
 from controller.core.setpoint import new_setpoint_state, setpoint_step
 from controller.design.imc import hand_design
@@ -154,7 +154,7 @@ def run_closed_loop(
         y = plant_s[S_MEAS]
         xi_true = plant_s[S_XI]
         alpha = setpoint_step(sp_p, sp_s, level, dt_s)
-        u, xi_hat = force_step(ctrl, z, y, alpha, u_limit_nmm)
+        u, xi_hat = imc_step(ctrl, z, y, alpha, u_limit_nmm)
         fb_level, _ = feedback_step(fb_p, fb_s, xi_hat)
         out[0, i] = t_s
         out[1, i] = level

@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from controller.core.feedback import FeedbackMap, FeedbackParams
-from controller.core.imc import discretise_force_controller, force_step
+from controller.core.imc import discretise_force_controller, imc_step
 from controller.core.setpoint import SetpointMap, SetpointParams
 from controller.design import hand_design
 
@@ -52,7 +52,7 @@ def test_force_step_stays_finite_and_within_the_torque_limit(
     arrays = ctrl.arrays()
     z = ctrl.initial_state()
     for y, alpha in inputs:
-        u, xi_hat = force_step(arrays, z, y, alpha, u_limit_nmm)
+        u, xi_hat = imc_step(arrays, z, y, alpha, u_limit_nmm)
         assert math.isfinite(u) and math.isfinite(xi_hat), (y, alpha, u, xi_hat)
         assert abs(u) <= u_limit_nmm
     assert np.isfinite(z).all()
@@ -91,7 +91,7 @@ def test_force_step_state_stays_within_its_bibo_bound(
     bound = _power_norm_sum("paper") * float(np.linalg.norm(ctrl.Bd, np.inf)) * w_max
     for y, alpha in inputs:
         for _ in range(hold):
-            force_step(arrays, z, y, alpha, u_lim)
+            imc_step(arrays, z, y, alpha, u_lim)
             assert float(np.max(np.abs(z))) <= bound * (1 + 1e-9) + 1e-9
 
 

@@ -15,9 +15,8 @@ from controller.core.imc import (
     ImcController,
     discretise_force_controller,
     discretise_tracking_controller,
-    force_step,
+    imc_step,
     imc_step_vector,
-    tracking_step,
 )
 from controller.design.imc import design_imc, hand_design
 from controller.design.structures import fig1_closed_loop, fig2_closed_loop, with_contact
@@ -66,7 +65,7 @@ def _force_step_response(dt_s: float, n: int, alpha: float) -> np.ndarray:
     plant_reset(p, s, rng, 0.0)
     out = np.empty((n, 4))
     for k in range(n):
-        u, xi_hat = force_step(arrays, z, s[S_MEAS], alpha, 600.0)
+        u, xi_hat = imc_step(arrays, z, s[S_MEAS], alpha, 600.0)
         out[k] = (s[S_MEAS], s[S_XI], xi_hat, u)
         plant_advance(p, s, rng, u, dt_s)
     return out
@@ -115,7 +114,7 @@ def test_first_order_hold_on_y_is_closer_than_zero_order_hold() -> None:
         plant_reset(p, s, rng, 0.0)
         xi = np.empty(n)
         for k in range(n):
-            u, _ = force_step(arrays, z, s[S_MEAS], -100.0, 600.0)
+            u, _ = imc_step(arrays, z, s[S_MEAS], -100.0, 600.0)
             xi[k] = s[S_XI]
             plant_advance(p, s, rng, u, DT)
         errors[hold] = np.max(np.abs(xi - xi_c))
@@ -125,7 +124,7 @@ def test_first_order_hold_on_y_is_closer_than_zero_order_hold() -> None:
 
 def test_estimate_stays_honest_when_the_torque_saturates() -> None:
     params = TruePlantParams(torque_limit_nmm=60.0)  # far below the 155 N·mm alpha=-150 needs
-    sim = _closed_loop(force_step, params, -150.0, 6000)
+    sim = _closed_loop(imc_step, params, -150.0, 6000)
     assert np.max(np.abs(sim[:, 3])) == pytest.approx(60.0)
     theta_eq = (60.0 + 300.0 * 0.35) / (6.0 + 300.0)
     assert sim[-1, 0] == pytest.approx(theta_eq, rel=1e-4)
@@ -138,7 +137,7 @@ def test_estimate_stays_honest_when_the_torque_saturates() -> None:
 def test_tracking_step_matches_the_continuous_fig1_loop_and_estimates_the_contact() -> None:
     r = 0.3
     n = 3000
-    sim = _closed_loop(tracking_step, LINEAR_SPRING, r, n, tracking=True)
+    sim = _closed_loop(imc_step, LINEAR_SPRING, r, n, tracking=True)
     cl = with_contact(fig1_closed_loop(hand_design()), K_SPRING)
     t = DT * np.arange(n)
     resp = control.forced_response(cl, T=t, U=np.full((1, n), r))
@@ -179,7 +178,7 @@ def test_live_wrapper_equals_the_kernel_and_resets() -> None:
     arrays, z = ctrl.arrays(), ctrl.initial_state()
     for k in range(50):
         y = 0.01 * k
-        assert live.step(y, -120.0) == force_step(arrays, z, y, -120.0, 600.0)
+        assert live.step(y, -120.0) == imc_step(arrays, z, y, -120.0, 600.0)
     np.testing.assert_array_equal(live.state, z)
     live.reset()
     assert np.all(live.state == 0.0)
@@ -209,7 +208,7 @@ def _run_linear_spring(ctrl: DiscreteForceController, params: TruePlantParams, n
     plant_reset(p, s, rng, 0.0)
     out = np.empty((n, 2))
     for k in range(n):
-        u, _ = force_step(arrays, z, s[S_MEAS], -100.0, 600.0)
+        u, _ = imc_step(arrays, z, s[S_MEAS], -100.0, 600.0)
         out[k] = (s[S_XI], u)
         plant_advance(p, s, rng, u, ctrl.dt_s)
     return out
@@ -241,7 +240,7 @@ def test_held_torque_is_the_continuous_mean_over_the_tick() -> None:
     slope, alpha = 2.0, -80.0  # rad/s, N·mm
     z = ctrl.initial_state()
     z[-1] = -slope * DT  # y_prev: the ramp one tick ago (y_0 = 0, so the FOH shift is 0)
-    u_held, _ = force_step(ctrl.arrays(), z, 0.0, alpha, 1e6)
+    u_held, _ = imc_step(ctrl.arrays(), z, 0.0, alpha, 1e6)
     sys = control.ss(*ctrl.continuous)  # inputs [y, alpha, v_a], outputs [xi_hat, v_cmd]
     closed = control.feedback(sys, np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 1.0]]), sign=1)
     ts = np.linspace(0.0, DT, 2001)
@@ -290,16 +289,16 @@ def test_a_non_finite_input_leaves_the_state_untouched(which: str, bad: float) -
     ctrl = discretise_force_controller(hand_design(), DT)
     arrays, z = ctrl.arrays(), ctrl.initial_state()
     for _ in range(200):
-        force_step(arrays, z, 0.3, -150.0, 600.0)
+        imc_step(arrays, z, 0.3, -150.0, 600.0)
     before = z.copy()
     y, ref = (bad, -150.0) if which == "y" else (0.3, bad)
-    u, xi_hat = force_step(arrays, z, y, ref, 600.0)
+    u, xi_hat = imc_step(arrays, z, y, ref, 600.0)
     assert (u, xi_hat) == (0.0, 0.0)
     assert np.array_equal(z, before)
     # The next good tick is the one the controller would have computed without the bad one.
     z_ref = before.copy()
-    expected = force_step(ctrl.arrays(), z_ref, 0.3, -150.0, 600.0)
-    assert force_step(arrays, z, 0.3, -150.0, 600.0) == expected
+    expected = imc_step(ctrl.arrays(), z_ref, 0.3, -150.0, 600.0)
+    assert imc_step(arrays, z, 0.3, -150.0, 600.0) == expected
     assert np.array_equal(z, z_ref)
 
 

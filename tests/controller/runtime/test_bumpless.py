@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.core.imc import discretise_force_controller, force_step
+from controller.core.imc import discretise_force_controller, imc_step
 from controller.design import hand_design
 from controller.runtime.bumpless import bumpless_state
 
@@ -22,7 +22,7 @@ def test_first_tick_continues_estimate_and_torque(
     z = bumpless_state(
         ctrl, np.array([theta]), np.array([xi_hat]), np.array([u]), np.array([-100.0])
     )
-    u1, xi1 = force_step(ctrl.arrays(), z.copy(), theta, -100.0, 1e6)
+    u1, xi1 = imc_step(ctrl.arrays(), z.copy(), theta, -100.0, 1e6)
     assert u1 == pytest.approx(u, abs=1e-6)
     assert xi1 == pytest.approx(xi_hat, abs=1e-6)
 
@@ -43,7 +43,7 @@ def test_the_start_state_is_an_equilibrium_of_the_observer() -> None:
     # Feed the same applied torque every tick (the motor holds u): the estimate must not drift.
     estimates = []
     for _ in range(200):
-        u_cmd, xi_hat = force_step(arrays, z, theta, -120.0, 1e6)
+        u_cmd, xi_hat = imc_step(arrays, z, theta, -120.0, 1e6)
         np.add(z, ctrl.Bd[:, 2] * (u - u_cmd), out=z)  # applied v = u - F x, as the loop does
         estimates.append(xi_hat)
     assert F == pytest.approx(-239.17, abs=0.01)

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.core.imc import discretise_force_controller, force_step
+from controller.core.imc import discretise_force_controller, imc_step
 from controller.core.setpoint import SetpointParams
 from controller.design import hand_design
 from controller.design.types import DesignError
@@ -259,7 +259,7 @@ def test_bumpless_controller_swap(make_console: ConsoleMaker) -> None:
     design = hand_design(0.01, 0.03)
     ctrl = discretise_force_controller(design, 1e-3)
     theta = console.loop.last_theta_rad
-    u_cold, _ = force_step(ctrl.arrays(), ctrl.initial_state(), theta, -150.0, 600.0)
+    u_cold, _ = imc_step(ctrl.arrays(), ctrl.initial_state(), theta, -150.0, 600.0)
     assert abs(u_cold - u_before) > 50.0
     console.loop.run_ticks(3000)
     assert console.ring.latest()[1]["xi_true_nmm"] == pytest.approx(-150.0, abs=1.0)  # type: ignore[index]
@@ -411,7 +411,7 @@ def _glitching(console: Console) -> dict[str, Any]:
 def test_a_bad_angle_trips_sensor_and_the_controller_resumes_cleanly(
     make_console: ConsoleMaker, theta: float, why: str
 ) -> None:
-    # Regression: a NaN angle tripped as "hand" (or, fed to force_step, poisoned the state).
+    # Regression: a NaN angle tripped as "hand" (or, fed to imc_step, poisoned the state).
     console = make_console()
     events: list[dict[str, Any]] = []
     console.events.subscribe(events.append)
