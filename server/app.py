@@ -55,7 +55,7 @@ from controller.runtime.supervisor import SafetyLimits
 from server import ws
 from server.deps import AppContext, jsonable
 from server.metrics import install_metrics
-from server.routes import commands, controller, emg, health, state, studies, trials
+from server.routes import commands, design, emg, health, state, studies, trials
 from server.routes import scene as scene_routes
 from server.scene_service import make_scene
 from server.security import LEASE_HEADER, install_security
@@ -95,7 +95,7 @@ COMPONENTS: tuple[Component, ...] = (
     Component("health", health.router),
     Component("state", state.router),
     Component("commands", commands.router),
-    Component("controller", controller.router),
+    Component("controller", design.router),
     Component("emg", emg.router),
     Component("telemetry", ws.router, service=ws.make_hub),
     Component("trials", trials.router, service=trials.make_service),

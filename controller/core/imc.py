@@ -1,4 +1,4 @@
-"""The discrete IMC controllers that run every tick (DESIGN.md §5).
+"""The discrete IMC controllers that run every tick (docs/design.md §5).
 
 Symbols follow the paper: ``A_f = A + B F_eps`` (eq. 2), ``Q = (A_Q, B_Q, C_Q, D_Q)`` the
 approximate inverse of ``Sigma_bar_f`` (eq. 6), ``x = C^-1 y`` the state measured through the

@@ -4,7 +4,7 @@
 mismatched true plant); :func:`format_report` renders that dict as plain text. The dict has
 only plain ``float``/``int``/``bool``/``str``/``None``/lists/dicts (no numpy types, no NaN).
 
-Keys (DESIGN.md §7 and more): ``epsilon``, ``rho``, ``relative_degrees``, ``F_eps``, ``A_f``,
+Keys (docs/design.md §7 and more): ``epsilon``, ``rho``, ``relative_degrees``, ``F_eps``, ``A_f``,
 ``Q`` (``A``, ``B``, ``C``, ``D``), ``eq36_printed_D``, ``eq36_corrected_D``, ``eq36_C``,
 ``eq36_printed_dc_gain``, ``eq36_note``, ``H_xihat_xi`` / ``H_yr`` / ``H_y_xi`` (``num``,
 ``den``; flat lists for one input, ``[i][j]`` nested lists otherwise), ``loop_gain_hinf``,

@@ -8,7 +8,7 @@ Symbols: the model ``(A, B, C)`` with ``A_f = A + B F_eps``, the approximate inv
 ``y_bar = C x_bar``; estimate ``xi_hat = Q{y - y_bar}`` (state ``mu``); ``v = Q{r} - xi_hat``
 (state ``q_r``). States ``(x, x_bar, mu, q_r)``, inputs ``(r, xi)``, outputs ``(y, xi_hat)``.
 
-**Fig. 2** (sensorless force control, eqs 9-17 as read in DESIGN.md §5): observer model as in
+**Fig. 2** (sensorless force control, eqs 9-17 as read in docs/design.md §5): observer model as in
 Fig. 1, ``xi_hat = Q{y - y_bar}`` (``mu``); reference model
 ``x_til' = A_f x_til + B (alpha - xi_hat)``, ``y_til = C x_til``; ``v = Q{y - y_til} - xi_hat``
 (``eta``). States ``(x, x_bar, mu, x_til, eta)``, inputs ``(alpha, xi)``, outputs

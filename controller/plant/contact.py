@@ -1,4 +1,4 @@
-"""Contact models of the grasped object (DESIGN.md §3).
+"""Contact models of the grasped object (docs/design.md §3).
 
 An object touching the fingers beyond the contact angle ``theta_c`` pushes back with the
 reflection torque

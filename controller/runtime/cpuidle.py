@@ -3,9 +3,7 @@
 Between two ticks the loop sleeps about 0.8 ms, and a CPU with nothing else to run goes idle.
 Waking it for the next tick costs the idle state's exit latency: tens of microseconds on a lab
 PC's deep C-states, and in a virtual machine whatever the host takes to schedule a halted vCPU
-again, several milliseconds at times (measured on the CI machine: a bare 1 kHz pacer at
-SCHED_FIFO on a CPU of its own missed 0.8-4.7 deadlines/s, with one 66 ms stall; with its CPU
-kept awake, none in 2 x 20 s; docs/RELIABILITY.md section 3).
+again, several milliseconds at times (the measurements are in docs/RELIABILITY.md §3).
 
 The kernel's per-CPU resume-latency PM QoS request, the file
 ``/sys/devices/system/cpu/cpuN/power/pm_qos_resume_latency_us`` (Linux

@@ -1,4 +1,4 @@
-"""The trial / scenario document of DESIGN.md §7 as pydantic models.
+"""The trial / scenario document of docs/design.md §7 as pydantic models.
 
 Every field but ``duration_s`` has a default (the paper's values); unknown fields are refused.
 A bad document raises ``pydantic.ValidationError`` whose messages name the field
@@ -73,7 +73,7 @@ class HandSpec(_Model):
 
 
 class ObjectSpec(_Model):
-    """``object``: the grasped object (DESIGN.md §3)."""
+    """``object``: the grasped object (docs/design.md §3)."""
 
     kind: ContactKind = "sponge"
     contact_rad: FiniteFloat = Field(default=0.35, ge=CONTACT_RAD_RANGE[0], le=CONTACT_RAD_RANGE[1])

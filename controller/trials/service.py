@@ -201,7 +201,7 @@ class TrialService:
         """Create and start a trial from a trial document or a recording request.
 
         A body with ``"kind": "recording"`` starts a recording of the live session; any
-        other body is a trial document (DESIGN.md §7, plus ``pace``).
+        other body is a trial document (docs/design.md §7, plus ``pace``).
 
         Raises
         ------

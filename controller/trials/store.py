@@ -9,7 +9,7 @@ Layout (``<data_dir>/trials.sqlite3``; schema version in ``PRAGMA user_version``
   and ``error``.
 - ``samples``: ``(trial_id, seq)`` primary key (``WITHOUT ROWID``: the rows are clustered by
   trial and sequence, so a trial's samples are one range scan) and one ``REAL`` column per
-  sample column of DESIGN.md §7. NaN is stored as NULL (SQLite does that itself) and read back
+  sample column of docs/design.md §7. NaN is stored as NULL (SQLite does that itself) and read back
   as NaN.
 - ``markers``: ``(trial_id, t_s, seq, label)``; ``events``: ``(trial_id, t_s, kind, cause)``
   with ``cause`` JSON.
@@ -233,8 +233,8 @@ READ_BLOCK_ROWS = 2048
 METADATA_CACHE_KIB = 64
 """Page cache of each thread's metadata connection, KiB (SQLite's default is 2000). These
 connections read small rows (trial records, events, and sample blocks that the OS's page
-cache serves anyway); with the default, each of a server's request threads grew its cache
-as the file grew: most of the server's memory growth under the soak (1.8 -> 0.5 MiB/min)."""
+cache serves anyway); with the default, each of a server's request threads would grow its
+cache with the file (docs/RELIABILITY.md has the soak figures)."""
 
 
 def connect(

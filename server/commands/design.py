@@ -1,4 +1,4 @@
-"""``myohand design``: the IMC design report (DESIGN.md §7) as a table or as JSON."""
+"""``myohand design``: the IMC design report (docs/design.md §7) as a table or as JSON."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """``myohand simulate FILE.json | --preset NAME [--out CSV] [--seed N] [--plot PNG]``.
 
-Runs a scenario's closed loop as fast as it can, writes the samples (DESIGN.md §7 columns) and
+Runs a scenario's closed loop as fast as it can, writes the samples (docs/design.md §7 columns) and
 prints one line per EMG segment: settled target, true reflection, estimate, estimation bias,
 ripple, angle, and the angle a sponge/rigid object should settle at.
 """

@@ -34,7 +34,7 @@ class EmgLevel(_Body):
 
 
 class ObjectBody(_Body):
-    """The simulated object (DESIGN.md §3)."""
+    """The simulated object (docs/design.md §3)."""
 
     kind: ContactKind = "sponge"
     contact_rad: Annotated[Number, Field(ge=0.0, le=3.2)] = 0.35

@@ -15,7 +15,7 @@ app assembled by hand (tests, scripts)::
 
 Endpoints (JSON unless said otherwise):
 
-- ``POST /api/trials``: a trial document (DESIGN.md §7 plus ``pace`` ``fast`` | ``realtime``)
+- ``POST /api/trials``: a trial document (docs/design.md §7 plus ``pace`` ``fast`` | ``realtime``)
   or ``{"kind": "recording", "name": ..., "max_duration_s": ...}`` (a recording of the live
   session; without ``max_duration_s`` it stops by itself after ``max_recording_s``). 201 with
   ``Location`` and the trial; 422 naming the field (also beyond ``max_trial_samples`` or
@@ -195,7 +195,7 @@ def create_trial(
     body: Annotated[
         dict[str, Any],
         Body(
-            description="A trial document (DESIGN.md §7 plus pace) or "
+            description="A trial document (docs/design.md §7 plus pace) or "
             '{"kind": "recording", "name": "..."}',
             examples=[
                 {

@@ -36,7 +36,7 @@ MARKER_LABEL = "squeeze starts"
 
 
 def _fast_document() -> dict[str, Any]:
-    """A paper-grasp-like scenario (DESIGN.md §7), shortened to 4 s, run at ``fast`` pace."""
+    """A paper-grasp-like scenario (docs/design.md §7), shortened to 4 s, run at ``fast`` pace."""
     return {
         "name": "fast paper grasp",
         "duration_s": 4.0,
@@ -124,7 +124,7 @@ def test_record_replay_download(server: str, browser: Browser, tmp_path: Path) -
         assert [m["label"] for m in detail["markers"]] == [MARKER_LABEL]
         marker_t_s = float(detail["markers"][0]["t_s"])
 
-        # The stored samples: every loop sample, contiguous, in the DESIGN.md columns.
+        # The stored samples: every loop sample, contiguous, in the columns of docs/design.md §7.
         csv_text = httpx.get(f"{server}/api/trials/{trial_id}/samples", timeout=10.0).text
         header, rows = _csv_rows(csv_text)
         assert header == CSV_HEADER
@@ -185,7 +185,7 @@ def test_record_replay_download(server: str, browser: Browser, tmp_path: Path) -
         page.keyboard.press("ArrowRight")
         check_readout(k_marker + 1)
 
-        # Download: the CSV with the DESIGN.md header and every sample.
+        # Download: the CSV with the header of docs/design.md §7 and every sample.
         with page.expect_download() as info:
             page.locator("#replay-download").click()
         download = info.value

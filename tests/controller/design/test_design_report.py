@@ -1,4 +1,4 @@
-"""The design report: DESIGN.md §7 keys, the paper's numbers, eq. 36 flag, JSON cleanliness."""
+"""The design report: docs/design.md §7 keys, the paper's numbers, eq. 36 flag, JSON cleanliness."""
 
 from __future__ import annotations
 

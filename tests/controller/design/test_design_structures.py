@@ -110,7 +110,7 @@ def test_fig2_mismatched_stiffness_biases_the_estimate() -> None:
 
 
 def _direct_fig2_rhs(design, hand_true: HandModel, stiffness: float, alpha: float):  # type: ignore[no-untyped-def]
-    """The five scalar ODEs of DESIGN.md §5, written out, with eq. 36 (corrected) as Q."""
+    """The five scalar ODEs of docs/design.md §5, written out, with eq. 36 (corrected) as Q."""
     hand = HandModel()
     rho, F = design.rho, design.F_eps[0, 0]
     a_f, b = hand.a + hand.b * F, hand.b
@@ -158,7 +158,7 @@ def test_fig2_builder_matches_direct_integration(scales: tuple[float, float]) ->
 
 def test_mismatch_with_low_true_damping_destabilises_free_fig2() -> None:
     # -20 % damping: Fig. 2 in free motion (xi external) has eigenvalues in the right
-    # half-plane, while Fig. 1 stays stable. The direct ODEs of DESIGN.md §5 are linear, so
+    # half-plane, while Fig. 1 stays stable. The direct ODEs of docs/design.md §5 are linear, so
     # their matrix (columns = rhs at unit states, no contact, alpha = 0) is an independent
     # construction of the builder's.
     design = hand_design()

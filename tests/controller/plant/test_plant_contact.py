@@ -1,4 +1,4 @@
-"""Contact models: the reflection law of DESIGN.md §3 and parameter validation."""
+"""Contact models: the reflection law of docs/design.md §3 and parameter validation."""
 
 from __future__ import annotations
 

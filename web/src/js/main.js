@@ -1,5 +1,5 @@
 // The operator console: wires the telemetry socket, the charts, the gauge, the operator's
-// controls and the panels to the server's API (DESIGN.md §7).
+// controls and the panels to the server's API (docs/design.md §7).
 
 import { ApiError, OperatorLease, getJson, getToken, postJson, putJson, setToken } from "./api.js";
 import { CHART_COLUMNS, TelemetryCharts } from "./charts.js";
