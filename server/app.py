@@ -39,16 +39,17 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
+import controller
 from controller.runtime.process import LoopProcessError, plan_loop_cpu
 from server import ws
 from server.consoles import ConsoleFactory, select_console_factory
 from server.deps import AppContext, jsonable
 from server.metrics import install_metrics
-from server.routes import commands, controller, emg, health, state, studies, trials
-from server.routes import scene as scene_routes
-from server.scene_service import make_scene
+from server.routes import commands, design, emg, health, state, studies, trials
 from server.security import LEASE_HEADER, install_security
 from server.settings import Settings
+from server.view import routes as scene_routes
+from server.view.service import make_scene
 from server.webdist import web_dist
 
 logger = logging.getLogger(__name__)
@@ -83,7 +84,7 @@ COMPONENTS: tuple[Component, ...] = (
     Component("health", health.router),
     Component("state", state.router),
     Component("commands", commands.router),
-    Component("controller", controller.router),
+    Component("controller", design.router),
     Component("emg", emg.router),
     Component("telemetry", ws.router, service=ws.make_hub),
     Component("trials", trials.router, service=trials.make_service),
@@ -196,7 +197,7 @@ def create_app(
     app = FastAPI(
         title="myohand",
         summary="Bio-feedback console for a myoelectric hand with sensorless force control",
-        version="0.1.0",
+        version=controller.__version__,
         lifespan=lifespan,
     )
     app.state.ctx = None

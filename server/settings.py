@@ -12,7 +12,7 @@ Where a setting configures a controller object (``ConsoleConfig``, ``SafetyLimit
 object's own default, so the two cannot disagree; the only deliberate difference is
 :data:`SERVER_OVERRIDES`. :data:`GROUPS` orders the settings for people (the loop-placement
 knobs are one advanced block); :data:`ESSENTIAL` are the ten a lab user needs.
-Units are in the field names (docs/design.md, "Units and signs").
+Units are in the field names (docs/design.md §2, "Units and signs").
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from pydantic import BeforeValidator, Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from controller.core.setpoint import SetpointParams
-from controller.plant.contact import ContactParams
+from controller.plant.contact import ContactKind, ContactParams
 from controller.runtime.console import ConsoleConfig
 from controller.runtime.process import ProcessOptions
 from controller.runtime.supervisor import SafetyLimits
@@ -230,7 +230,7 @@ class Settings(BaseSettings):
     )
 
     # simulated object and plant
-    object_kind: Literal["none", "sponge", "rigid"] = Field(
+    object_kind: ContactKind = Field(
         default=_default(ContactParams, "kind"),
         description="object in the simulated hand: 'none', 'sponge' or 'rigid'",
     )

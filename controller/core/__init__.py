@@ -10,10 +10,8 @@ from controller.core.imc import (
     ImcController,
     discretise_force_controller,
     discretise_tracking_controller,
-    force_step,
     imc_step,
     imc_step_vector,
-    tracking_step,
 )
 from controller.core.setpoint import SetpointMap, SetpointParams, setpoint_step
 
@@ -27,9 +25,7 @@ __all__ = [
     "discretise_force_controller",
     "discretise_tracking_controller",
     "feedback_step",
-    "force_step",
     "imc_step",
     "imc_step_vector",
     "setpoint_step",
-    "tracking_step",
 ]

@@ -1,4 +1,4 @@
-"""The discrete IMC controllers that run every tick (DESIGN.md §5).
+"""The discrete IMC controllers that run every tick (docs/design.md §5).
 
 Symbols follow the paper: ``A_f = A + B F_eps`` (eq. 2), ``Q = (A_Q, B_Q, C_Q, D_Q)`` the
 approximate inverse of ``Sigma_bar_f`` (eq. 6), ``x = C^-1 y`` the state measured through the
@@ -415,13 +415,6 @@ def imc_step_vector(
     for j in range(m):
         u_out[j] = work[3 * m + j]
         xi_hat_out[j] = work[4 * m + j]
-
-
-force_step = imc_step
-"""The Fig. 2 force-control tick: ``force_step(arrays, z, y_rad, alpha_nmm, u_limit_nmm)``."""
-
-tracking_step = imc_step
-"""The Fig. 1 tracking tick: ``tracking_step(arrays, z, y_rad, r_rad, u_limit_nmm)``."""
 
 
 class ImcController:

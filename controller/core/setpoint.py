@@ -28,6 +28,8 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from controller.validation import require_finite
+
 SetpointMode = Literal["proportional", "integrating"]
 
 # Parameter vector layout.
@@ -110,7 +112,7 @@ class SetpointParams:
             "threshold_off": MAX_LEVEL,
         }
         for name, bound in bounds.items():
-            if abs(_finite(name, getattr(self, name))) > bound:
+            if abs(require_finite(name, getattr(self, name))) > bound:
                 raise ValueError(
                     f"{name} must be in [{-bound:g}, {bound:g}], got {getattr(self, name)!r}"
                 )
@@ -121,7 +123,7 @@ class SetpointParams:
             "max_slew_nmm_per_s": MAX_SLEW_NMM_PER_S,
         }
         for name, bound in positive.items():
-            value = _finite(name, getattr(self, name))
+            value = require_finite(name, getattr(self, name))
             if value <= 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
             if value > bound:
@@ -149,12 +151,6 @@ class SetpointParams:
         p[SP_SLEW] = self.max_slew_nmm_per_s
         p[SP_REGRASP] = 1.0 if self.regrasp_on_emg else 0.0
         return p
-
-
-def _finite(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    return float(value)
 
 
 def new_setpoint_state() -> NDArray[np.float64]:

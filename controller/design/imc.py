@@ -26,10 +26,11 @@ from controller.design.inverse import (
     invariant_zeros,
     relative_degrees,
 )
-from controller.design.lqr import _positive, lqr_gain
+from controller.design.lqr import lqr_gain
 from controller.design.minreal import is_controllable, is_observable
 from controller.design.types import DesignError, ImcDesign, Matrix
 from controller.plant.hand import HandModel
+from controller.validation import require_positive
 
 __all__ = [
     "EPSILON_MAX",
@@ -155,8 +156,10 @@ def design_imc(A: object, B: object, C: object, *, epsilon: float, rho: float) -
         unobservable or non-minimum-phase plant, a singular decoupling matrix, or numerics that
         fail (Riccati, eigenvalues, overflow); the message names the parameter and the reason.
     """
-    eps = _within("epsilon", _positive("epsilon", epsilon), EPSILON_MIN, EPSILON_MAX, "")
-    rho_s = _within("rho", _positive("rho", rho), RHO_MIN_S, RHO_MAX_S, " s")
+    eps = require_positive("epsilon", epsilon, error=DesignError)
+    eps = _within("epsilon", eps, EPSILON_MIN, EPSILON_MAX, "")
+    rho_s = require_positive("rho", rho, error=DesignError)
+    rho_s = _within("rho", rho_s, RHO_MIN_S, RHO_MAX_S, " s")
     a, b, c = validate_plant(A, B, C)
     where = f"epsilon {eps:g}, rho {rho_s:g} s"
     try:

@@ -15,6 +15,7 @@ import numpy as np
 import scipy.linalg
 
 from controller.design.types import DesignError, Matrix
+from controller.validation import require_positive
 
 
 def lqr_gain(A: Matrix, B: Matrix, C: Matrix, epsilon: float) -> Matrix:
@@ -42,7 +43,7 @@ def lqr_gain(A: Matrix, B: Matrix, C: Matrix, epsilon: float) -> Matrix:
         If ``epsilon`` is not a finite number > 0 or the Riccati equation has no
         stabilising solution.
     """
-    eps = _positive("epsilon", epsilon)
+    eps = require_positive("epsilon", epsilon, error=DesignError)
     A = np.asarray(A, dtype=float)
     B = np.asarray(B, dtype=float)
     C = np.asarray(C, dtype=float)
@@ -53,13 +54,3 @@ def lqr_gain(A: Matrix, B: Matrix, C: Matrix, epsilon: float) -> Matrix:
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise DesignError(f"epsilon: the Riccati equation (eq. 5) has no solution ({exc})") from exc
     return np.asarray(-B.T @ P, dtype=float)
-
-
-def _positive(name: str, value: float) -> float:
-    """``value`` as a float if it is a finite real number > 0, else a ``DesignError`` naming it."""
-    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
-        raise DesignError(f"{name} must be a finite number > 0, got {value!r}")
-    out = float(value)
-    if not (np.isfinite(out) and out > 0.0):
-        raise DesignError(f"{name} must be a finite number > 0, got {value!r}")
-    return out

@@ -4,7 +4,7 @@
 mismatched true plant); :func:`format_report` renders that dict as plain text. The dict has
 only plain ``float``/``int``/``bool``/``str``/``None``/lists/dicts (no numpy types, no NaN).
 
-Keys (DESIGN.md §7 and more): ``epsilon``, ``rho``, ``relative_degrees``, ``F_eps``, ``A_f``,
+Keys (docs/design.md §7 and more): ``epsilon``, ``rho``, ``relative_degrees``, ``F_eps``, ``A_f``,
 ``Q`` (``A``, ``B``, ``C``, ``D``), ``eq36_printed_D``, ``eq36_corrected_D``, ``eq36_C``,
 ``eq36_printed_dc_gain``, ``eq36_note``, ``H_xihat_xi`` / ``H_yr`` / ``H_y_xi`` (``num``,
 ``den``; flat lists for one input, ``[i][j]`` nested lists otherwise), ``loop_gain_hinf``,
@@ -16,7 +16,6 @@ Keys (DESIGN.md §7 and more): ``epsilon``, ``rho``, ``relative_degrees``, ``F_e
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import cast
 
@@ -33,12 +32,12 @@ from controller.design.transfer import (
     H_y_xi,
     H_yr,
     dc_gain,
-    frequency_response,
     loop_gain_hinf,
     loop_gain_hinf_control,
     model_sigma_f,
 )
 from controller.design.types import DesignError, ImcDesign, Matrix
+from controller.jsonsafe import json_safe
 from controller.plant.hand import HandModel
 
 __all__ = ["design_report", "format_report"]
@@ -174,7 +173,7 @@ def _design_report(
         )
         report["estimation_bias"] = _estimation_bias(design, A_t, B_t, C_t)
         report["bode"] = _bode(design, (A_t, B_t, C_t))
-    return cast(dict[str, object], _jsonable(report))
+    return cast(dict[str, object], json_safe(report))
 
 
 def _true_matrices(design: ImcDesign, plant: TruePlant) -> tuple[Matrix, Matrix, Matrix]:
@@ -285,7 +284,7 @@ def _estimation_bias(design: ImcDesign, A_t: Matrix, B_t: Matrix, C_t: Matrix) -
     fig1 = fig1_closed_loop(design, A_t, B_t, C_t)
     m = design.n_inputs
     fig1_stable = classify(fig1.A).asymptotically_stable
-    h0 = dc_gain(control.ss(fig1.A, fig1.B[:, m:], fig1.C[m:], fig1.D[m:, m:]))
+    h0 = dc_gain(fig1[m:, m:])
     sigma_model = dc_gain(model_sigma_f(design))
     a_ft = A_t + B_t @ design.F_eps
     sigma_true = dc_gain(control.ss(a_ft, B_t, C_t, np.zeros((m, m))))
@@ -324,8 +323,7 @@ def _bode(design: ImcDesign, true_plant: tuple[Matrix, Matrix, Matrix] | None) -
     m = design.n_inputs
     for suffix, plant in plants:
         fig1 = fig1_closed_loop(design, *(plant if plant is not None else (None, None, None)))
-        sys = control.ss(fig1.A, fig1.B[:, m:], fig1.C[m:], fig1.D[m:, m:])
-        resp = frequency_response(sys, omega)
+        resp = fig1[m:, m:](1j * omega, squeeze=False)
         mags = [(20.0 * np.log10(np.abs(resp[i, i]))).tolist() for i in range(m)]
         phases = [np.degrees(np.unwrap(np.angle(resp[i, i]))).tolist() for i in range(m)]
         out["magnitude_db" + suffix] = mags[0] if m == 1 else mags
@@ -363,19 +361,3 @@ def _short(M: np.ndarray) -> str:
     if arr.size == 1:
         return f"{float(arr.reshape(-1)[0]):.4g}"
     return np.array2string(arr, precision=4)
-
-
-def _jsonable(obj: object) -> object:
-    """Plain Python types only; non-finite floats become ``None``."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, bool | np.bool_):
-        return bool(obj)
-    if isinstance(obj, int | np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        value = float(obj)
-        return value if math.isfinite(value) else None
-    return obj

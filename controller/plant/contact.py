@@ -1,4 +1,4 @@
-"""Contact models of the grasped object (DESIGN.md §3).
+"""Contact models of the grasped object (docs/design.md §3).
 
 An object touching the fingers beyond the contact angle ``theta_c`` pushes back with the
 reflection torque
@@ -14,10 +14,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
+
+from controller.validation import require_bounded
 
 ContactKind = Literal["none", "sponge", "rigid"]
-CONTACT_KINDS: tuple[str, ...] = ("none", "sponge", "rigid")
+CONTACT_KINDS: tuple[str, ...] = get_args(ContactKind)
+"""The object kinds (``none``: free closing to the stop)."""
 
 SPONGE_STIFFNESS_NMM_PER_RAD = 300.0
 """Default stiffness of the sponge, N·mm/rad."""
@@ -32,18 +35,6 @@ STIFFNESS_MAX_NMM_PER_RAD = 1.0e8
 """Largest accepted object stiffness, N·mm/rad (1000 x a rigid object)."""
 DAMPING_MAX_NMMS_PER_RAD = 1.0e5
 """Largest accepted object damping, N·mm·s/rad."""
-
-
-def _check_finite(
-    name: str, value: object, *, minimum: float, strict: bool, maximum: float = math.inf
-) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    if value < minimum or (strict and value == minimum):
-        relation = ">" if strict else ">="
-        raise ValueError(f"{name} must be {relation} {minimum:g}, got {value!r}")
-    if value > maximum:
-        raise ValueError(f"{name} must be <= {maximum:g}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -72,16 +63,16 @@ class ContactParams:
         if self.kind not in CONTACT_KINDS:
             raise ValueError(f"kind must be one of {', '.join(CONTACT_KINDS)}, got {self.kind!r}")
         lo, hi = CONTACT_RAD_RANGE
-        _check_finite("contact_rad", self.contact_rad, minimum=lo, strict=False, maximum=hi)
+        require_bounded("contact_rad", self.contact_rad, minimum=lo, strict=False, maximum=hi)
         if self.stiffness_nmm_per_rad is not None:
-            _check_finite(
+            require_bounded(
                 "stiffness_nmm_per_rad",
                 self.stiffness_nmm_per_rad,
                 minimum=0.0,
                 strict=True,
                 maximum=STIFFNESS_MAX_NMM_PER_RAD,
             )
-        _check_finite(
+        require_bounded(
             "damping_nmms_per_rad",
             self.damping_nmms_per_rad,
             minimum=0.0,

@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 
 from controller.plant.contact import RIGID_STIFFNESS_NMM_PER_RAD, ContactParams
 from controller.plant.hand import HandModel
+from controller.validation import require_finite, require_in_range
 
 # Parameter vector layout (float64).
 P_SPRING = 0  # 2 k r^2 of the true plant, N·mm/rad
@@ -83,19 +84,6 @@ NOISE_MAX_RAD = 1.0
 """Largest accepted encoder noise standard deviation, rad."""
 
 
-def _finite(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    return float(value)
-
-
-def _in_range(name: str, value: object, lo: float, hi: float, unit: str = "") -> float:
-    out = _finite(name, value)
-    if not lo <= out <= hi:
-        raise ValueError(f"{name} must be in [{lo:g}, {hi:g}]{unit}, got {value!r}")
-    return out
-
-
 @dataclass(frozen=True)
 class TruePlantParams:
     """Physics of the simulated hand; the defaults are the paper's exact model.
@@ -135,15 +123,19 @@ class TruePlantParams:
 
     def __post_init__(self) -> None:
         for name in ("k_scale", "c_scale"):
-            _in_range(name, getattr(self, name), *SCALE_RANGE)
-        if _finite("torque_limit_nmm", self.torque_limit_nmm) <= 0.0:
+            require_in_range(name, getattr(self, name), *SCALE_RANGE)
+        if require_finite("torque_limit_nmm", self.torque_limit_nmm) <= 0.0:
             raise ValueError(f"torque_limit_nmm must be > 0, got {self.torque_limit_nmm!r}")
-        _in_range("torque_limit_nmm", self.torque_limit_nmm, 0.0, TORQUE_LIMIT_MAX_NMM, " N·mm")
-        _in_range("encoder_counts_per_rad", self.encoder_counts_per_rad, 0.0, COUNTS_PER_RAD_MAX)
-        _in_range("coulomb_nmm", self.coulomb_nmm, 0.0, COULOMB_MAX_NMM, " N·mm")
-        _in_range("noise_rad", self.noise_rad, 0.0, NOISE_MAX_RAD, " rad")
-        lo = _in_range("theta_min_rad", self.theta_min_rad, *THETA_RANGE_RAD, " rad")
-        hi = _in_range("theta_max_rad", self.theta_max_rad, *THETA_RANGE_RAD, " rad")
+        require_in_range(
+            "torque_limit_nmm", self.torque_limit_nmm, 0.0, TORQUE_LIMIT_MAX_NMM, " N·mm"
+        )
+        require_in_range(
+            "encoder_counts_per_rad", self.encoder_counts_per_rad, 0.0, COUNTS_PER_RAD_MAX
+        )
+        require_in_range("coulomb_nmm", self.coulomb_nmm, 0.0, COULOMB_MAX_NMM, " N·mm")
+        require_in_range("noise_rad", self.noise_rad, 0.0, NOISE_MAX_RAD, " rad")
+        lo = require_in_range("theta_min_rad", self.theta_min_rad, *THETA_RANGE_RAD, " rad")
+        hi = require_in_range("theta_max_rad", self.theta_max_rad, *THETA_RANGE_RAD, " rad")
         if not lo < hi:
             raise ValueError(f"theta_max_rad ({hi}) must be > theta_min_rad ({lo})")
         d = self.delay_ticks

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import threading
 import time
 from collections.abc import Callable
@@ -47,6 +46,7 @@ from controller.runtime.port import NotSupported
 from controller.runtime.supervisor import LoopWatchdog, SafetyLimits, SafetySupervisor
 from controller.runtime.telemetry import DEFAULT_CAPACITY, TelemetryRing
 from controller.sim.samples import SAMPLE_COLUMNS
+from controller.validation import require_positive
 
 __all__ = ["COMMAND_TIMEOUT_S", "Console", "ConsoleConfig", "NotSupported", "build_controller"]
 
@@ -91,8 +91,7 @@ class ConsoleConfig:
     rt_priority: int = 0
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
-            raise ValueError(f"rate_hz must be a finite number > 0, got {self.rate_hz!r}")
+        require_positive("rate_hz", self.rate_hz)
 
     @property
     def dt_s(self) -> float:
@@ -110,8 +109,7 @@ def build_controller(epsilon: float, rho: float, dt_s: float) -> tuple[ActiveCon
     for name, value in (("epsilon", epsilon), ("rho", rho)):
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise DesignError(f"{name} must be a number, got {type(value).__name__}")
-        if not (math.isfinite(value) and value > 0):
-            raise DesignError(f"{name} must be a finite number > 0, got {value!r}")
+        require_positive(name, value, error=DesignError)
     where = f"epsilon {epsilon:g}, rho {rho:g}"
     try:
         design = hand_design(epsilon=float(epsilon), rho=float(rho))

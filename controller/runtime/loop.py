@@ -12,7 +12,7 @@ late). Clock and sleep are injected; tests drive :meth:`ControlLoop.run_ticks` w
 clock and ``spin_s=0``.
 
 Per tick: drain the mailbox -> ``hand.read()`` -> sensor check -> EMG poll (EMG watchdog) ->
-set point (target limits) -> controller step (``force_step``) -> supervisor (torque bounds,
+set point (target limits) -> controller step (``imc_step``) -> supervisor (torque bounds,
 trips) -> ``hand.write`` (or ``hand.disable`` while tripped) -> ring append -> watchdog
 heartbeat. A simulated hand steps its physics inside ``read`` (the tick the previous ``write``
 began). With an :class:`~controller.devices.base.OnboardController` hand in onboard mode (the
@@ -41,13 +41,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from controller.columns import SAMPLE_COLUMNS
 from controller.core.feedback import (
     FeedbackMap,
     FeedbackParams,
     feedback_step,
     new_feedback_state,
 )
-from controller.core.imc import DiscreteForceController, force_step
+from controller.core.imc import DiscreteForceController, imc_step
 from controller.core.setpoint import (
     SetpointMap,
     SetpointParams,
@@ -264,7 +265,8 @@ class ControlLoop:
     supervisor : SafetySupervisor
         Limits and trips; every torque goes through it.
     ring : TelemetryRing
-        Where each tick's sample goes; needs the sample columns of DESIGN.md §7.
+        Where each tick's sample goes; needs the sample columns (docs/design.md §7, "Sample
+        columns"), in the order of ``controller.columns.SAMPLE_COLUMNS``.
     mailbox : Mailbox
         Commands, drained at the start of each tick.
     watchdog : LoopWatchdog, optional
@@ -338,19 +340,7 @@ class ControlLoop:
         """The hand's simulation controls, ``None`` on hardware."""
         self._row = np.full(len(ring.columns), math.nan)
         try:
-            self._ix = tuple(
-                ring.column_index(name)
-                for name in (
-                    "t_s",
-                    "emg",
-                    "alpha_nmm",
-                    "xi_hat_nmm",
-                    "xi_true_nmm",
-                    "theta_rad",
-                    "torque_nmm",
-                    "feedback_level",
-                )
-            )
+            self._ix = tuple(ring.column_index(name) for name in SAMPLE_COLUMNS)
         except KeyError as exc:
             raise ValueError(f"ring has no column {exc}") from exc
         self._install(active, np.zeros(active.controller.n_states))
@@ -543,7 +533,7 @@ class ControlLoop:
         elif sensor_ok:
             if self._pending_restart is not None:
                 self._complete_restart(theta, alpha)
-            u_cmd, xi_hat = force_step(
+            u_cmd, xi_hat = imc_step(
                 self._arrays, self._z, theta, alpha, self.supervisor.limits.torque_limit_nmm
             )
             u = sup.filter_torque(u_cmd, theta, xi_hat)
@@ -671,7 +661,7 @@ class ControlLoop:
         A first call inside the loop would stall it for milliseconds to seconds.
         """
         arrays = self._active.controller.arrays()
-        force_step(arrays, self._z.copy(), 0.0, 0.0, 1.0)
+        imc_step(arrays, self._z.copy(), 0.0, 0.0, 1.0)
         sp_p, sp_s = SetpointParams().pack(), new_setpoint_state()
         setpoint_step(sp_p, sp_s, 0.0, self.dt_s)
         setpoint_release(sp_s)

@@ -36,14 +36,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from controller.runtime.port import ConsolePort
 from controller.sim.samples import samples_to_csv_text
-from controller.trials.runner import (
-    FastRunner,
-    FastRunnerStopped,
-    LiveLink,
-    LiveRun,
-    execute_fast_trial,
-    scenario_snapshot,
-)
+from controller.trials.fast_runner import FastRunner, FastRunnerStopped
+from controller.trials.fast_worker import execute_fast_trial
+from controller.trials.live import LiveLink, LiveRun
+from controller.trials.snapshot import scenario_snapshot
 from controller.trials.store import (
     FINAL_STATUSES,
     STATUSES,
@@ -134,7 +130,7 @@ class TrialService:
     console : ConsolePort or None
         The live session, or ``None``.
     fast_mode : {"process", "thread"}
-        How fast trials run (see :class:`~controller.trials.runner.FastRunner`).
+        How fast trials run (see :class:`~controller.trials.fast_runner.FastRunner`).
     flush_interval_s : float
         The writer's longest wait before a commit, s.
     warm_fast_worker : bool
@@ -207,7 +203,7 @@ class TrialService:
         """Create and start a trial from a trial document or a recording request.
 
         A body with ``"kind": "recording"`` starts a recording of the live session; any
-        other body is a trial document (DESIGN.md §7, plus ``pace``).
+        other body is a trial document (docs/design.md §7, plus ``pace``).
 
         Raises
         ------

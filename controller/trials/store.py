@@ -9,7 +9,7 @@ Layout (``<data_dir>/trials.sqlite3``; schema version in ``PRAGMA user_version``
   and ``error``.
 - ``samples``: ``(trial_id, seq)`` primary key (``WITHOUT ROWID``: the rows are clustered by
   trial and sequence, so a trial's samples are one range scan) and one ``REAL`` column per
-  sample column of DESIGN.md §7. NaN is stored as NULL (SQLite does that itself) and read back
+  sample column of docs/design.md §7. NaN is stored as NULL (SQLite does that itself) and read back
   as NaN.
 - ``markers``: ``(trial_id, t_s, seq, label)``; ``events``: ``(trial_id, t_s, kind, cause)``
   with ``cause`` JSON.
@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import sqlite3
 import threading
 import uuid
@@ -45,26 +44,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from controller.columns import SAMPLE_COLUMNS
+from controller.jsonsafe import json_safe
+
 log = logging.getLogger(__name__)
 
 DB_FILENAME = "trials.sqlite3"
 
-STORED_COLUMNS: tuple[str, ...] = (
-    "t_s",
-    "emg",
-    "alpha_nmm",
-    "xi_hat_nmm",
-    "xi_true_nmm",
-    "theta_rad",
-    "torque_nmm",
-    "feedback_level",
-)
-"""Sample columns of the ``samples`` table, frozen with schema version 1.
-
-A migration is a snapshot: this tuple is spelled out here rather than imported, so that a
-change of the live column list needs a new migration. A test checks it equals
-``controller.sim.samples.SAMPLE_COLUMNS``.
-"""
+STORED_COLUMNS: tuple[str, ...] = SAMPLE_COLUMNS
+"""Sample columns of the ``samples`` table: the live sample columns, which schema version 1
+stores. Changing :data:`controller.columns.SAMPLE_COLUMNS` changes the table: it needs a
+new schema version and a migration."""
 
 STATUSES = ("queued", "running", "done", "aborted", "interrupted", "failed")
 FINAL_STATUSES = frozenset({"done", "aborted", "interrupted", "failed"})
@@ -243,8 +233,8 @@ READ_BLOCK_ROWS = 2048
 METADATA_CACHE_KIB = 64
 """Page cache of each thread's metadata connection, KiB (SQLite's default is 2000). These
 connections read small rows (trial records, events, and sample blocks that the OS's page
-cache serves anyway); with the default, each of a server's request threads grew its cache
-as the file grew: most of the server's memory growth under the soak (1.8 -> 0.5 MiB/min)."""
+cache serves anyway); with the default, each of a server's request threads would grow its
+cache with the file (docs/RELIABILITY.md has the soak figures)."""
 
 
 def connect(
@@ -317,21 +307,6 @@ def _loads(text: str | None) -> Any:
 def _dumps(value: Any) -> str | None:
     # allow_nan=False: NaN is not JSON; callers pass None for "not available".
     return None if value is None else json.dumps(value, allow_nan=False, sort_keys=True)
-
-
-def json_safe(value: Any) -> Any:
-    """Replace non-finite floats (and numpy scalars) by JSON-safe values (NaN/inf -> None)."""
-    if isinstance(value, Mapping):
-        return {str(k): json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return json_safe(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 class TrialStore:

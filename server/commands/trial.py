@@ -54,7 +54,9 @@ def add_parser(sub: Any) -> None:
         )
 
     r = tsub.add_parser("run", help="run a trial document and print its metrics")
-    r.add_argument("file", metavar="FILE.json", help="trial document (DESIGN.md §7, plus pace)")
+    r.add_argument(
+        "file", metavar="FILE.json", help="trial document (docs/design.md §7, plus pace)"
+    )
     r.add_argument("--out", metavar="CSV", help="write the samples here")
     r.add_argument("--timeout", type=float, default=3600.0, help="give up waiting after S seconds")
     common(r)

@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from controller.core.feedback import FeedbackMap, FeedbackParams
-from controller.core.imc import discretise_force_controller, force_step
+from controller.core.imc import discretise_force_controller, imc_step
 from controller.core.setpoint import SetpointMap, SetpointParams
 from controller.design import hand_design
 
@@ -45,14 +45,14 @@ _DESIGNS = {
     u_limit_nmm=st.floats(0.5, 2000.0),
     inputs=st.lists(st.tuples(ANGLE, TARGET), min_size=1, max_size=300),
 )
-def test_force_step_stays_finite_and_within_the_torque_limit(
+def test_imc_step_stays_finite_and_within_the_torque_limit(
     name: str, u_limit_nmm: float, inputs: list[tuple[float, float]]
 ) -> None:
     ctrl = _DESIGNS[name]
     arrays = ctrl.arrays()
     z = ctrl.initial_state()
     for y, alpha in inputs:
-        u, xi_hat = force_step(arrays, z, y, alpha, u_limit_nmm)
+        u, xi_hat = imc_step(arrays, z, y, alpha, u_limit_nmm)
         assert math.isfinite(u) and math.isfinite(xi_hat), (y, alpha, u, xi_hat)
         assert abs(u) <= u_limit_nmm
     assert np.isfinite(z).all()
@@ -74,7 +74,7 @@ def _power_norm_sum(name: str) -> float:
 
 @PROPERTY
 @given(inputs=st.lists(st.tuples(ANGLE, TARGET), min_size=1, max_size=50), hold=st.integers(1, 60))
-def test_force_step_state_stays_within_its_bibo_bound(
+def test_imc_step_state_stays_within_its_bibo_bound(
     inputs: list[tuple[float, float]], hold: int
 ) -> None:
     # z' = Ad z + Bd w with w = [y, alpha, v_applied] and |v_applied| <= u_lim + |F C^-1 y|:
@@ -91,7 +91,7 @@ def test_force_step_state_stays_within_its_bibo_bound(
     bound = _power_norm_sum("paper") * float(np.linalg.norm(ctrl.Bd, np.inf)) * w_max
     for y, alpha in inputs:
         for _ in range(hold):
-            force_step(arrays, z, y, alpha, u_lim)
+            imc_step(arrays, z, y, alpha, u_lim)
             assert float(np.max(np.abs(z))) <= bound * (1 + 1e-9) + 1e-9
 
 

@@ -1,7 +1,7 @@
 """The 3D view behind the console's gate (issue 11, item 5), against a running ``myohand serve``.
 
 viser listens on 127.0.0.1 at a browser-blocked port; the public 3D-view port is the gate of
-``server.scene_gate``. Each test is a real request: rebinding ``Host`` names → 421 / refused
+``server.view.gate``. Each test is a real request: rebinding ``Host`` names → 421 / refused
 handshake; foreign ``Origin`` → refused; an allowed viewer gets the scene; an oversized
 client message closes the socket (1009); a GUI update or a share-URL request from one viewer
 never reaches viser (another viewer sees nothing, the share handler never runs) — while the
@@ -33,6 +33,7 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from server.security.tickets import ViewTickets
+from tests.viser_wire import camera_message
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "web"))
 
@@ -98,24 +99,6 @@ def served_token(console_token: Any) -> Served:
 
 
 # -- wire helpers ----------------------------------------------------------------------------
-
-
-def camera_message() -> bytes:
-    """What viser's client sends when its camera moves (msgpack map, ``type`` = class name)."""
-    return msgspec.msgpack.encode(
-        {
-            "type": "ViewerCameraMessage",
-            "wxyz": [1.0, 0.0, 0.0, 0.0],
-            "position": [0.2, -0.26, 0.2],
-            "fov": 1.0,
-            "near": 0.01,
-            "far": 100.0,
-            "image_height": 480,
-            "image_width": 640,
-            "look_at": [0.0, 0.0, 0.05],
-            "up_direction": [0.0, 0.0, 1.0],
-        }
-    )
 
 
 def decode_frame(frame: bytes | str) -> list[dict[str, Any]]:
@@ -459,7 +442,7 @@ def test_the_same_messages_straight_to_the_internal_port_show_what_the_gate_stop
 ) -> None:
     """A local program can reach viser's internal port (the documented "local program"
     adversary): there the GUI update does reach other viewers — the gate's filter is what
-    stops it — while the share-URL request still meets the refusal in ``server.scene``."""
+    stops it — while the share-URL request still meets the refusal in ``server.view.scene``."""
     assert served.internal_port in (1719, 1720, 1723, 2049, 3659, 4045, 4190, 5060, 5061, 6000)
     with (
         viewer(served.internal_port, origin=None) as local,

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -16,15 +15,10 @@ import pytest
 import uvicorn
 from fastapi import FastAPI
 
+from bench._serve import free_port
 from server.app import create_app
 from server.commands.serve import WS_MAX_SIZE_BYTES
 from server.settings import Settings
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass

@@ -20,7 +20,7 @@ import pytest
 from numpy.typing import NDArray
 
 from controller.core.feedback import FeedbackParams, feedback_step, new_feedback_state
-from controller.core.imc import DiscreteForceController, discretise_force_controller, force_step
+from controller.core.imc import DiscreteForceController, discretise_force_controller, imc_step
 from controller.design.imc import hand_design
 from controller.design.types import DesignError
 from controller.devices.serial.onboard import (
@@ -205,7 +205,7 @@ def test_c_step_follows_the_python_step_on_the_same_inputs(
     for y, alpha in zip(cols["theta_rad"], cols["alpha_nmm"], strict=True):
         lib.onboard_setpoint(board.buf, alpha)
         u_c = board.step(y)
-        u_py, xi_py = force_step(arrays, z, y, alpha, 600.0)
+        u_py, xi_py = imc_step(arrays, z, y, alpha, 600.0)
         err_u = max(err_u, abs(u_c - u_py))
         err_xi = max(err_xi, abs(board.xi_hat - xi_py))
     # float32 keeps ~7 digits; the step's own terms reach ~2000 N·mm (D_Q y), so agreement to

@@ -23,7 +23,7 @@ import pytest
 from numpy.typing import NDArray
 
 from controller.core.feedback import FeedbackParams
-from controller.core.imc import discretise_force_controller, force_step
+from controller.core.imc import discretise_force_controller, imc_step
 from controller.design.imc import hand_design
 from controller.devices.serial.onboard import (
     LinkLossParams,
@@ -179,7 +179,7 @@ def _run_grasp(host: Lockstep, ref: SimResult, *, onboard: bool) -> dict[str, ND
             if isinstance(last, State):  # the first tick after ENABLE may have none yet
                 xi_hat[k] = last.xi_hat_nmm
         else:
-            u, xi_hat[k] = force_step(arrays, z, last.counts / counts_per_rad, alpha[k], 600.0)
+            u, xi_hat[k] = imc_step(arrays, z, last.counts / counts_per_rad, alpha[k], 600.0)
             host.send(Torque.from_nmm(u))
     return {"xi_hat_nmm": xi_hat, "grip_nmm": grip}
 

@@ -6,7 +6,7 @@ viser::
     Component("scene_source", scene.router, service=scene.make_source)
 
 :class:`SceneSource` is the one switch between live and replay: the ``SceneFeeder`` of
-``server.scene`` reads :meth:`SceneSource.latest` and :meth:`SceneSource.object_info`, and
+``server.view.feeder`` reads :meth:`SceneSource.latest` and :meth:`SceneSource.object_info`, and
 these routes set it. It imports nothing of viser, so replay state exists (and is tested)
 even when the 3D view is off (``viser_port`` 0).
 
@@ -41,6 +41,7 @@ from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
+from controller.plant.contact import CONTACT_KINDS
 from controller.trials.service import TrialService
 from controller.trials.store import FINAL_STATUSES, STORED_COLUMNS, TrialNotFound, TrialRecord
 from server.deps import AppContext, ContextDep, Problem, get_service, problem_responses
@@ -60,9 +61,6 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-SCENE_OBJECT_KINDS = ("none", "sponge", "rigid")
-"""Object kinds the 3D view draws (``server.scene.OBJECT_KINDS``, spelled out here so this
-module needs no viser)."""
 
 Sample = Mapping[str, float]
 LatestFn = Callable[[], Sample | tuple[int, Sample] | None]
@@ -120,9 +118,9 @@ class ReplayTrial:
             raise ValueError("columns: the trial has no samples")
         if any(len(self.columns[c]) != n for c in STORED_COLUMNS):
             raise ValueError("columns: columns have different lengths")
-        if self.object_kind is not None and self.object_kind not in SCENE_OBJECT_KINDS:
+        if self.object_kind is not None and self.object_kind not in CONTACT_KINDS:
             raise ValueError(
-                f"object_kind must be one of {SCENE_OBJECT_KINDS} or None, got {self.object_kind!r}"
+                f"object_kind must be one of {CONTACT_KINDS} or None, got {self.object_kind!r}"
             )
         if self.contact_rad is not None and not math.isfinite(self.contact_rad):
             raise ValueError(f"contact_rad must be finite or None, got {self.contact_rad!r}")
@@ -169,7 +167,7 @@ class SceneSource:
     live_object_info : callable
         ``(object_kind, contact_rad)`` of the live object.
 
-    :meth:`latest` and :meth:`object_info` are what ``server.scene.SceneFeeder`` calls (its
+    :meth:`latest` and :meth:`object_info` are what ``server.view.feeder.SceneFeeder`` calls (its
     thread, 40 Hz): they only read one attribute and allocate nothing in live mode.
     :meth:`replay` and :meth:`live` are called by the routes (FastAPI's thread pool).
     """
@@ -283,7 +281,7 @@ def _object_of(record: TrialRecord) -> tuple[str | None, float | None]:
         if not isinstance(obj, Mapping):
             continue
         k = obj.get("kind")
-        if kind is None and isinstance(k, str) and k in SCENE_OBJECT_KINDS:
+        if kind is None and isinstance(k, str) and k in CONTACT_KINDS:
             kind = k
         c = obj.get("contact_rad")
         if contact is None and isinstance(c, int | float) and math.isfinite(c):

@@ -2,8 +2,8 @@
 
 ``make_scene`` is the ``scene`` component's factory (``server.app.COMPONENTS``). The service
 starts, in order, the viser scene on 127.0.0.1 at a browser-blocked port
-(:class:`server.scene.HandScene`), the gate on the public 3D-view port
-(:class:`server.scene_gate.ViewGate`, with the console's Host/Origin policy and, when a
+(:class:`server.view.scene.HandScene`), the gate on the public 3D-view port
+(:class:`server.view.gate.ViewGate`, with the console's Host/Origin policy and, when a
 token is configured, view sessions from tickets), then the feeder; it stops them in
 reverse and frees both ports.
 
@@ -18,10 +18,10 @@ import logging
 from typing import Any
 
 from server.deps import AppContext
-from server.routes import scene as scene_routes
 from server.security import Security, SecurityPolicy
 from server.security.hosts import HostPolicy
 from server.security.tickets import ViewTickets
+from server.view import routes as scene_routes
 
 __all__ = ["SceneService", "make_scene"]
 
@@ -36,21 +36,23 @@ def make_scene(ctx: AppContext) -> SceneService | None:
     if ctx.settings.viser_port == 0:
         return None
     try:
-        scene_mod = importlib.import_module("server.scene")
-        gate_mod = importlib.import_module("server.scene_gate")
+        # Imported here: viser is needed only with a 3D view.
+        scene_mod = importlib.import_module("server.view.scene")
+        feeder_mod = importlib.import_module("server.view.feeder")
+        gate_mod = importlib.import_module("server.view.gate")
     except ModuleNotFoundError as exc:
-        if exc.name not in ("server.scene", "server.scene_gate", "viser"):
+        if exc.name != "viser" and not (exc.name or "").startswith("server.view."):
             raise
         logger.warning("%s is missing: no 3D view", exc.name)
         return None
-    return SceneService(scene_mod, gate_mod, ctx)
+    return SceneService(scene_mod, feeder_mod, gate_mod, ctx)
 
 
 class SceneService:
     """``HandScene`` + ``ViewGate`` + ``SceneFeeder``; the feeder reads the app's
-    ``SceneSource`` (live ring or replayed trial, ``server.routes.scene``)."""
+    ``SceneSource`` (live ring or replayed trial, :mod:`server.view.routes`)."""
 
-    def __init__(self, scene_mod: Any, gate_mod: Any, ctx: AppContext) -> None:
+    def __init__(self, scene_mod: Any, feeder_mod: Any, gate_mod: Any, ctx: AppContext) -> None:
         console = ctx.console
         settings = ctx.settings
         self._gate_mod = gate_mod
@@ -76,7 +78,7 @@ class SceneService:
         if not isinstance(source, scene_routes.SceneSource):
             source = scene_routes.SceneSource.for_console(console)
         self.source = source
-        self.feeder = scene_mod.SceneFeeder(self.scene, source.latest, source.object_info)
+        self.feeder = feeder_mod.SceneFeeder(self.scene, source.latest, source.object_info)
 
     def token_required(self) -> bool:
         """Whether the view needs a session: the console has a token."""
