@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -23,12 +21,12 @@ import httpx
 import numpy as np
 import pytest
 
+from bench._serve import spawn_serve
 from controller.devices.serial import Emulator, EmulatorSettings
 from controller.devices.simulated import SimulatedHand
 from controller.plant import TruePlantParams
 from firmware.sim import SimulatedBoard
 
-MYOHAND = Path(sys.executable).with_name("myohand")
 SPONGE = TruePlantParams()
 """The paper's grasp: the default sponge (as ``myohand emulate``'s default)."""
 
@@ -55,18 +53,12 @@ class _Serve:
     """``myohand serve`` on a free loopback port, for the serial hand at ``device``."""
 
     def __init__(self, device: str, data_dir: Path, log: Path) -> None:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            self.port = int(s.getsockname()[1])
-        self.base = f"http://127.0.0.1:{self.port}"
-        self.data_dir = data_dir
         env = {k: v for k, v in os.environ.items() if k != "MYOHAND_TOKEN"}
-        argv = [str(MYOHAND), "serve", "--port", str(self.port), "--viser-port", "0",
-                "--data-dir", str(data_dir), "--hand", f"serial://{device}",
-                "--log-level", "warning"]  # fmt: skip
+        self.data_dir = data_dir
         self.log = log
-        with log.open("wb") as out:
-            self.proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=env)
+        self.proc, self.base = spawn_serve(
+            data_dir, log, env=env, args=["--hand", f"serial://{device}"], timeout_s=120.0
+        )
 
     def healthy(self) -> bool:
         assert self.proc.poll() is None, self.log.read_text()[-3000:]

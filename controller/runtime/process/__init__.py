@@ -1,10 +1,9 @@
 """The control loop in its own process: the server's GIL can no longer stall a tick.
 
 In thread mode the 1 kHz loop shares the interpreter lock with the web server: websocket JSON
-encoding, viser and asyncio delay ticks (docs/architecture.md, "Process mode", has the
-figures). Here the real :class:`~controller.runtime.console.Console` runs in a child process
-and the server holds a :class:`ProcessConsole`, the same
-:class:`~controller.runtime.port.ConsolePort`.
+encoding, viser and asyncio delay ticks (README, "Benchmarks", has the figures). Here the
+real :class:`~controller.runtime.console.Console` runs in a child process and the server holds
+a :class:`ProcessConsole`, the same :class:`~controller.runtime.port.ConsolePort`.
 
 Rooms:
 
