@@ -27,24 +27,21 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from controller.trials.sweep import PARAM_FIELDS, SUMMARY_FIELDS, SweepGrid, apply_point
+from controller.trials.sweep import (
+    PARAM_FIELDS,
+    SUMMARY_FIELDS,
+    SummaryField,
+    SweepGrid,
+    apply_point,
+)
+from controller.validation import FiniteFloat
 
-Metric = Literal[
-    "max_abs_steady_state_error_nmm",
-    "mean_abs_steady_state_error_nmm",
-    "max_abs_estimation_error_nmm",
-    "mean_abs_estimation_error_nmm",
-    "worst_settling_time_s",
-    "max_overshoot_pct",
-    "max_grip_std_nmm",
-    "unsettled_segments",
-]
+Metric = SummaryField
 PERCENTILES: tuple[float, ...] = (5.0, 25.0, 50.0, 75.0, 95.0)
 MAX_NAME_CHARS = 200
 MAX_VALUES_PER_PARAM = 10_000
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Values = Annotated[list[Finite], Field(min_length=1, max_length=MAX_VALUES_PER_PARAM)]
+Values = Annotated[list[FiniteFloat], Field(min_length=1, max_length=MAX_VALUES_PER_PARAM)]
 
 
 class _Model(BaseModel):
@@ -55,10 +52,10 @@ class Distribution(_Model):
     """One parameter's distribution (see the module docstring)."""
 
     kind: Literal["uniform", "loguniform", "normal"]
-    low: Finite | None = None
-    high: Finite | None = None
-    mean: Finite | None = None
-    std: Finite | None = Field(default=None, ge=0)
+    low: FiniteFloat | None = None
+    high: FiniteFloat | None = None
+    mean: FiniteFloat | None = None
+    std: FiniteFloat | None = Field(default=None, ge=0)
 
     @model_validator(mode="after")
     def _complete(self) -> Distribution:

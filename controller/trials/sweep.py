@@ -24,12 +24,12 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, TextIO
+from typing import TYPE_CHECKING, Any, Literal, TextIO, get_args
 
 if TYPE_CHECKING:
     from controller.core.imc import DiscreteForceController
 
-SUMMARY_FIELDS: tuple[str, ...] = (
+SummaryField = Literal[
     "max_abs_steady_state_error_nmm",
     "mean_abs_steady_state_error_nmm",
     "max_abs_estimation_error_nmm",
@@ -38,7 +38,9 @@ SUMMARY_FIELDS: tuple[str, ...] = (
     "max_overshoot_pct",
     "max_grip_std_nmm",
     "unsettled_segments",
-)
+]
+"""A run's summary figures (the sweep table's columns; a study ranks by one of them)."""
+SUMMARY_FIELDS: tuple[str, ...] = get_args(SummaryField)
 PARAM_FIELDS: tuple[str, ...] = ("epsilon", "rho", "stiffness", "k_scale", "c_scale")
 TABLE_FIELDS: tuple[str, ...] = ("run", *PARAM_FIELDS, "status", *SUMMARY_FIELDS, "elapsed_s")
 
