@@ -30,6 +30,7 @@ import pickle
 import traceback
 from typing import Any
 
+from controller.devices.emg.manager import EmgService
 from controller.runtime.port import ConsolePort
 
 logger = logging.getLogger(__name__)
@@ -47,6 +48,8 @@ PORT_MEMBERS = frozenset(name for name in dir(ConsolePort) if not name.startswit
     ConsolePort.__annotations__
 )
 """The names the RPC may reach: :class:`ConsolePort`'s members."""
+EMG_SERVICE_MEMBERS = frozenset(name for name in dir(EmgService) if not name.startswith("_"))
+"""And behind ``emg_manager``: the :class:`~controller.devices.emg.manager.EmgService` calls."""
 
 ExceptionPayload = tuple[bytes | None, str, str, str]
 
@@ -83,14 +86,14 @@ def resolve_member(console: object, name: str) -> Any:
     """``console.<name>``, or ``console.emg_manager.<method>`` for ``"emg_manager.<method>"``.
 
     Raises ``AttributeError`` for anything that is not a member of :class:`ConsolePort` (or
-    a public method of the EMG service).
+    a call of the :class:`~controller.devices.emg.manager.EmgService` protocol).
     """
     head, _, rest = name.partition(".")
-    if head not in PORT_MEMBERS or (rest and (head != "emg_manager" or "." in rest)):
+    if head not in PORT_MEMBERS or (rest and head != "emg_manager"):
         raise AttributeError(f"{name!r} is not a public member of the console's port")
     target = getattr(console, head)
     if rest:
-        if target is None or rest.startswith("_"):
+        if target is None or rest not in EMG_SERVICE_MEMBERS:
             raise AttributeError(f"{name!r}: this console has no such EMG service call")
         target = getattr(target, rest)
     return target

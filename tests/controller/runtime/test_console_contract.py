@@ -205,3 +205,17 @@ def test_simulation_changes_are_not_supported_on_hardware(mode: str) -> None:
         assert "plant" not in console.snapshot()
     finally:
         console.stop()
+
+
+def test_the_rpc_reaches_the_port_and_nothing_behind_it() -> None:
+    from controller.runtime.process.wire import resolve_member
+    from server.consoles import build_console
+    from server.settings import Settings
+
+    console = build_console(Settings())  # built, not opened; its EMG source is a manager
+    assert callable(resolve_member(console, "safety"))
+    assert callable(resolve_member(console, "emg_manager.sources"))
+    for name in ("loop", "supervisor", "hand", "mailbox", "_post", "loop.hand",
+                 "emg_manager.slider", "emg_manager._source", "safety.__call__"):  # fmt: skip
+        with pytest.raises(AttributeError):
+            resolve_member(console, name)
