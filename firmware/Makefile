@@ -54,7 +54,7 @@ flash: myohand.hex
 
 build/harness: test/harness.c $(SRC) protocol.h hand_logic.h
 	mkdir -p build
-	gcc $(CFLAGS_COMMON) -O2 -o $@ test/harness.c $(SRC)
+	gcc $(CFLAGS_COMMON) -O2 -o $@ test/harness.c $(SRC) -lm
 
 test: build/harness
 	./build/harness selftest

@@ -33,9 +33,7 @@ void hand_init(hand_state *h, uint32_t counts_per_rev, uint16_t tick_rate_hz, in
     h->watchdog_trips = 0;
     h->rad_per_count = 6.28318530718f / (float)(counts_per_rev ? counts_per_rev : 1u);
     h->dt_s = 1.0f / (float)(tick_rate_hz ? tick_rate_hz : 1u);
-    onboard_init(&h->ob);
-    h->ob_u_nmm = 0.0f;
-    h->ob_u_mnmm = 0;
+    onboard_init(&h->ob, 1000000UL / (tick_rate_hz ? tick_rate_hz : 1u), h->rad_per_count);
     h->mode = PROTO_MODE_HOST;
     hand_disable(h);
 }
@@ -78,8 +76,8 @@ size_t hand_on_frame(hand_state *h, const proto_frame *f, uint32_t now_us, uint8
             h->last_torque_us = now_us;
             if (h->mode == PROTO_MODE_ONBOARD) {
                 onboard_restart(&h->ob);
-                onboard_setpoint(&h->ob, h->ob.alpha_host_nmm);
-                h->ob.phase = ONBOARD_TRACK;
+                h->ob.phase = ONBOARD_TRACK; /* the last set point, tracked again */
+                h->ob.hold_steps = 0;
             }
         } else {
             hand_disable(h);
@@ -118,7 +116,7 @@ size_t hand_on_frame(hand_state *h, const proto_frame *f, uint32_t now_us, uint8
     case PROTO_MODE: {
         if (f->len != 1) break;
         uint8_t mode = f->payload[0];
-        bool has_design = h->ob.live.nz != 0 || h->ob.swap_pending;
+        bool has_design = h->ob.live.nz != 0;
         bool ok = mode == PROTO_MODE_HOST || (mode == PROTO_MODE_ONBOARD && has_design);
         if (ok && mode != h->mode) {
             /* Changing who runs the controller: safe state until the host enables again. */
@@ -144,12 +142,6 @@ size_t hand_on_frame(hand_state *h, const proto_frame *f, uint32_t now_us, uint8
     return proto_encode_ack(next_seq(h), f->type, f->seq, PROTO_ACK_BAD_PAYLOAD, out);
 }
 
-/* N.mm to the wire's int32 mN.mm, rounded to nearest (|u| is within the torque limit). */
-static int32_t to_mnmm(float u_nmm) {
-    float v = u_nmm * 1000.0f;
-    return (int32_t)(v >= 0.0f ? v + 0.5f : v - 0.5f);
-}
-
 static int32_t clamp_limit(int32_t command, int32_t limit) {
     return command > limit ? limit : command < -limit ? -limit : command;
 }
@@ -173,14 +165,8 @@ size_t hand_tick(hand_state *h, uint32_t now_us, int32_t counts, uint8_t faults,
     if (onboard) {
         /* The controller runs every tick, enabled or not: disabled, the observer sees u = 0
          * (the torque the motor gets), so xi_hat stays honest. */
-        float limit_nmm = h->enabled ? (float)h->limit_mnmm * 0.001f : 0.0f;
-        float u = onboard_step(&h->ob, now_us, (float)counts * h->rad_per_count, limit_nmm,
-                               h->dt_s, h->feedback_levels);
-        if (u != h->ob_u_nmm) { /* a held torque needs no new conversion */
-            h->ob_u_nmm = u;
-            h->ob_u_mnmm = to_mnmm(u);
-        }
-        command = h->ob_u_mnmm;
+        command = onboard_step(&h->ob, now_us, counts, h->enabled ? h->limit_mnmm : 0,
+                               h->feedback_levels);
         if (h->ob.phase == ONBOARD_OFF && h->enabled) {
             /* the ramp to release is done and the host is still silent: the watchdog trips */
             h->watchdog_trips++;

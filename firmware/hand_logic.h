@@ -40,8 +40,6 @@ typedef struct {
     float rad_per_count;
     float dt_s;
     onboard_state ob;
-    float ob_u_nmm; /* the last onboard torque and its wire value */
-    int32_t ob_u_mnmm;
 } hand_state;
 
 void hand_init(hand_state *h, uint32_t counts_per_rev, uint16_t tick_rate_hz, int32_t hw_limit_mnmm,

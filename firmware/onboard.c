@@ -1,4 +1,5 @@
-/* The onboard Fig. 2 force controller (see onboard.h and docs/serial-protocol.md). */
+/* The onboard Fig. 2 force controller in fixed point (see onboard.h and
+ * docs/serial-protocol.md, "Onboard mode"). */
 #include "onboard.h"
 
 #include <math.h>
@@ -7,209 +8,285 @@
 #include "protocol.h"
 
 /* Offsets of the parts of a block of size nz. */
-#define O_BD(nz) ((nz) * (nz))
-#define O_CD(nz) (O_BD(nz) + 3u * (nz))
-#define O_DD(nz) (O_CD(nz) + 2u * (nz))
-#define O_F(nz) (O_DD(nz) + 6u)
-#define O_CI(nz) (O_F(nz) + 1u)
-#define O_T(nz) (O_CI(nz) + 1u)
-#define O_P(nz) (O_T(nz) + 3u * (nz))
-#define O_TAIL(nz) (O_P(nz) + 8u)
+#define O_S 1u
+#define O_P(nz) (O_S + ((nz) + 3u) * ((nz) + 3u))
+#define O_T(nz) (O_P(nz) + 8u)
+#define O_SHIFT(nz) (O_T(nz) + 3u * (nz))
+#define O_TAIL(nz) (O_SHIFT(nz) + ONBOARD_ROWS(nz))
+
+/* Rows of the compiled program. */
+#define R_XI 0u
+#define R_VCMD 1u
+#define R_FX 2u
+#define R_DZ 3u
+#define R_P(nz) (3u + (nz))
+#define R_T(nz) (5u + (nz))
 
 enum { TAIL_FULL_SCALE = 0, TAIL_N_STEPS, TAIL_HYST, TAIL_RELEASE, TAIL_RAMP, TAIL_HOLD, TAIL_TICKS };
 
-static float tail(const onboard_block *b, uint8_t nz, uint8_t i) { return b->blk[O_TAIL(nz) + i]; }
+#define SHIFT_MIN (-31)
+#define SHIFT_MAX 15
 
-void onboard_init(onboard_state *s) { memset(s, 0, sizeof *s); }
+void onboard_init(onboard_state *s, uint32_t tick_us, float rad_per_count) {
+    memset(s, 0, sizeof *s);
+    s->tick_us = tick_us ? tick_us : 1000u;
+    s->rad_per_count = rad_per_count;
+}
 
 bool onboard_stage(onboard_state *s, uint8_t off, const uint8_t *bytes, uint8_t n) {
-    s->swap_pending = 0;
     if ((uint16_t)off + n > ONBOARD_BLOCK_MAX) return false;
     memcpy(&s->staged.blk[off], bytes, (size_t)n * sizeof(float));
     return true;
 }
 
-bool onboard_commit(onboard_state *s, uint8_t nz, uint16_t crc) {
-    s->swap_pending = 0;
-    if (nz < 1 || nz > ONBOARD_NZ_MAX) return false;
-    onboard_block *d = &s->staged;
-    uint16_t n = ONBOARD_BLOCK_FLOATS(nz);
-    if (proto_crc16((const uint8_t *)d->blk, (size_t)n * sizeof(float), 0xFFFFu) != crc) {
+/* k == m 2^-e exactly with |m| <= 32767 and 0 <= e <= 15 (k != 0)? */
+static bool decompose(float k, int16_t *m, uint8_t *e) {
+    uint32_t bits;
+    memcpy(&bits, &k, sizeof bits);
+    int16_t ex = (int16_t)((bits >> 23) & 0xFFu);
+    if (ex == 0 || ex == 0xFF) return false; /* zero is skipped by the caller; no subnormals */
+    uint32_t mant = (bits & 0x7FFFFFUL) | 0x800000UL;
+    int16_t p = (int16_t)(ex - 150); /* |k| = mant 2^p */
+    while (!(mant & 1u)) {
+        mant >>= 1;
+        p++;
+    }
+    if (p >= 0) {
+        if (p > 15 || (mant << p) > 32767UL) return false;
+        mant <<= p;
+        p = 0;
+    } else if (p < -15 || mant > 32767UL) {
         return false;
     }
-    for (uint16_t i = 0; i < n; i++) {
-        if (!isfinite(d->blk[i])) return false;
-    }
-    float steps = tail(d, nz, TAIL_N_STEPS), ticks = tail(d, nz, TAIL_TICKS);
-    if (!(tail(d, nz, TAIL_FULL_SCALE) > 0.0f) || !(steps >= 1.0f && steps <= 100.0f) ||
-        !(tail(d, nz, TAIL_HYST) >= 0.0f) || !(tail(d, nz, TAIL_RAMP) > 0.0f) ||
-        !(tail(d, nz, TAIL_HOLD) >= 0.0f) || !(ticks >= 1.0f && ticks <= 10.0f) ||
-        ticks != (float)(uint8_t)ticks) {
-        return false;
-    }
-    d->nz = nz;
-    s->swap_pending = 1;
+    *m = (int16_t)((bits & 0x80000000UL) ? -(int16_t)mant : (int16_t)mant);
+    *e = (uint8_t)(-p);
     return true;
 }
 
-/* Append the nonzero entries of row[0..n) (operands first_op..) to the program. */
-static uint8_t compile_row(onboard_design *d, uint8_t *at, const float *row, uint8_t n,
-                           uint8_t first_op) {
+static bool integral_in(float v, float lo, float hi) {
+    return v >= lo && v <= hi && v == (float)(int16_t)v;
+}
+
+/* Append the nonzero entries of row[0..n) to the program; false if one is not exact. */
+static bool compile_row(onboard_design *d, uint16_t *at, uint8_t r, const float *row, uint8_t n) {
     uint8_t count = 0;
     for (uint8_t j = 0; j < n; j++) {
         if (row[j] == 0.0f) continue;
-        d->coef[*at] = row[j];
-        d->op[*at] = (uint8_t)((first_op + j) | (row[j] == 1.0f ? 0x80u : 0u));
+        int16_t m;
+        uint8_t e;
+        if (!decompose(row[j], &m, &e)) return false;
+        if (!d) continue; /* checking only */
+        d->m[*at] = m;
+        d->op[*at] = (uint8_t)((e << 4) | j);
         (*at)++;
         count++;
     }
-    return count;
+    if (d) d->n_ops[r] = count;
+    return true;
 }
 
-/* The checked block b becomes the running design d (at a tick boundary). */
-static void compile(onboard_design *d, const onboard_block *b) {
-    uint8_t nz = b->nz;
-    const float *k = b->blk;
-    uint8_t at = 0;
-    for (uint8_t r = 0; r < 2; r++) { /* xi_hat, v_cmd: Cd row, then Dd's y and alpha */
-        d->n_ops[r] = (uint8_t)(compile_row(d, &at, &k[O_CD(nz) + (uint16_t)r * nz], nz, 0) +
-                                compile_row(d, &at, &k[O_DD(nz) + 3u * r], 2, nz));
+static bool compile_all(onboard_design *d, const float *k, uint8_t nz) {
+    uint16_t at = 0;
+    uint8_t ns = (uint8_t)(nz + 3u);
+    for (uint8_t r = 0; r < ns; r++) {
+        if (!compile_row(d, &at, r, &k[O_S + (uint16_t)r * ns], ns)) return false;
     }
-    for (uint8_t i = 0; i < nz; i++) { /* z_i+: Ad row, then Bd's y, alpha, v_a */
-        d->n_ops[2 + i] = (uint8_t)(compile_row(d, &at, &k[(uint16_t)i * nz], nz, 0) +
-                                    compile_row(d, &at, &k[O_BD(nz) + 3u * i], 3, nz));
+    for (uint8_t r = 0; r < 2; r++) {
+        if (!compile_row(d, &at, (uint8_t)(R_P(nz) + r), &k[O_P(nz) + 4u * r], 4)) return false;
     }
-    d->f = k[O_F(nz)];
-    d->c_inv = k[O_CI(nz)];
-    d->fc = d->f * d->c_inv;
-    memcpy(d->T, &k[O_T(nz)], 3u * nz * sizeof(float));
-    memcpy(d->P, &k[O_P(nz)], 8u * sizeof(float));
-    d->full_scale = tail(b, nz, TAIL_FULL_SCALE);
-    d->n_steps = (uint8_t)tail(b, nz, TAIL_N_STEPS);
-    d->inv_n_steps = 1.0f / (float)d->n_steps;
-    d->hysteresis = tail(b, nz, TAIL_HYST);
-    d->release_nmm = tail(b, nz, TAIL_RELEASE);
-    d->ramp_nmm_per_s = tail(b, nz, TAIL_RAMP);
-    d->hold_s = tail(b, nz, TAIL_HOLD);
-    d->ticks_per_step = (uint8_t)tail(b, nz, TAIL_TICKS);
-    d->fb_k = 0xFFu; /* thresholds not cached yet */
-    d->nz = nz;
+    for (uint8_t r = 0; r < nz; r++) {
+        if (!compile_row(d, &at, (uint8_t)(R_T(nz) + r), &k[O_T(nz) + 3u * r], 3)) return false;
+    }
+    return true;
+}
+
+bool onboard_commit(onboard_state *s, uint8_t nz, uint16_t crc) {
+    if (nz < 1 || nz > ONBOARD_NZ_MAX) return false;
+    const float *k = s->staged.blk;
+    uint16_t n = ONBOARD_BLOCK_FLOATS(nz);
+    if (proto_crc16((const uint8_t *)k, (size_t)n * sizeof(float), 0xFFFFu) != crc) return false;
+    for (uint16_t i = 0; i < n; i++) {
+        if (!isfinite(k[i])) return false;
+    }
+    const float *t = &k[O_TAIL(nz)];
+    float steps = t[TAIL_N_STEPS], ticks = t[TAIL_TICKS];
+    if (!(k[0] > 0.0f) || !(t[TAIL_FULL_SCALE] > 0.0f && t[TAIL_FULL_SCALE] < 4000.0f) ||
+        !integral_in(steps, 1.0f, 100.0f) || !(t[TAIL_HYST] >= 0.0f && t[TAIL_HYST] < 1.0f) ||
+        !(fabsf(t[TAIL_RELEASE]) <= 1e4f) || !(t[TAIL_RAMP] > 0.0f && t[TAIL_RAMP] < 1e6f) ||
+        !(t[TAIL_HOLD] >= 0.0f && t[TAIL_HOLD] < 1e5f) || !integral_in(ticks, 1.0f, 10.0f)) {
+        return false;
+    }
+    for (uint8_t r = 0; r < ONBOARD_ROWS(nz); r++) {
+        if (!integral_in(k[O_SHIFT(nz) + r], (float)SHIFT_MIN, (float)SHIFT_MAX)) return false;
+    }
+    /* Every coefficient checked first (a pass that writes nothing), so a refused block leaves
+     * the running design untouched; then compiled into it. */
+    if (!compile_all(NULL, k, nz)) return false;
+    uint8_t had_design = s->live.nz != 0;
+    onboard_design *dp = &s->live;
+    (void)compile_all(dp, k, nz);
+    for (uint8_t r = 0; r < ONBOARD_ROWS(nz); r++) dp->shift[r] = (int8_t)k[O_SHIFT(nz) + r];
+    float period_s = (float)s->tick_us * 1e-6f * ticks;
+    dp->y_per_count = k[0] * s->rad_per_count;
+    dp->n_steps = (uint8_t)steps;
+    dp->fb_full_scale = lroundf(t[TAIL_FULL_SCALE] * 1000.0f);
+    dp->fb_half_step_q8 = lroundf(t[TAIL_FULL_SCALE] * 1000.0f * 256.0f / (2.0f * steps));
+    dp->fb_hyst = lroundf(t[TAIL_HYST] * t[TAIL_FULL_SCALE] * 1000.0f);
+    dp->release_mnmm = lroundf(t[TAIL_RELEASE] * 1000.0f);
+    dp->ramp_mnmm_per_step = lroundf(t[TAIL_RAMP] * period_s * 1000.0f);
+    if (dp->ramp_mnmm_per_step < 1) dp->ramp_mnmm_per_step = 1;
+    dp->hold_steps = (uint32_t)ceilf(t[TAIL_HOLD] / period_s - 1e-3f);
+    dp->ticks_per_step = (uint8_t)ticks;
+    dp->fb_k = 0xFFu; /* thresholds not cached yet */
+    dp->nz = nz;
+    /* Between two ticks of the main loop: the next step restarts from the running estimate
+     * and torque with the new design. */
+    s->stepped = 0; /* the new design steps at the next tick */
+    if (!had_design) s->u_mnmm = 0;
+    if (!s->restart_pending) s->restart_pending = 1;
+    return true;
 }
 
 void onboard_restart(onboard_state *s) {
     s->stepped = 0;
     s->restart_pending = 1;
-    s->u_nmm = 0.0f;
+    s->u_mnmm = 0;
 }
 
 void onboard_start(onboard_state *s) {
     s->stepped = 0;
     s->restart_pending = 2;
-    s->u_nmm = 0.0f;
+    s->u_mnmm = 0;
+    s->xi_mnmm = 0;
     s->xi_hat_nmm = 0.0f;
     s->fb_step = 0;
     s->phase = ONBOARD_TRACK;
-    s->hold_ticks = 0;
+    s->hold_steps = 0;
 }
+
+static int32_t clamp32(int32_t v, int32_t lim) { return v > lim ? lim : v < -lim ? -lim : v; }
 
 void onboard_setpoint(onboard_state *s, float alpha_nmm) {
     if (!isfinite(alpha_nmm)) return;
-    s->alpha_host_nmm = alpha_nmm;
+    float a = alpha_nmm * 1000.0f;
+    const float lim = (float)ONBOARD_ALPHA_MAX;
+    s->alpha_host_mnmm = lroundf(a > lim ? lim : a < -lim ? -lim : a);
+    s->alpha_host_nmm = (float)s->alpha_host_mnmm == a ? alpha_nmm : (float)s->alpha_host_mnmm / 1000.0f;
     if (s->phase != ONBOARD_OFF) {
         s->phase = ONBOARD_TRACK;
-        s->hold_ticks = 0;
+        s->hold_steps = 0;
     }
 }
 
 void onboard_link_silent(onboard_state *s) {
     if (s->phase == ONBOARD_TRACK) {
         s->phase = ONBOARD_HOLD;
-        s->hold_ticks = 0;
+        s->hold_steps = 0;
     }
 }
 
-/* One row of the program: sum of coef[j] * v[op[j]] over its n entries (n may be 0). */
-static inline __attribute__((always_inline)) float row_sum(const float *coef, const uint8_t *op,
-                                                           uint8_t n, const float *v) {
-    float acc = 0.0f;
+/* a + b, saturated at +-INT32_MAX (never wraps). */
+static inline __attribute__((always_inline)) int32_t sat_add(int32_t a, int32_t b) {
+    int32_t r;
+    if (__builtin_add_overflow(a, b, &r)) r = a < 0 ? -INT32_MAX : INT32_MAX;
+    return r;
+}
+
+/* floor(a m / 2^16), exact, from two 16 x 16 -> 32 multiplies (the AVR's MUL, via libgcc's
+ * __mulhisi3 and __usmulhisi3): a m = ah m 2^16 + al m. */
+static inline __attribute__((always_inline)) int32_t mul_hi(int32_t a, int16_t m) {
+    int16_t ah = (int16_t)(a >> 16);
+    uint16_t al = (uint16_t)a;
+    int32_t hi = (int32_t)ah * m;
+    int32_t lo = (int32_t)al * m;
+    return hi + (lo >> 16);
+}
+
+/* One row: sum_j floor(v[idx_j] m_j / 2^(16 + e_j)), then the row's shift (saturating). */
+static int32_t row_eval(const onboard_design *d, uint16_t *at, uint8_t r, const int32_t *v) {
+    const int16_t *m = &d->m[*at];
+    const uint8_t *op = &d->op[*at];
+    uint8_t n = d->n_ops[r];
+    *at = (uint16_t)(*at + n);
+    int32_t acc = 0;
     for (uint8_t j = 0; j < n; j++) {
         uint8_t o = op[j];
-        float term = (o & 0x80u) ? v[o & 0x7Fu] : coef[j] * v[o];
-        acc = j ? acc + term : term; /* the first term needs no add */
+        int32_t t = mul_hi(v[o & 0x0Fu], m[j]);
+        uint8_t e = (uint8_t)(o >> 4);
+        if (e >= 8) { /* a byte at once, then the rest (avr-gcc shifts bit by bit) */
+            t >>= 8;
+            e = (uint8_t)(e - 8u);
+        }
+        acc = sat_add(acc, t >> e); /* a state at its bound saturates, never wraps */
+    }
+    int8_t sh = d->shift[r];
+    if (sh > 0) {
+        int32_t lim = INT32_MAX >> sh;
+        acc = acc > lim ? INT32_MAX : acc < -lim ? -INT32_MAX : (int32_t)((uint32_t)acc << sh);
+    } else if (sh < 0) {
+        acc >>= (uint8_t)(-sh);
     }
     return acc;
 }
 
-float onboard_imc_step(const onboard_design *d, float *z, float y, float alpha, float u_limit,
-                       float *xi_hat) {
+int32_t onboard_imc_step(const onboard_design *d, int32_t *z, int32_t y, int32_t alpha,
+                         int32_t u_limit, int32_t *xi) {
     uint8_t nz = d->nz;
-    if (!isfinite(y) || !isfinite(alpha) || nz == 0) {
-        /* as _imc_core: hold z, no torque, no estimate */
-        *xi_hat = 0.0f;
-        return 0.0f;
+    if (nz == 0) {
+        *xi = 0;
+        return 0;
     }
-    float v[ONBOARD_NZ_MAX + 3u];
-    memcpy(v, z, (size_t)nz * sizeof(float));
+    int32_t v[ONBOARD_NZ_MAX + 3u];
+    memcpy(v, z, (size_t)nz * sizeof(int32_t));
     v[nz] = y;
     v[nz + 1] = alpha;
-    const float *coef = d->coef;
-    const uint8_t *op = d->op;
-    /* outputs first: v_cmd has no feed-through from v_a (its column of Dd is skipped) */
-    uint8_t n = d->n_ops[0];
-    float xi = row_sum(coef, op, n, v);
-    coef += n;
-    op += n;
-    n = d->n_ops[1];
-    float v_cmd = row_sum(coef, op, n, v);
-    coef += n;
-    op += n;
-    float fx = d->fc * y;
-    float u = fx + v_cmd;
-    if (u > u_limit) {
-        u = u_limit;
-    } else if (u < -u_limit) {
-        u = -u_limit;
-    }
-    v[nz + 2] = u - fx; /* the v the actuator really gets */
+    v[nz + 2] = 0; /* v_cmd has no feed-through from v_a (its column is zero) */
+    uint16_t at = 0;
+    int32_t x = row_eval(d, &at, R_XI, v);
+    int32_t v_cmd = row_eval(d, &at, R_VCMD, v);
+    int32_t fx = row_eval(d, &at, R_FX, v);
+    /* Saturating sums, then the clamp: the torque never leaves the limit, whatever the state. */
+    int32_t u = clamp32(sat_add(fx, v_cmd), u_limit);
+    v[nz + 2] = sat_add(u, fx == INT32_MIN ? INT32_MAX : -fx); /* the v the actuator gets */
     for (uint8_t i = 0; i < nz; i++) {
-        n = d->n_ops[2 + i];
-        z[i] = row_sum(coef, op, n, v);
-        coef += n;
-        op += n;
+        int32_t dz = row_eval(d, &at, (uint8_t)(R_DZ + i), v);
+        z[i] = clamp32(sat_add(z[i], dz), ONBOARD_Z_MAX);
     }
-    *xi_hat = xi;
+    *xi = x;
     return u;
 }
 
-void onboard_bumpless(const onboard_design *d, float *z, float y, float xi_hat, float u,
-                      float alpha) {
-    const float *P = d->P;
-    const float *T = d->T;
-    float v_target = u - d->f * (d->c_inv * y);
-    float in[4] = {xi_hat, v_target, y, alpha};
-    float w[3] = {y, 0.0f, 0.0f};
-    for (uint8_t k = 0; k < 2; k++) {
-        float acc = 0.0f;
-        for (uint8_t j = 0; j < 4; j++) acc += P[4u * k + j] * in[j];
-        w[1 + k] = acc;
-    }
-    for (uint8_t i = 0; i < d->nz; i++) {
-        z[i] = T[3u * i] * w[0] + T[3u * i + 1] * w[1] + T[3u * i + 2] * w[2];
+void onboard_bumpless(const onboard_design *d, int32_t *z, int32_t y, int32_t xi, int32_t u,
+                      int32_t alpha) {
+    uint8_t nz = d->nz;
+    int32_t v[ONBOARD_NZ_MAX + 3u];
+    memset(v, 0, sizeof v);
+    v[nz] = y;
+    uint16_t at = 0;
+    for (uint8_t r = 0; r < R_FX; r++) at = (uint16_t)(at + d->n_ops[r]);
+    int32_t fx = row_eval(d, &at, R_FX, v);
+    for (uint8_t r = R_DZ; r < R_P(nz); r++) at = (uint16_t)(at + d->n_ops[r]);
+    int32_t in[4] = {clamp32(xi, ONBOARD_ALPHA_MAX), sat_add(clamp32(u, ONBOARD_U_MAX), -clamp32(fx, INT32_MAX)), y, alpha};
+    int32_t w[3] = {y, 0, 0};
+    w[1] = clamp32(row_eval(d, &at, (uint8_t)R_P(nz), in), ONBOARD_W_MAX);
+    w[2] = clamp32(row_eval(d, &at, (uint8_t)(R_P(nz) + 1u), in), ONBOARD_W_MAX);
+    for (uint8_t i = 0; i < nz; i++) {
+        z[i] = clamp32(row_eval(d, &at, (uint8_t)(R_T(nz) + i), w), ONBOARD_Z_MAX);
     }
 }
 
-/* |xi_hat| thresholds (N.mm) that move the step up from k and down from k. */
+/* |xi_hat| thresholds (mN.mm) that move the step up from k and down from k:
+ * ((k +- 1/2) / n +- h) full_scale. */
 static void feedback_thresholds(onboard_design *d, uint8_t k) {
-    float fk = (float)k;
-    d->fb_up = ((fk + 0.5f) * d->inv_n_steps + d->hysteresis) * d->full_scale;
-    d->fb_down = ((fk - 0.5f) * d->inv_n_steps - d->hysteresis) * d->full_scale;
+    int32_t h = d->fb_half_step_q8;
+    d->fb_up = (int32_t)(((int32_t)(2u * k + 1u) * h) >> 8) + d->fb_hyst;
+    d->fb_down = (int32_t)(((int32_t)(2 * (int16_t)k - 1) * h) >> 8) - d->fb_hyst;
     d->fb_k = k;
 }
 
-uint8_t onboard_feedback(onboard_design *d, uint8_t step, float xi_hat, uint8_t max_step) {
-    /* level = min(|xi_hat| / full_scale, 1) against (k +- 1/2)/n +- h, in N.mm */
-    float a = isfinite(xi_hat) ? fabsf(xi_hat) : 0.0f;
-    if (a > d->full_scale) a = d->full_scale;
+uint8_t onboard_feedback(onboard_design *d, uint8_t step, int32_t xi_mnmm, uint8_t max_step) {
+    int32_t a = xi_mnmm < 0 ? -xi_mnmm : xi_mnmm;
+    if (a > d->fb_full_scale || a < 0) a = d->fb_full_scale;
     uint8_t n = d->n_steps;
     uint8_t k = step;
     if (d->fb_k != k) feedback_thresholds(d, k);
@@ -218,21 +295,20 @@ uint8_t onboard_feedback(onboard_design *d, uint8_t step, float xi_hat, uint8_t 
     return k > max_step ? max_step : k;
 }
 
-/* The set point this tick after the link-loss hold and ramp. */
-static float onboard_alpha(onboard_state *s, float dt_s) {
+/* The set point this step after the link-loss hold and ramp. */
+static int32_t onboard_alpha(onboard_state *s) {
     const onboard_design *d = &s->live;
-    float release = d->release_nmm;
+    int32_t release = d->release_mnmm;
     switch (s->phase) {
     case ONBOARD_HOLD:
-        s->hold_ticks++;
-        if ((float)s->hold_ticks * dt_s >= d->hold_s) s->phase = ONBOARD_RAMP;
-        return s->alpha_host_nmm;
+        if (++s->hold_steps >= d->hold_steps) s->phase = ONBOARD_RAMP;
+        return s->alpha_host_mnmm;
     case ONBOARD_RAMP: {
-        float step = d->ramp_nmm_per_s * dt_s;
-        float a = s->alpha_nmm;
-        if (release > a + step) {
+        int32_t step = d->ramp_mnmm_per_step;
+        int32_t a = s->alpha_mnmm;
+        if (release - a > step) {
             a += step;
-        } else if (release < a - step) {
+        } else if (a - release > step) {
             a -= step;
         } else {
             a = release;
@@ -243,53 +319,53 @@ static float onboard_alpha(onboard_state *s, float dt_s) {
     case ONBOARD_OFF:
         return release;
     default:
-        return s->alpha_host_nmm;
+        return s->alpha_host_mnmm;
     }
 }
 
-float onboard_step(onboard_state *s, uint32_t now_us, float y_rad, float u_limit_nmm,
-                   float dt_s, uint8_t feedback_levels) {
-    if (s->swap_pending) {
-        /* a tick boundary: swap the checked design in, continuing xi_hat and the torque */
-        s->swap_pending = 0;
-        uint8_t had_design = s->live.nz != 0;
-        compile(&s->live, &s->staged);
-        s->stepped = 0; /* the new design steps at this tick */
-        if (!had_design) s->u_nmm = 0.0f;
-        if (!s->restart_pending) s->restart_pending = 1;
-    }
-    if (s->live.nz == 0 || !isfinite(y_rad)) {
-        s->u_nmm = 0.0f;
-        return 0.0f;
+int32_t onboard_step(onboard_state *s, uint32_t now_us, int32_t counts, int32_t u_limit_mnmm,
+                     uint8_t feedback_levels) {
+    if (s->live.nz == 0) {
+        s->u_mnmm = 0;
+        return 0;
     }
     /* Due when the clock reaches the next step (half a tick early counts: ticks jitter). */
-    if (!s->tick_us) s->tick_us = (uint32_t)(dt_s * 1e6f + 0.5f);
     uint32_t tick_us = s->tick_us;
     uint32_t period_us = tick_us * s->live.ticks_per_step;
     if (s->stepped && (int32_t)(now_us + tick_us / 2u - s->next_step_us) < 0) {
-        /* between controller steps: hold the torque (within this tick's limit) */
-        float u = s->u_nmm;
-        return u > u_limit_nmm ? u_limit_nmm : u < -u_limit_nmm ? -u_limit_nmm : u;
+        return clamp32(s->u_mnmm, u_limit_mnmm); /* between steps: hold the torque */
     }
     s->next_step_us = s->stepped ? s->next_step_us + period_us : now_us + period_us;
     if ((int32_t)(now_us + tick_us / 2u - s->next_step_us) >= 0) {
         s->next_step_us = now_us + period_us; /* fell a whole period behind: resynchronise */
     }
     s->stepped = 1;
-    dt_s = (float)period_us * 1e-6f;
-    float alpha = onboard_alpha(s, dt_s);
-    if (s->restart_pending == 2 && y_rad == 0.0f) {
+    float yf = (float)counts * s->live.y_per_count;
+    const float ylim = (float)ONBOARD_V_MAX;
+    s->saturated = !(yf < ylim && yf > -ylim);
+    int32_t y = s->saturated ? (yf > 0.0f ? ONBOARD_V_MAX : -ONBOARD_V_MAX) : lroundf(yf);
+    int32_t alpha = onboard_alpha(s);
+    if (s->restart_pending == 2 && counts == 0) {
         s->restart_pending = 0;
         memset(s->z, 0, sizeof s->z);
     } else if (s->restart_pending) {
         s->restart_pending = 0;
-        onboard_bumpless(&s->live, s->z, y_rad, s->xi_hat_nmm, s->u_nmm, alpha);
+        onboard_bumpless(&s->live, s->z, y, s->xi_mnmm, s->u_mnmm, alpha);
     }
-    float xi;
-    float u = onboard_imc_step(&s->live, s->z, y_rad, alpha, u_limit_nmm, &xi);
-    s->xi_hat_nmm = xi;
-    s->u_nmm = u;
-    s->alpha_nmm = alpha;
+    int32_t xi;
+    int32_t u = onboard_imc_step(&s->live, s->z, y, alpha, u_limit_mnmm, &xi);
+    for (uint8_t i = 0; i < s->live.nz; i++) {
+        if (s->z[i] == ONBOARD_Z_MAX || s->z[i] == -ONBOARD_Z_MAX) s->saturated = 1;
+    }
+    if (xi != s->xi_mnmm || s->xi_hat_nmm == 0.0f) s->xi_hat_nmm = (float)xi * 0.001f;
+    if (alpha == s->alpha_host_mnmm) {
+        s->alpha_nmm = s->alpha_host_nmm; /* the host's own float, as sent */
+    } else if (alpha != s->alpha_mnmm || s->alpha_nmm == 0.0f) {
+        s->alpha_nmm = (float)alpha / 1000.0f; /* hold and ramp: exact at whole N.mm */
+    }
+    s->xi_mnmm = xi;
+    s->u_mnmm = u;
+    s->alpha_mnmm = alpha;
     s->fb_step = onboard_feedback(&s->live, s->fb_step, xi,
                                   (uint8_t)(feedback_levels ? feedback_levels - 1u : 0u));
     return u;

@@ -10,4 +10,6 @@ float onboard_shim_alpha(const onboard_state *s) { return s->alpha_nmm; }
 unsigned onboard_shim_fb_step(const onboard_state *s) { return s->fb_step; }
 unsigned onboard_shim_phase(const onboard_state *s) { return s->phase; }
 unsigned onboard_shim_nz(const onboard_state *s) { return s->live.nz; }
-float onboard_shim_z(const onboard_state *s, unsigned i) { return s->z[i]; }
+unsigned onboard_shim_saturated(const onboard_state *s) { return s->saturated; }
+long onboard_shim_z(const onboard_state *s, unsigned i) { return (long)s->z[i]; }
+void onboard_shim_set_z(onboard_state *s, unsigned i, long v) { s->z[i] = (int32_t)v; }

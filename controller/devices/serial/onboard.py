@@ -1,23 +1,25 @@
 """The controller block sent to the hand for onboard mode (``docs/serial-protocol.md``).
 
 The hand runs the same discrete Fig. 2 controller as the console (``controller/core/imc.py``)
-in float32; every number comes from here, computed once per design on the host:
+in **fixed point** (``firmware/onboard.c``: int32 operands, int16 coefficient mantissas, the
+AVR's hardware multiplier; one float32 step cost ~11 000 of the AVR's 16 000 cycles per 1 ms
+tick, ``firmware/README.md``). Every number comes from here, computed once per design:
 
-    Ad (nz*nz, row-major) | Bd (nz*3) | Cd (2*nz) | Dd (2*3) | F_eps | C_inv |
-    T (nz*3) | P (2*4) | fb_full_scale_nmm | fb_n_steps | fb_hysteresis |
-    release_nmm | ramp_nmm_per_s | hold_s | ticks_per_step
+- a scale per controller state (a power of two from the state's worst-case bound, the
+  l1 norm of its impulse response for the largest inputs the hand accepts, so a state at
+  its bound is still 2 bits below the firmware's saturation), ``y`` in ``rad * 2**Y_Q``,
+  ``alpha``, ``v_a``, ``u`` and ``xi_hat`` in mN·mm;
+- the rows ``xi_hat``, ``v_cmd``, ``F x`` and the state *increments* ``dz = (Ad - I) z + Bd w``
+  (delta form: the poles near 1 keep their precision), each entry quantised to
+  ``m 2**-e`` (``m`` int16, ``e`` 0..15) times the row's power-of-two shift;
+- the bumpless restart (``T``, ``P``) in the same arithmetic.
 
-``ticks_per_step`` is the controller's period in the hand's 1 kHz ticks (the controller is
-discretised at that period; the hand holds the torque in between): one float32 step costs
-~11 000 of the AVR's 16 000 cycles per tick and the encoder's interrupts up to half the CPU
-while closing (``firmware/README.md``), so the default onboard controller runs at 250 Hz.
-
-``T`` and ``P`` are the bumpless restart of ``controller/runtime/bumpless.py`` solved for any
-``(y, xi_hat, u, alpha)``: ``[alpha*, v*] = P [xi_hat, u - F_eps x, y, alpha]`` and
-``z = T [y, alpha*, v*]``, so the hand only multiplies.
-
-:func:`onboard_block` refuses a design the console's stability check would reject
-(:func:`check_stable`, the criterion of ``ActiveController``) before anything is sent.
+:class:`FixedPointController` is that arithmetic, exactly (the firmware's results are
+bit-identical; ``tests/devices/serial/test_onboard.py``). :func:`onboard_block` refuses a
+design the console's stability check rejects, a quantised realisation that is unstable
+(the eigenvalues of the quantised ``I + dz`` matrix). Overflow is handled on the hand: every
+sum saturates (never wraps), states, ``y`` and ``alpha`` saturate at fixed bounds, and the
+torque is clamped after the sum, so no state, however wrong, drives beyond the limit.
 """
 
 from __future__ import annotations
@@ -37,9 +39,29 @@ NZ_MAX = 6
 """Largest controller order the firmware holds (``ONBOARD_NZ_MAX`` in firmware/onboard.h)."""
 
 
+def block_rows(nz: int) -> int:
+    """Rows of the fixed-point program: ``xi_hat, v_cmd, F x, dz (nz), P (2), T (nz)``."""
+    return nz + 3 + 2 + nz
+
+
 def block_floats(nz: int) -> int:
-    """Length of the block of a controller of order ``nz``, floats."""
-    return nz * nz + 3 * nz + 2 * nz + 6 + 2 + 3 * nz + 8 + 7
+    """Length of the block of a controller of order ``nz``, float32 words."""
+    return 1 + (nz + 3) ** 2 + 8 + 3 * nz + block_rows(nz) + 7
+
+
+Y_Q = 27
+"""``y`` on the hand: ``rad * 2**Y_Q`` (int32; the firmware saturates it at ``V_MAX``)."""
+Z_MAX = 2**29
+"""A state saturates here (``ONBOARD_Z_MAX``); scales put its bound at most at ``2**27``."""
+V_MAX = 2**30
+"""``y`` saturates here (``ONBOARD_V_MAX``)."""
+ALPHA_MAX_MNMM = 2_000_000
+"""The set point saturates here, mN·mm (``ONBOARD_ALPHA_MAX``)."""
+U_MAX_MNMM = 600_000
+"""The largest torque limit, mN·mm (``ONBOARD_U_MAX``, the hardware's)."""
+W_MAX = 2**22
+"""The bumpless restart's ``alpha*`` and ``v*`` saturate here, mN·mm (``ONBOARD_W_MAX``)."""
+SHIFT_MIN, SHIFT_MAX = -31, 15
 
 
 TICK_S = 0.001
@@ -94,6 +116,181 @@ def check_stable(controller: DiscreteForceController) -> None:
         )
 
 
+def _quantise(k: float) -> float:
+    """``k`` as ``m 2**-e`` (``|m| <= 32767``, ``0 <= e <= 15``), nearest; 0 if it rounds away."""
+    if k == 0.0:
+        return 0.0
+    e = 15
+    while e > 0 and abs(round(k * 2.0**e)) > 32767:
+        e -= 1
+    m = round(k * 2.0**e)
+    if abs(m) > 32767:
+        raise ValueError(f"coefficient {k!r} does not fit its row's shift")  # pragma: no cover
+    return float(m) * 2.0**-e
+
+
+def _row(k_row: NDArray[np.float64]) -> tuple[NDArray[np.float64], int]:
+    """A row of integer-domain coefficients: its quantised block entries and its shift."""
+    kmax = float(np.max(np.abs(k_row)))
+    if kmax == 0.0:
+        return np.zeros_like(k_row), 0
+    shift = max(SHIFT_MIN, math.ceil(math.log2(kmax * 2.0**16 / 32767.0)))
+    if shift > SHIFT_MAX:
+        raise ValueError(f"a controller coefficient is too large for the hand ({kmax:g})")
+    entries = np.array([_quantise(float(k) * 2.0 ** (16 - shift)) for k in k_row])
+    return entries, shift
+
+
+I32 = 2**31 - 1
+
+
+def _sat(v: int) -> int:
+    return max(-I32, min(I32, v))
+
+
+def _floor_mul(v: int, c: float) -> int:
+    """``floor(v c / 2**16)`` for a block entry ``c = m 2**-e``: the firmware's term."""
+    m, e = _mantissa(c)
+    return (v * m) >> (16 + e)
+
+
+def _mantissa(c: float) -> tuple[int, int]:
+    e = 0
+    while c * 2.0**e != round(c * 2.0**e):
+        e += 1
+    return round(c * 2.0**e), e
+
+
+@dataclass(frozen=True)
+class FixedPointController:
+    """The hand's fixed-point controller (``firmware/onboard.c``), exactly.
+
+    ``S`` (nz+3, nz+3) rows ``xi_hat, v_cmd, F x, dz`` over ``[z, y, alpha, v_a]``; ``P``
+    (2, 4) over ``[xi_hat, u - F x, y, alpha]``; ``T`` (nz, 3) over ``[y, alpha*, v*]``;
+    ``shifts`` per row; ``state_q``: state ``i`` is ``z_i * 2**-state_q[i]`` in the float
+    controller's units.
+    """
+
+    S: NDArray[np.float64]
+    P: NDArray[np.float64]
+    T: NDArray[np.float64]
+    shifts: NDArray[np.int64]
+    state_q: NDArray[np.int64]
+
+    @property
+    def nz(self) -> int:
+        return int(self.T.shape[0])
+
+    def _eval(self, row: NDArray[np.float64], shift: int, v: list[int]) -> int:
+        acc = 0
+        for x, c in zip(v, row, strict=True):
+            if c != 0.0:
+                acc = _sat(acc + _floor_mul(int(x), float(c)))  # saturating, as the firmware
+        if shift > 0:
+            lim = (2**31 - 1) >> shift
+            return 2**31 - 1 if acc > lim else -(2**31 - 1) if acc < -lim else acc << shift
+        return acc >> -shift
+
+    def y_units(self, y_rad: float) -> int:
+        """``y`` (rad) as the hand holds it (saturated)."""
+        y = y_rad * 2.0**Y_Q
+        return int(max(-V_MAX, min(V_MAX, round(y))))
+
+    def step(self, z: list[int], y: int, alpha_mnmm: int, u_limit_mnmm: int) -> tuple[int, int]:
+        """``(u, xi_hat)`` in mN·mm; updates ``z`` (ints) in place."""
+        nz = self.nz
+        v = [*z, y, alpha_mnmm, 0]
+        xi = self._eval(self.S[0], int(self.shifts[0]), v)
+        v_cmd = self._eval(self.S[1], int(self.shifts[1]), v)
+        fx = self._eval(self.S[2], int(self.shifts[2]), v)
+        u = max(-u_limit_mnmm, min(u_limit_mnmm, _sat(fx + v_cmd)))
+        v[nz + 2] = _sat(u - fx)
+        dz = [self._eval(self.S[3 + i], int(self.shifts[3 + i]), v) for i in range(nz)]
+        for i in range(nz):
+            z[i] = max(-Z_MAX, min(Z_MAX, _sat(z[i] + dz[i])))
+        return u, xi
+
+    def bumpless(self, y: int, xi: int, u: int, alpha: int) -> list[int]:
+        """The state the hand restarts from (``onboard_bumpless``)."""
+        nz = self.nz
+        fx = self._eval(self.S[2], int(self.shifts[2]), [0] * nz + [y, 0, 0])
+        xi = max(-ALPHA_MAX_MNMM, min(ALPHA_MAX_MNMM, xi))
+        w4 = [xi, _sat(max(-U_MAX_MNMM, min(U_MAX_MNMM, u)) - fx), y, alpha]
+        a_star = self._eval(self.P[0], int(self.shifts[nz + 3]), w4)
+        v_star = self._eval(self.P[1], int(self.shifts[nz + 4]), w4)
+        w3 = [y, max(-W_MAX, min(W_MAX, a_star)), max(-W_MAX, min(W_MAX, v_star))]
+        return [
+            max(-Z_MAX, min(Z_MAX, self._eval(self.T[i], int(self.shifts[nz + 5 + i]), w3)))
+            for i in range(nz)
+        ]
+
+    def realised(self) -> NDArray[np.float64]:
+        """The quantised state matrix in the float controller's units (``Ad`` as realised)."""
+        nz = self.nz
+        scale = 2.0 ** (self.shifts[3 : 3 + nz, None].astype(float) - 16)
+        k = self.S[3:, :nz] * scale  # integer-domain dz per z (the floor aside)
+        q = self.state_q.astype(float)
+        return np.eye(nz) + k * 2.0 ** (q[None, :] - q[:, None])
+
+
+def fixed_point(controller: DiscreteForceController) -> FixedPointController:
+    """Scales and quantised rows (module docstring).
+
+    Raises
+    ------
+    ValueError
+        A coefficient too large for the row format.
+    """
+    Ad, Bd, Cd, Dd = controller.Ad, controller.Bd, controller.Cd, controller.Dd
+    nz = controller.n_states
+    fc = float(controller.F_eps[0, 0] * controller.C_inv[0, 0])
+    y_max = V_MAX * 2.0**-Y_Q
+    w_max = np.array([y_max, ALPHA_MAX_MNMM * 1e-3, U_MAX_MNMM * 1e-3 + abs(fc) * y_max])
+    bound, power = np.zeros(nz), np.eye(nz)
+    for _ in range(200_000):  # l1 norm of the impulse response, to convergence
+        term = np.abs(power @ Bd) @ w_max
+        bound += term
+        power = power @ Ad
+        if float(np.max(term)) < 1e-12 * max(float(np.max(bound)), 1e-300):
+            break
+    q = np.floor(np.log2(2.0**27 / np.maximum(bound, 1e-30))).astype(np.int64)
+    q = np.minimum(q, 60)
+    s_state = 2.0 ** -q.astype(float)
+    s_op = np.concatenate([s_state, [2.0**-Y_Q, 1e-3, 1e-3]])
+    real = np.zeros((nz + 3, nz + 3))
+    real[0, :nz], real[0, nz : nz + 2] = Cd[0], Dd[0, :2]
+    real[1, :nz], real[1, nz : nz + 2] = Cd[1], Dd[1, :2]
+    real[2, nz] = fc
+    real[3:, :nz] = Ad - np.eye(nz)
+    real[3:, nz:] = Bd
+    s_out = np.concatenate([[1e-3, 1e-3, 1e-3], s_state])
+    T, P = bumpless_maps(controller)
+    k_s = real * s_op[None, :] / s_out[:, None]
+    k_p = P * np.array([1.0, 1.0, 2.0**-Y_Q * 1e3, 1.0])[None, :]  # mN.mm out
+    k_t = T * np.array([2.0**-Y_Q, 1e-3, 1e-3])[None, :] / s_state[:, None]
+    rows = [_row(k) for k in (*k_s, *k_p, *k_t)]
+    entries = np.array([r[0] for r in rows[: nz + 3]])
+    shifts = np.array([r[1] for r in rows], dtype=np.int64)
+    fp = FixedPointController(
+        S=entries,
+        P=np.array([r[0] for r in rows[nz + 3 : nz + 5]]),
+        T=np.array([r[0] for r in rows[nz + 5 :]]),
+        shifts=shifts,
+        state_q=q,
+    )
+    return fp
+
+
+def check_quantised_stable(fp: FixedPointController) -> None:
+    """The quantised realisation's spectral radius < 1 (``DesignError`` otherwise)."""
+    radius = float(np.max(np.abs(np.linalg.eigvals(fp.realised()))))
+    if not radius < 1.0:
+        raise DesignError(
+            f"the fixed-point controller is unstable (quantised spectral radius {radius:.6f}"
+            " >= 1): not sent to the hand"
+        )
+
+
 def bumpless_maps(
     controller: DiscreteForceController,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -115,13 +312,13 @@ def onboard_block(
     feedback: FeedbackParams,
     link_loss: LinkLossParams,
 ) -> NDArray[np.float32]:
-    """The float32 block for ``controller`` (order ``nz <= 6``, one torque channel).
+    """The block (float32 words) for ``controller`` (order ``nz <= 6``, one torque channel).
 
     Raises
     ------
     ValueError
         Not a single-input Fig. 2 controller with a scalar ``x = C^-1 y``, too large for the
-        hand, or unstable (``DesignError``, a ``ValueError``).
+        hand, or unstable as designed or as quantised (``DesignError``, a ``ValueError``).
     """
     if (
         controller.structure != "fig2"
@@ -141,16 +338,14 @@ def onboard_block(
     if nz > NZ_MAX:
         raise ValueError(f"the hand holds controllers of order <= {NZ_MAX}, this one has {nz}")
     check_stable(controller)
-    T, P = bumpless_maps(controller)
+    fp = fixed_point(controller)
+    check_quantised_stable(fp)
     parts = [
-        controller.Ad.ravel(),
-        controller.Bd.ravel(),
-        controller.Cd.ravel(),
-        controller.Dd.ravel(),
-        controller.F_eps.ravel(),
-        controller.C_inv.ravel(),
-        T.ravel(),
-        P.ravel(),
+        [2.0**Y_Q],
+        fp.S.ravel(),
+        fp.P.ravel(),
+        fp.T.ravel(),
+        fp.shifts.astype(float),
         [
             feedback.full_scale_nmm,
             float(feedback.n_steps),
@@ -164,8 +359,8 @@ def onboard_block(
     block = np.concatenate([np.asarray(p, dtype=float) for p in parts]).astype(np.float32)
     if block.size != block_floats(nz):
         raise AssertionError("block layout")  # pragma: no cover - a bug here, not user input
-    if not np.all(np.isfinite(block)):
-        raise ValueError("the controller does not fit float32 (non-finite entries)")
+    if not np.all(np.isfinite(block)) or not np.array_equal(block[1:-7], np.concatenate(parts[1:5])):
+        raise ValueError("the controller does not fit the block (entries not exact in float32)")
     return block
 
 

@@ -1,14 +1,17 @@
 """The onboard controller (firmware/onboard.c), compiled for the host and driven by ctypes.
 
 Checked against the Python core (``controller/core``), which is itself checked against
-python-control/scipy in tests/controller/core: the float32 C step follows the float64 step on
-the same inputs, closes the loop on the same plant within 1 % of the step, restarts
-bumplessly on a design swap, and holds then ramps to release when the host falls silent.
+python-control/scipy in tests/controller/core: the fixed-point C step is bit-identical to the
+host's emulation of it (``FixedPointController``), follows the float64 step on the same inputs
+within fixed-point precision, closes the loop on the same plant within 1 % of the step,
+restarts bumplessly on a design swap, never exceeds the torque limit from a saturated state,
+and holds then ramps to release when the host falls silent.
 """
 
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import math
 import shutil
 import subprocess
@@ -28,6 +31,9 @@ from controller.devices.serial.onboard import (
     block_crc,
     block_floats,
     bumpless_maps,
+    check_quantised_stable,
+    check_stable,
+    fixed_point,
     onboard_block,
 )
 from controller.devices.serial.protocol import CTRL_DATA_MAX_FLOATS, OnboardPhase
@@ -46,6 +52,7 @@ from controller.sim.simulate import simulate
 
 FIRMWARE = Path(__file__).resolve().parents[3] / "firmware"
 DT_S = 0.001
+RAD_PER_COUNT = 2.0**-20  # a fine encoder, so the same-inputs test compares the arithmetic
 STEP_NMM = 150.0  # the paper grasp's largest set-point step (E = 1: alpha = -150 N·mm)
 
 
@@ -56,7 +63,7 @@ class Onboard:
         self.lib = lib
         self.buf = ctypes.create_string_buffer(lib.onboard_shim_size())
         self.now_us = 0
-        lib.onboard_init(self.buf)
+        lib.onboard_init(self.buf, 1000, RAD_PER_COUNT)
 
     def load(self, block: NDArray[np.float32], nz: int, *, crc: int | None = None) -> bool:
         data = np.ascontiguousarray(block, dtype="<f4")
@@ -66,8 +73,10 @@ class Onboard:
         return bool(self.lib.onboard_commit(self.buf, nz, block_crc(block) if crc is None else crc))
 
     def step(self, y: float, limit: float = 600.0) -> float:
+        """One tick at angle ``y`` (rad, to the encoder's counts); the torque, N·mm."""
         self.now_us += 1000
-        return float(self.lib.onboard_step(self.buf, self.now_us, y, limit, DT_S, 5))
+        counts = round(y / RAD_PER_COUNT)
+        return 1e-3 * self.lib.onboard_step(self.buf, self.now_us, counts, round(limit * 1e3), 5)
 
     @property
     def xi_hat(self) -> float:
@@ -97,9 +106,10 @@ def lib(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ctypes.CDLL]:
         FIRMWARE / "protocol.c",
     ]
     flags = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2", "-fPIC", "-shared"]
-    subprocess.run([gcc, *flags, "-o", str(so), *map(str, sources)], check=True, timeout=120)
+    cmd = [gcc, *flags, "-o", str(so), *map(str, sources), "-lm"]
+    subprocess.run(cmd, check=True, timeout=120)
     cdll = ctypes.CDLL(str(so))
-    f, p, u8, u16 = ctypes.c_float, ctypes.c_void_p, ctypes.c_uint8, ctypes.c_uint16
+    f, p, u8, u16, i32 = ctypes.c_float, ctypes.c_void_p, ctypes.c_uint8, ctypes.c_uint16, ctypes.c_int32
     cdll.onboard_shim_size.restype = ctypes.c_size_t
     cdll.onboard_stage.argtypes = [p, u8, ctypes.c_char_p, u8]
     cdll.onboard_stage.restype = ctypes.c_bool
@@ -108,14 +118,16 @@ def lib(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ctypes.CDLL]:
     cdll.onboard_start.argtypes = [p]
     cdll.onboard_setpoint.argtypes = [p, f]
     cdll.onboard_link_silent.argtypes = [p]
-    cdll.onboard_step.argtypes = [p, ctypes.c_uint32, f, f, f, u8]
-    cdll.onboard_step.restype = f
+    cdll.onboard_init.argtypes = [p, ctypes.c_uint32, f]
+    cdll.onboard_step.argtypes = [p, ctypes.c_uint32, i32, i32, u8]
+    cdll.onboard_step.restype = i32
     for name in ("xi_hat", "alpha"):
         getattr(cdll, f"onboard_shim_{name}").argtypes = [p]
         getattr(cdll, f"onboard_shim_{name}").restype = f
     cdll.onboard_shim_z.argtypes = [p, ctypes.c_uint]
-    cdll.onboard_shim_z.restype = f
-    for name in ("fb_step", "phase", "nz"):
+    cdll.onboard_shim_z.restype = ctypes.c_long
+    cdll.onboard_shim_set_z.argtypes = [p, ctypes.c_uint, ctypes.c_long]
+    for name in ("fb_step", "phase", "nz", "saturated"):
         getattr(cdll, f"onboard_shim_{name}").argtypes = [p]
         getattr(cdll, f"onboard_shim_{name}").restype = ctypes.c_uint
     yield cdll
@@ -140,10 +152,15 @@ def _started(lib: ctypes.CDLL, ctrl: DiscreteForceController) -> Onboard:
 def test_block_layout_and_bumpless_maps(ctrl: DiscreteForceController) -> None:
     block = onboard_block(ctrl, FEEDBACK, LINK)
     nz = ctrl.n_states
-    assert nz == 5 and block.size == block_floats(nz) == 88
+    assert nz == 5 and block.size == block_floats(nz) == 110
     assert block.dtype == np.float32
-    np.testing.assert_array_equal(block[: nz * nz], ctrl.Ad.ravel().astype(np.float32))
+    fp = fixed_point(ctrl)
+    np.testing.assert_array_equal(block[1 : 1 + (nz + 3) ** 2], fp.S.ravel().astype(np.float32))
     assert list(block[-7:]) == pytest.approx([200.0, 4.0, 0.03, 50.0, 400.0, 0.2, 1.0], rel=1e-6)
+    # The quantised state matrix is the design's within fixed-point precision, poles included.
+    np.testing.assert_allclose(fp.realised(), ctrl.Ad, rtol=0, atol=2e-4)
+    poles = np.sort(np.abs(np.linalg.eigvals(fp.realised())))
+    np.testing.assert_allclose(poles, np.sort(np.abs(np.linalg.eigvals(ctrl.Ad))), atol=2e-5)
     # The two matrices reproduce the console's bumpless start (a least-squares solve there).
     T, P = bumpless_maps(ctrl)
     rng = np.random.default_rng(7)
@@ -166,6 +183,15 @@ def test_unstable_or_oversized_design_is_never_packed(ctrl: DiscreteForceControl
     )
     with pytest.raises(ValueError, match="order <= 6"):
         onboard_block(big, FEEDBACK, LINK)
+    # The check runs on the quantised realisation: a state increment that rounds to zero is
+    # a pole at exactly 1 (the float design is stable), refused.
+    check_stable(ctrl)
+    fp = fixed_point(ctrl)
+    check_quantised_stable(fp)
+    S = fp.S.copy()
+    S[3, 0] = 0.0  # x_bar's own decay (Ad[0, 0] - 1) quantised away
+    with pytest.raises(DesignError, match="quantised spectral radius"):
+        check_quantised_stable(dataclasses.replace(fp, S=S))
 
 
 def test_commit_refuses_a_bad_block(lib: ctypes.CDLL, ctrl: DiscreteForceController) -> None:
@@ -179,6 +205,12 @@ def test_commit_refuses_a_bad_block(lib: ctypes.CDLL, ctrl: DiscreteForceControl
     assert not board.load(bad, nz)
     bad = block.copy()
     bad[-7] = 0.0  # feedback full scale must be > 0
+    assert not board.load(bad, nz)
+    bad = block.copy()
+    bad[1] = np.float32(1.0 / 3.0)  # not an exact m 2^-e coefficient
+    assert not board.load(bad, nz)
+    bad = block.copy()
+    bad[-8] = 0.5  # a row shift must be an integer
     assert not board.load(bad, nz)
     assert not lib.onboard_stage(board.buf, 250, bytes(8), 2)  # past the largest block
     # Nothing was installed: no torque, whatever the angle.
@@ -201,17 +233,24 @@ def test_c_step_follows_the_python_step_on_the_same_inputs(
     cols = _paper_grasp()
     board = _started(lib, ctrl)
     arrays, z = ctrl.arrays(), ctrl.initial_state()
+    fp, z_fp = fixed_point(ctrl), [0] * ctrl.n_states
     err_u = err_xi = 0.0
-    for y, alpha in zip(cols["theta_rad"], cols["alpha_nmm"], strict=True):
+    for y_exact, alpha in zip(cols["theta_rad"], cols["alpha_nmm"], strict=True):
+        y = round(y_exact / RAD_PER_COUNT) * RAD_PER_COUNT  # the angle the C step is given
         lib.onboard_setpoint(board.buf, alpha)
         u_c = board.step(y)
         u_py, xi_py = force_step(arrays, z, y, alpha, 600.0)
         err_u = max(err_u, abs(u_c - u_py))
         err_xi = max(err_xi, abs(board.xi_hat - xi_py))
-    # float32 keeps ~7 digits; the step's own terms reach ~2000 N·mm (D_Q y), so agreement to
-    # a few 1e-3 N·mm is float32 precision; 1e-4 of the step is the bar.
-    assert err_u < 1e-4 * STEP_NMM, err_u
-    assert err_xi < 1e-4 * STEP_NMM, err_xi
+        # The host's emulation of the fixed-point arithmetic is exact (bit for bit).
+        u_fp, xi_fp = fp.step(z_fp, fp.y_units(y), round(alpha * 1000), 600_000)
+        assert (u_fp, xi_fp) == (round(u_c * 1000), round(board.xi_hat * 1000))
+        assert [lib.onboard_shim_z(board.buf, i) for i in range(ctrl.n_states)] == z_fp
+    # Fixed point: each coefficient keeps a 15-bit mantissa (3e-5 relative) and the step's
+    # terms reach ~2000 N·mm (D_Q y), so ~0.07 N·mm of torque and ~0.02 N·mm of xi_hat
+    # (measured 0.067 and 0.021) is the arithmetic; 1e-3 of the step is the bar.
+    assert err_u < 1e-3 * STEP_NMM, err_u
+    assert err_xi < 1e-3 * STEP_NMM, err_xi
     assert np.max(np.abs(cols["xi_hat_nmm"])) > 100.0  # the grasp did squeeze
 
 
@@ -247,7 +286,7 @@ def test_c_feedback_steps_match_python(lib: ctypes.CDLL, ctrl: DiscreteForceCont
     lib.onboard_feedback.argtypes = [
         ctypes.c_void_p,
         ctypes.c_uint8,
-        ctypes.c_float,
+        ctypes.c_int32,
         ctypes.c_uint8,
     ]
     lib.onboard_feedback.restype = ctypes.c_uint8
@@ -255,7 +294,7 @@ def test_c_feedback_steps_match_python(lib: ctypes.CDLL, ctrl: DiscreteForceCont
     sweep = np.concatenate([np.linspace(0, 260, 400), np.linspace(260, -30, 400)])
     for xi in sweep:
         _, k_py = feedback_step(p, s, float(xi))
-        k_c = lib.onboard_feedback(design, k_c, float(xi), 3)
+        k_c = lib.onboard_feedback(design, k_c, round(float(xi) * 1000), 3)
         assert k_c == min(k_py, 3), xi
 
 
@@ -312,13 +351,26 @@ def test_link_loss_holds_then_ramps_to_release(
     assert board2.phase is OnboardPhase.TRACK and board2.alpha == -120.0
 
 
-def test_bad_angle_gives_no_torque_and_keeps_the_state(
+def test_a_saturated_state_never_drives_beyond_the_limit(
     lib: ctypes.CDLL, ctrl: DiscreteForceController
 ) -> None:
     board = _started(lib, ctrl)
     lib.onboard_setpoint(board.buf, -100.0)
     for _ in range(50):
-        board.step(0.3)
-    z = [lib.onboard_shim_z(board.buf, i) for i in range(ctrl.n_states)]
-    assert board.step(math.nan) == 0.0
-    assert [lib.onboard_shim_z(board.buf, i) for i in range(ctrl.n_states)] == z
+        board.step(0.3, limit=200.0)
+    rng = np.random.default_rng(3)
+    z_max = 2**29
+    for trial in range(300):
+        # any state at all: saturated, wrapped by a bug, random int32
+        z = rng.choice([z_max, -z_max, 2**31 - 1, -(2**31)], size=ctrl.n_states)
+        if trial % 2:
+            z = rng.integers(-(2**31), 2**31, size=ctrl.n_states)
+        for i, v in enumerate(z):
+            lib.onboard_shim_set_z(board.buf, i, int(v))
+        y = float(rng.uniform(-2000.0, 2000.0))  # beyond y's own saturation too
+        u = board.step(y, limit=200.0)
+        assert abs(u) <= 200.0, (z, y, u)
+        assert all(abs(lib.onboard_shim_z(board.buf, i)) <= z_max for i in range(ctrl.n_states))
+    assert lib.onboard_shim_saturated(board.buf) in (0, 1)
+    # and the hand's own bound holds with the limit at zero (disabled): no torque at all
+    assert board.step(0.5, limit=0.0) == 0.0
