@@ -1,5 +1,9 @@
 /* The onboard Fig. 2 force controller in fixed point (see onboard.h and
  * docs/serial-protocol.md, "Onboard mode"). */
+/* The controller step is the hot path of the onboard tick: -O2 here (inlined rows, no
+ * register spills to the stack), -Os elsewhere. */
+#pragma GCC optimize("O2")
+
 #include "onboard.h"
 
 #include <math.h>
@@ -192,14 +196,63 @@ static inline __attribute__((always_inline)) int32_t sat_add(int32_t a, int32_t 
     return r;
 }
 
-/* floor(a m / 2^16), exact, from two 16 x 16 -> 32 multiplies (the AVR's MUL, via libgcc's
- * __mulhisi3 and __usmulhisi3): a m = ah m 2^16 + al m. */
+#if defined(__AVR_HAVE_MUL__)
+/* 16 x 16 -> 32 on the AVR's hardware multiplier (Atmel AVR201's muls16x16_32 and its
+ * unsigned x signed variant): avr-gcc -Os calls the 32 x 32 __mulsi3 for these instead. */
+static inline __attribute__((always_inline)) int32_t mul_ss(int16_t a, int16_t b) {
+    int32_t r;
+    uint8_t zero;
+    __asm__("clr   %[z]\n\t"
+            "muls  %B[a], %B[b]\n\t"
+            "movw  %C[r], r0\n\t"
+            "mul   %A[a], %A[b]\n\t"
+            "movw  %A[r], r0\n\t"
+            "mulsu %B[a], %A[b]\n\t"
+            "sbc   %D[r], %[z]\n\t"
+            "add   %B[r], r0\n\t"
+            "adc   %C[r], r1\n\t"
+            "adc   %D[r], %[z]\n\t"
+            "mulsu %B[b], %A[a]\n\t"
+            "sbc   %D[r], %[z]\n\t"
+            "add   %B[r], r0\n\t"
+            "adc   %C[r], r1\n\t"
+            "adc   %D[r], %[z]\n\t"
+            "clr   __zero_reg__"
+            : [r] "=&r"(r), [z] "=&r"(zero)
+            : [a] "a"(a), [b] "a"(b));
+    return r;
+}
+
+static inline __attribute__((always_inline)) int32_t mul_us(uint16_t a, int16_t b) {
+    int32_t r;
+    uint8_t zero;
+    __asm__("clr   %[z]\n\t"
+            "mulsu %B[b], %B[a]\n\t"
+            "movw  %C[r], r0\n\t"
+            "mul   %A[a], %A[b]\n\t"
+            "movw  %A[r], r0\n\t"
+            "mul   %B[a], %A[b]\n\t"
+            "add   %B[r], r0\n\t"
+            "adc   %C[r], r1\n\t"
+            "adc   %D[r], %[z]\n\t"
+            "mulsu %B[b], %A[a]\n\t"
+            "sbc   %D[r], %[z]\n\t"
+            "add   %B[r], r0\n\t"
+            "adc   %C[r], r1\n\t"
+            "adc   %D[r], %[z]\n\t"
+            "clr   __zero_reg__"
+            : [r] "=&r"(r), [z] "=&r"(zero)
+            : [a] "a"(a), [b] "a"(b));
+    return r;
+}
+#else
+static inline int32_t mul_ss(int16_t a, int16_t b) { return (int32_t)a * b; }
+static inline int32_t mul_us(uint16_t a, int16_t b) { return (int32_t)a * b; }
+#endif
+
+/* floor(a m / 2^16), exact, from two 16 x 16 -> 32 multiplies: a m = ah m 2^16 + al m. */
 static inline __attribute__((always_inline)) int32_t mul_hi(int32_t a, int16_t m) {
-    int16_t ah = (int16_t)(a >> 16);
-    uint16_t al = (uint16_t)a;
-    int32_t hi = (int32_t)ah * m;
-    int32_t lo = (int32_t)al * m;
-    return hi + (lo >> 16);
+    return mul_ss((int16_t)(a >> 16), m) + (mul_us((uint16_t)a, m) >> 16);
 }
 
 /* One row: sum_j floor(v[idx_j] m_j / 2^(16 + e_j)), then the row's shift (saturating). */

@@ -129,14 +129,14 @@ int main(void) {
         uint8_t level;
         uint16_t t0 = TCNT1;
 #if BENCH_PART == 1
-        float xi;
+        int32_t xi;
         (void)applied;
         (void)level;
-        (void)onboard_imc_step(&hand.ob.live, hand.ob.z, (float)counts * 9.587e-5f, -150.0f, 600.0f, &xi);
+        (void)onboard_imc_step(&hand.ob.live, hand.ob.z, counts * 25736L, -150000L, 600000L, &xi);
 #elif BENCH_PART == 2
         (void)applied;
         (void)level;
-        hand.ob.fb_step = onboard_feedback(&hand.ob.live, hand.ob.fb_step, hand.ob.xi_hat_nmm + (float)counts, 3);
+        hand.ob.fb_step = onboard_feedback(&hand.ob.live, hand.ob.fb_step, hand.ob.xi_mnmm + 1000L * counts, 3);
 #else
         (void)hand_tick(&hand, 1000UL * k, counts, 0, &applied, &level, out);
 #endif

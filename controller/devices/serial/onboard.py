@@ -359,7 +359,9 @@ def onboard_block(
     block = np.concatenate([np.asarray(p, dtype=float) for p in parts]).astype(np.float32)
     if block.size != block_floats(nz):
         raise AssertionError("block layout")  # pragma: no cover - a bug here, not user input
-    if not np.all(np.isfinite(block)) or not np.array_equal(block[1:-7], np.concatenate(parts[1:5])):
+    if not np.all(np.isfinite(block)) or not np.array_equal(
+        block[1:-7], np.concatenate([np.asarray(p, dtype=float) for p in parts[1:5]])
+    ):
         raise ValueError("the controller does not fit the block (entries not exact in float32)")
     return block
 

@@ -131,7 +131,7 @@ class SerialHandSettings:
     mode: str = "host"
     feedback: FeedbackParams = field(default_factory=FeedbackParams)
     link_loss: LinkLossParams = field(default_factory=LinkLossParams)
-    onboard_period_s: float = 0.001
+    onboard_period_s: float = 0.004
 
     def __post_init__(self) -> None:
         if self.mode not in ("host", "onboard"):

@@ -64,7 +64,8 @@ def harness(tmp_path_factory: pytest.TempPathFactory) -> Path:
         *(FIRMWARE / name for name in ("protocol.c", "hand_logic.c", "onboard.c")),
     ]
     flags = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2"]
-    subprocess.run([gcc, *flags, "-o", str(exe), *map(str, sources)], check=True, timeout=120)
+    cmd = [gcc, *flags, "-o", str(exe), *map(str, sources), "-lm"]
+    subprocess.run(cmd, check=True, timeout=120)
     return exe
 
 

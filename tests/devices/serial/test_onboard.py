@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
-import math
 import shutil
 import subprocess
 from collections.abc import Iterator
@@ -109,7 +108,13 @@ def lib(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ctypes.CDLL]:
     cmd = [gcc, *flags, "-o", str(so), *map(str, sources), "-lm"]
     subprocess.run(cmd, check=True, timeout=120)
     cdll = ctypes.CDLL(str(so))
-    f, p, u8, u16, i32 = ctypes.c_float, ctypes.c_void_p, ctypes.c_uint8, ctypes.c_uint16, ctypes.c_int32
+    f, p, u8, u16, i32 = (
+        ctypes.c_float,
+        ctypes.c_void_p,
+        ctypes.c_uint8,
+        ctypes.c_uint16,
+        ctypes.c_int32,
+    )
     cdll.onboard_shim_size.restype = ctypes.c_size_t
     cdll.onboard_stage.argtypes = [p, u8, ctypes.c_char_p, u8]
     cdll.onboard_stage.restype = ctypes.c_bool

@@ -58,7 +58,7 @@ from firmware.sim import SimulatedBoard
 from firmware.sim.board import DEFAULT_ELF, FIRMWARE_DIR
 
 STEP_NMM = 150.0  # the grasp's largest set point (E = 1: alpha = -150 N·mm)
-TICKS_PER_STEP = 4  # the host's default onboard controller period (250 Hz)
+TICKS_PER_STEP = 4  # the host's default onboard controller period (1 kHz)
 LINK = LinkLossParams(hold_s=0.2, ramp_nmm_per_s=400.0, release_nmm=50.0)
 
 
@@ -207,6 +207,14 @@ def test_board_grasp_settles_as_the_python_simulator(
 ) -> None:
     run = _run_grasp(lockstep, reference, onboard=onboard)
     settled = _settled(reference, run)
+    # The whole trace too (printed with -s; firmware/README.md): transients included.
+    ok = ~np.isnan(run["xi_hat_nmm"])
+    whole_xi = float(np.max(np.abs(run["xi_hat_nmm"][ok] - reference.columns["xi_hat_nmm"][ok])))
+    whole_grip = float(np.max(np.abs(run["grip_nmm"] - reference.columns["xi_true_nmm"])))
+    print(
+        f"{'onboard' if onboard else 'host'}: settled {settled}; whole trace |dxi_hat| "
+        f"{whole_xi:.2f}, |dgrip| {whole_grip:.2f} N.mm"
+    )
     assert len(settled) == 2
     for sim_xi, run_xi, sim_grip, run_grip in settled:
         assert abs(sim_grip) > 0.6 * STEP_NMM  # the hand really squeezes

@@ -87,8 +87,8 @@ def test_cycle_budget(bench: Bench) -> None:
     onboard_250 = bench(0, 0.004)
     onboard_1k = bench(0, 0.001)
     step_only = bench(1, 0.004)
-    ctrl_ticks = onboard_250[onboard_250 > 8000]
-    other_ticks = onboard_250[onboard_250 <= 8000]
+    ctrl_ticks = onboard_250[onboard_250 > 4000]
+    other_ticks = onboard_250[onboard_250 <= 4000]
     edge_cycles = int(np.max(edge))
     edges_per_ms = _fastest_closing_rad_s() * COUNTS_PER_REV / (2 * math.pi) / 1000.0
     isr_per_ms = edges_per_ms * edge_cycles
@@ -115,10 +115,12 @@ def test_cycle_budget(bench: Bench) -> None:
     assert np.max(host_tick) <= 2_000
     assert np.max(other_ticks) <= 4_000
     # A controller tick fits in one tick by itself, so a tick is late, never lost; the CPU
-    # keeps up on average even at the fastest closing. (The 30 % for the worst tick
-    # is NOT met: one float32 step is ~11 000 cycles; firmware/README.md says what would.)
-    assert np.max(ctrl_ticks) < TICK_CYCLES
-    assert np.max(step_only) < 0.8 * np.max(ctrl_ticks)
-    assert avg_250 < 0.95 * TICK_CYCLES
-    # At 1 kHz every tick costs nearly the whole budget: no room for the interrupts.
-    assert np.median(onboard_1k) > 0.8 * TICK_CYCLES
+    # keeps up on average even at the fastest closing. The fixed-point step (~6 400 cycles,
+    # was 10 880 in float32) is still far from the 30 % for the worst tick
+    # (firmware/README.md says where the cycles go and what is left to do).
+    assert np.max(ctrl_ticks) < 0.7 * TICK_CYCLES
+    assert np.max(step_only) < 0.45 * TICK_CYCLES
+    assert avg_250 < 0.8 * TICK_CYCLES
+    # At 1 kHz a tick fits by itself but not with the encoder's interrupts at a fast closing.
+    assert np.max(onboard_1k) < 0.7 * TICK_CYCLES
+    assert np.max(onboard_1k) + isr_per_ms + uart_per_ms > TICK_CYCLES
