@@ -102,21 +102,59 @@ static uint32_t micros(void) {
 }
 
 /* ---- encoder ------------------------------------------------------------------------------ */
-static volatile int16_t encoder_delta; /* counts since the main loop last folded them */
-static int32_t encoder_counts;         /* main loop only */
+/* The counts since the main loop last folded them live in GPIOR1 (low byte) and GPIOR2 (high
+ * byte), two of the ATmega328P's general-purpose I/O registers: `in`/`out` take one cycle
+ * where a RAM variable's `lds`/`sts` take two, and the handler below is on the hottest path
+ * of a fast closing. */
+#define ENC_LO GPIOR1
+#define ENC_HI GPIOR2
+static int32_t encoder_counts; /* main loop only */
 
 /* Either edge of A: after it, A != B means one step closing (the Gray sequence 00, 01, 11, 10
- * with A as bit 0), A == B one step opening. Two counts per line, not four: at the fastest
- * closing (22 rad/s, ~115 000 A edges/s) this ~40-cycle ISR takes ~30 % of the CPU, where
- * decoding all four edges with a transition table took ~100 % (firmware/README.md, "Cycle
- * budget"). A missed edge cannot be detected this way (F_ENCODER is never set). */
-ISR(INT0_vect) {
-    uint8_t pins = PIND;
-    if (((pins >> PD2) ^ (pins >> PD3)) & 1U) {
-        encoder_delta++;
-    } else {
-        encoder_delta--;
+ * with A as bit 0), A == B one step opening. Two counts per line, not four: decoding all four
+ * edges with a transition table took ~100 % of the CPU at the fastest closing (22 rad/s,
+ * ~115 000 A edges/s; firmware/README.md, "Cycle budget"). In assembly (the C handler took 51
+ * cycles with its entry and exit, this one 40): PIND read once, A ^ B into T, the 16-bit count
+ * in GPIOR1:GPIOR2; only r24, r25 and SREG are touched, and saved. A missed edge cannot be
+ * detected this way (F_ENCODER is never set). */
+ISR(INT0_vect, ISR_NAKED) {
+    __asm__ __volatile__(
+        "push r24\n\t"
+        "in r24, __SREG__\n\t"
+        "push r24\n\t"
+        "push r25\n\t"
+        "in r24, %[pind]\n\t"
+        "sbrc r24, %[b]\n\t"
+        "com r24\n\t"        /* bit A of r24 = A ^ B */
+        "bst r24, %[a]\n\t"
+        "in r24, %[lo]\n\t"
+        "in r25, %[hi]\n\t"
+        "brts 1f\n\t"
+        "sbiw r24, 1\n\t"
+        "rjmp 2f\n"
+        "1:\n\t"
+        "adiw r24, 1\n"
+        "2:\n\t"
+        "out %[hi], r25\n\t"
+        "out %[lo], r24\n\t"
+        "pop r25\n\t"
+        "pop r24\n\t"
+        "out __SREG__, r24\n\t"
+        "pop r24\n\t"
+        "reti\n\t" ::[pind] "I"(_SFR_IO_ADDR(PIND)),
+        [lo] "I"(_SFR_IO_ADDR(ENC_LO)), [hi] "I"(_SFR_IO_ADDR(ENC_HI)), [a] "I"(PD2),
+        [b] "I"(PD3));
+}
+
+/* The counts since the last call (interrupts off while reading and clearing them). */
+static int16_t encoder_take(void) {
+    int16_t delta;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
+        delta = (int16_t)((uint16_t)ENC_LO | ((uint16_t)ENC_HI << 8));
+        ENC_LO = 0;
+        ENC_HI = 0;
     }
+    return delta;
 }
 
 /* ---- outputs and fault inputs ------------------------------------------------------------- */
@@ -129,20 +167,32 @@ static uint32_t duty_remainder;
 
 static void drive_motor(int32_t torque_mnmm) {
     uint32_t magnitude = (uint32_t)(torque_mnmm < 0 ? -torque_mnmm : torque_mnmm);
+    if (magnitude > (uint32_t)HW_TORQUE_LIMIT_MNMM) magnitude = (uint32_t)HW_TORQUE_LIMIT_MNMM;
     uint32_t scaled = magnitude * 256UL + (torque_mnmm ? duty_remainder : 0UL);
-    uint32_t d = scaled / (uint32_t)HW_TORQUE_LIMIT_MNMM;
-    if (d > 256UL) {
-        d = 256UL;
+    /* d = scaled / limit and the remainder, by shift and subtract (9 quotient bits: scaled <
+     * 257 limit), ~150 cycles where the library's 32-bit division took ~600 */
+    uint32_t div = (uint32_t)HW_TORQUE_LIMIT_MNMM << 8;
+    uint16_t d = 0;
+    for (uint8_t b = 9; b; b--) {
+        d = (uint16_t)(d << 1);
+        if (scaled >= div) {
+            scaled -= div;
+            d |= 1u;
+        }
+        div >>= 1;
+    }
+    if (d > 256u) {
+        d = 256u;
         duty_remainder = 0;
     } else {
-        duty_remainder = scaled - d * (uint32_t)HW_TORQUE_LIMIT_MNMM;
+        duty_remainder = scaled;
     }
     if (torque_mnmm < 0) {
         PORTB |= _BV(PB0);
     } else {
         PORTB &= (uint8_t)~_BV(PB0);
     }
-    OCR2A = (uint8_t)(d ? d - 1UL : 0UL);
+    OCR2A = (uint8_t)(d ? d - 1u : 0u);
     if (d == 0) {
         PORTB &= (uint8_t)~_BV(PB1);
     } else {
@@ -216,18 +266,14 @@ int main(void) {
             tick_pending = 0;
             ticks_unserved = 0;
             int32_t counts;
-            int16_t delta;
-            ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
-                delta = encoder_delta;
-                encoder_delta = 0;
-            }
-            encoder_counts += delta; /* < 32768 edges per tick: 30x the fastest closing */
+            encoder_counts += encoder_take(); /* < 32768 edges per tick: 30x the fastest closing */
             counts = encoder_counts;
             int32_t applied;
             uint8_t level;
             size_t n = hand_tick(&hand, micros(), counts, read_faults(), &applied, &level, out);
             drive_motor(applied);
-            OCR0A = (uint8_t)(FEEDBACK_LEVELS > 1U ? level * 255U / (FEEDBACK_LEVELS - 1U) : 0U);
+            /* level < FEEDBACK_LEVELS; the duty step is a constant (no division per tick) */
+            OCR0A = (uint8_t)(FEEDBACK_LEVELS > 1U ? level * (255U / (FEEDBACK_LEVELS - 1U)) : 0U);
             if (n) uart_send(out, n);
         }
     }

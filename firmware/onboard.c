@@ -71,35 +71,58 @@ static bool integral_in(float v, float lo, float hi) {
     return v >= lo && v <= hi && v == (float)(int16_t)v;
 }
 
-/* Append the nonzero entries of row[0..n) to the program; false if one is not exact. */
-static bool compile_row(onboard_design *d, uint16_t *at, uint8_t r, const float *row, uint8_t n) {
+/* Append the nonzero entries of row[0..n) to the program, largest exponent first (equal
+ * exponents by operand), each with the shift of the running sum before it is added; the
+ * row's final shift is its shift minus its last exponent. False if an entry is not exact. */
+static bool compile_row(onboard_design *d, uint16_t *at, uint8_t r, const float *row, uint8_t n,
+                        int8_t shift) {
+    int16_t m[ONBOARD_NZ_MAX + 3u];
+    uint8_t e[ONBOARD_NZ_MAX + 3u], j_of[ONBOARD_NZ_MAX + 3u];
     uint8_t count = 0;
     for (uint8_t j = 0; j < n; j++) {
         if (row[j] == 0.0f) continue;
-        int16_t m;
-        uint8_t e;
-        if (!decompose(row[j], &m, &e)) return false;
-        if (!d) continue; /* checking only */
-        d->m[*at] = m;
-        d->op[*at] = (uint8_t)((e << 4) | j);
-        (*at)++;
-        count++;
+        int16_t mj;
+        uint8_t ej;
+        if (!decompose(row[j], &mj, &ej)) return false;
+        /* insertion by (falling exponent, rising operand) */
+        uint8_t k = count++;
+        while (k > 0 && e[k - 1] < ej) {
+            m[k] = m[k - 1];
+            e[k] = e[k - 1];
+            j_of[k] = j_of[k - 1];
+            k--;
+        }
+        m[k] = mj;
+        e[k] = ej;
+        j_of[k] = j;
     }
-    if (d) d->n_ops[r] = count;
+    if (!d) return true; /* checking only */
+    for (uint8_t k = 0; k < count; k++) {
+        onboard_op *o = &d->op[*at + k];
+        o->m = m[k];
+        o->dj = (uint8_t)(((k ? e[k - 1] - e[k] : 0) << 4) | j_of[k]);
+    }
+    *at = (uint16_t)(*at + count);
+    d->row[r].n = count;
+    d->row[r].post = (int8_t)(shift - (count ? e[count - 1] : 0));
     return true;
 }
 
 static bool compile_all(onboard_design *d, const float *k, uint8_t nz) {
     uint16_t at = 0;
     uint8_t ns = (uint8_t)(nz + 3u);
+    const float *sh = &k[O_SHIFT(nz)];
     for (uint8_t r = 0; r < ns; r++) {
-        if (!compile_row(d, &at, r, &k[O_S + (uint16_t)r * ns], ns)) return false;
+        if (!compile_row(d, &at, r, &k[O_S + (uint16_t)r * ns], ns, (int8_t)sh[r])) return false;
+        if (d && r == R_FX) d->dz_at = (uint8_t)at;
     }
     for (uint8_t r = 0; r < 2; r++) {
-        if (!compile_row(d, &at, (uint8_t)(R_P(nz) + r), &k[O_P(nz) + 4u * r], 4)) return false;
+        uint8_t rr = (uint8_t)(R_P(nz) + r);
+        if (!compile_row(d, &at, rr, &k[O_P(nz) + 4u * r], 4, (int8_t)sh[rr])) return false;
     }
     for (uint8_t r = 0; r < nz; r++) {
-        if (!compile_row(d, &at, (uint8_t)(R_T(nz) + r), &k[O_T(nz) + 3u * r], 3)) return false;
+        uint8_t rr = (uint8_t)(R_T(nz) + r);
+        if (!compile_row(d, &at, rr, &k[O_T(nz) + 3u * r], 3, (int8_t)sh[rr])) return false;
     }
     return true;
 }
@@ -129,9 +152,12 @@ bool onboard_commit(onboard_state *s, uint8_t nz, uint16_t crc) {
     uint8_t had_design = s->live.nz != 0;
     onboard_design *dp = &s->live;
     (void)compile_all(dp, k, nz);
-    for (uint8_t r = 0; r < ONBOARD_ROWS(nz); r++) dp->shift[r] = (int8_t)k[O_SHIFT(nz) + r];
     float period_s = (float)s->tick_us * 1e-6f * ticks;
     dp->y_per_count = k[0] * s->rad_per_count;
+    /* y = counts * y_per_count in integers when it fits (2^16 y_per_count < 2^31) */
+    float yq = dp->y_per_count * 65536.0f;
+    dp->y_q16 = (yq >= 1.0f && yq < 2147483520.0f) ? lroundf(yq) : 0;
+    dp->y_counts_max = dp->y_q16 ? (int32_t)((float)ONBOARD_V_MAX / dp->y_per_count) : 0;
     dp->n_steps = (uint8_t)steps;
     dp->fb_full_scale = lroundf(t[TAIL_FULL_SCALE] * 1000.0f);
     dp->fb_half_step_q8 = lroundf(t[TAIL_FULL_SCALE] * 1000.0f * 256.0f / (2.0f * steps));
@@ -250,36 +276,187 @@ static inline int32_t mul_ss(int16_t a, int16_t b) { return (int32_t)a * b; }
 static inline int32_t mul_us(uint16_t a, int16_t b) { return (int32_t)a * b; }
 #endif
 
+/* round(a q / 2^16) (halves up) for q > 0 when the result fits in int32: the four 16 x 16
+ * products, summed mod 2^32 (the true value fits, so the wrap-arounds cancel). The same as
+ * ((int64_t)a * q + 2^15) >> 16, without the 64-bit multiply and shift (~270 cycles). */
+static int32_t mul_q16(int32_t a, int32_t q) {
+    int16_t ah = (int16_t)(a >> 16), qh = (int16_t)(q >> 16);
+    uint16_t al = (uint16_t)a, ql = (uint16_t)q;
+    uint32_t r = (uint32_t)(uint16_t)((uint32_t)(uint16_t)ah * (uint16_t)qh) << 16;
+    r += (uint32_t)mul_us(ql, ah);
+    r += (uint32_t)mul_us(al, qh);
+    r += ((uint32_t)al * ql + 0x8000UL) >> 16;
+    return (int32_t)r;
+}
+
 /* floor(a m / 2^16), exact, from two 16 x 16 -> 32 multiplies: a m = ah m 2^16 + al m. */
 static inline __attribute__((always_inline)) int32_t mul_hi(int32_t a, int16_t m) {
     return mul_ss((int16_t)(a >> 16), m) + (mul_us((uint16_t)a, m) >> 16);
 }
 
-/* One row: sum_j floor(v[idx_j] m_j / 2^(16 + e_j)), then the row's shift (saturating). */
-static int32_t row_eval(const onboard_design *d, uint16_t *at, uint8_t r, const int32_t *v) {
-    const int16_t *m = &d->m[*at];
-    const uint8_t *op = &d->op[*at];
-    uint8_t n = d->n_ops[r];
-    *at = (uint16_t)(*at + n);
-    int32_t acc = 0;
-    for (uint8_t j = 0; j < n; j++) {
-        uint8_t o = op[j];
-        int32_t t = mul_hi(v[o & 0x0Fu], m[j]);
-        uint8_t e = (uint8_t)(o >> 4);
-        if (e >= 8) { /* a byte at once, then the rest (avr-gcc shifts bit by bit) */
-            t >>= 8;
-            e = (uint8_t)(e - 8u);
+/* Rows of a design, Horner-fashion over each row's terms by falling exponent e_1 >= e_2 >= ..:
+ *   acc = 0; for each term k: acc = floor(acc / 2^(e_(k-1) - e_k)) + floor(v_j m_k / 2^16)
+ * in 40 bits or more (a term is below 2^30 in magnitude and a row has at most nz + 3 of
+ * them: no overflow), then acc saturated at +-INT32_MAX and shifted by the row's post (left,
+ * saturating, if > 0; right, floor, if < 0). Each bit of shift is done once per row, not once
+ * per term (the AVR shifts a 32-bit value one bit at a time).
+ *
+ * rows: out[i] = row r0 + i for i < n (their terms start at op[at]). */
+#if defined(__AVR_HAVE_MUL__)
+typedef struct {
+    const onboard_op *op;
+    const onboard_row *row;
+    const int32_t *v;
+    int32_t *out;
+    uint8_t rows;
+} rows_job;
+
+/* The AVR's inner loop in assembly (avr-gcc's ABI: the job in r24:r25; r2-r17, r28, r29
+ * saved; r1 zero on return). Per term: the operand's 4 bytes, the running sum's shift, the
+ * exact 32 x 16 product's upper 32 bits from 8 hardware multiplies, a 40-bit add.
+ *   a0..a4 r2..r6 (the sum), z r8 (zero), c r9 (byte 1 of the product), n r10, rows r11,
+ *   out r12:r13, vbase r14:r15, m r16:r17, v r18..r21, t r22..r25, X v, Y rows, Z op. */
+void onboard_rows_avr(rows_job *job);
+__asm__(
+    ".section .text.onboard_rows_avr,\"ax\",@progbits\n"
+    ".global onboard_rows_avr\n"
+    ".type onboard_rows_avr, @function\n"
+    "onboard_rows_avr:\n"
+    "  push r2\n  push r3\n  push r4\n  push r5\n  push r6\n  push r8\n  push r9\n"
+    "  push r10\n  push r11\n  push r12\n  push r13\n  push r14\n  push r15\n"
+    "  push r16\n  push r17\n  push r28\n  push r29\n"
+    "  movw r26, r24\n"
+    "  ld r30, X+\n  ld r31, X+\n" /* Z = op */
+    "  ld r28, X+\n  ld r29, X+\n" /* Y = the rows' (n, post) */
+    "  ld r14, X+\n  ld r15, X+\n" /* vbase */
+    "  ld r12, X+\n  ld r13, X+\n" /* out */
+    "  ld r11, X\n"                /* rows */
+    "  clr r8\n"
+    "  tst r11\n  brne .Lrow\n  rjmp .Ldone\n"
+    ".Lrow:\n"
+    "  clr r2\n  clr r3\n  clr r4\n  clr r5\n  clr r6\n"
+    "  ld r10, Y+\n"
+    "  tst r10\n  brne .Lterm\n  rjmp .Lstore\n"
+    ".Lterm:\n"
+    "  ld r16, Z+\n  ld r17, Z+\n  ld r22, Z+\n" /* m, dj */
+    "  mov r23, r22\n  andi r22, 0x0F\n  lsl r22\n  lsl r22\n"
+    "  movw r26, r14\n  add r26, r22\n  adc r27, r8\n"
+    "  ld r18, X+\n  ld r19, X+\n  ld r20, X+\n  ld r21, X\n"
+    "  swap r23\n  andi r23, 0x0F\n  breq .Lmul\n"
+    "  cpi r23, 8\n  brlo .Lbits\n"
+    "  mov r2, r3\n  mov r3, r4\n  mov r4, r5\n  mov r5, r6\n"
+    "  lsl r6\n  sbc r6, r6\n"
+    "  subi r23, 8\n  breq .Lmul\n"
+    ".Lbits:\n"
+    "  asr r6\n  ror r5\n  ror r4\n  ror r3\n  ror r2\n"
+    "  dec r23\n  brne .Lbits\n"
+    ".Lmul:\n"
+    /* t:c = floor(v m / 2^8) (bytes 1..5 of the 48-bit product), byte 0 dropped */
+    "  mul r19, r16\n  mov r9, r0\n  mov r22, r1\n"          /* v1 m0  uu, bytes 1-2 */
+    "  mul r18, r16\n  add r9, r1\n  adc r22, r8\n"          /* v0 m0  uu, bytes 0-1 */
+    "  mulsu r17, r18\n  sbc r23, r23\n  mov r24, r23\n  mov r25, r23\n" /* m1 v0 su 1-2 */
+    "  add r9, r0\n  adc r22, r1\n  adc r23, r8\n  adc r24, r8\n  adc r25, r8\n"
+    "  mulsu r17, r19\n  sbc r24, r8\n  sbc r25, r8\n"       /* m1 v1  su, bytes 2-3 */
+    "  add r22, r0\n  adc r23, r1\n  adc r24, r8\n  adc r25, r8\n"
+    "  mul r20, r16\n"                                       /* v2 m0  uu, bytes 2-3 */
+    "  add r22, r0\n  adc r23, r1\n  adc r24, r8\n  adc r25, r8\n"
+    "  mulsu r17, r20\n  sbc r25, r8\n"                      /* m1 v2  su, bytes 3-4 */
+    "  add r23, r0\n  adc r24, r1\n  adc r25, r8\n"
+    "  mulsu r21, r16\n  sbc r25, r8\n"                      /* v3 m0  su, bytes 3-4 */
+    "  add r23, r0\n  adc r24, r1\n  adc r25, r8\n"
+    "  muls r21, r17\n"                                      /* v3 m1  ss, bytes 4-5 */
+    "  add r24, r0\n  adc r25, r1\n"
+    /* a += t (sign-extended to 40 bits) */
+    "  mov r0, r25\n  lsl r0\n  sbc r0, r0\n"
+    "  add r2, r22\n  adc r3, r23\n  adc r4, r24\n  adc r5, r25\n  adc r6, r0\n"
+    "  dec r10\n  breq .Lstore\n  rjmp .Lterm\n"
+    ".Lstore:\n"
+    /* a right post shift (floor) on the 40-bit sum */
+    "  ld r22, Y+\n"
+    "  tst r22\n  brpl .Lsat\n"
+    "  neg r22\n"
+    ".Lpbyte:\n"
+    "  cpi r22, 8\n  brlo .Lpbits\n"
+    "  mov r2, r3\n  mov r3, r4\n  mov r4, r5\n  mov r5, r6\n"
+    "  lsl r6\n  sbc r6, r6\n"
+    "  subi r22, 8\n  rjmp .Lpbyte\n"
+    ".Lpbits:\n"
+    "  tst r22\n  breq .Lsat\n"
+    ".Lpbit:\n"
+    "  asr r6\n  ror r5\n  ror r4\n  ror r3\n  ror r2\n"
+    "  dec r22\n  brne .Lpbit\n"
+    ".Lsat:\n"
+    /* saturate the 40-bit sum at +-INT32_MAX */
+    "  mov r0, r5\n  lsl r0\n  sbc r0, r0\n"
+    "  cp r0, r6\n  brne .Lover\n"
+    /* a left post shift (r22 > 0 here; 0 after a right one), saturating */
+    "  tst r22\n  breq .Lmin\n"
+    "  mov r6, r5\n" /* the sign, for .Lover */
+    ".Lleft:\n"
+    "  mov r0, r5\n  lsl r0\n  eor r0, r5\n  brmi .Lover\n" /* bits 31 and 30 differ */
+    "  lsl r2\n  rol r3\n  rol r4\n  rol r5\n"
+    "  dec r22\n  brne .Lleft\n"
+    ".Lmin:\n"
+    /* INT32_MIN is -INT32_MAX (the bounds are symmetric) */
+    "  mov r0, r2\n  or r0, r3\n  or r0, r4\n  brne .Lfits\n"
+    "  ldi r22, 0x80\n  cpse r5, r22\n  rjmp .Lfits\n"
+    "  inc r2\n  rjmp .Lfits\n"
+    ".Lover:\n"
+    "  ldi r22, 0xFF\n  mov r2, r22\n  mov r3, r22\n  mov r4, r22\n  ldi r22, 0x7F\n  mov r5, r22\n"
+    "  sbrs r6, 7\n  rjmp .Lfits\n"
+    "  ldi r22, 0x01\n  mov r2, r22\n  clr r3\n  clr r4\n  ldi r22, 0x80\n  mov r5, r22\n"
+    ".Lfits:\n"
+    "  movw r26, r12\n"
+    "  st X+, r2\n  st X+, r3\n  st X+, r4\n  st X+, r5\n"
+    "  movw r12, r26\n"
+    "  dec r11\n  breq .Ldone\n  rjmp .Lrow\n"
+    ".Ldone:\n"
+    "  clr r1\n"
+    "  pop r29\n  pop r28\n  pop r17\n  pop r16\n  pop r15\n  pop r14\n  pop r13\n"
+    "  pop r12\n  pop r11\n  pop r10\n  pop r9\n  pop r8\n  pop r6\n  pop r5\n  pop r4\n"
+    "  pop r3\n  pop r2\n"
+    "  ret\n"
+    ".size onboard_rows_avr, .-onboard_rows_avr\n"
+    ".text\n");
+
+static void rows(const onboard_design *d, uint16_t at, uint8_t r0, uint8_t n,
+                     const int32_t *v, int32_t *out) {
+    rows_job job = {&d->op[at], &d->row[r0], v, out, n};
+    onboard_rows_avr(&job);
+}
+#else
+static void rows(const onboard_design *d, uint16_t at, uint8_t r0, uint8_t n,
+                     const int32_t *v, int32_t *out) {
+    const onboard_op *op = &d->op[at];
+    for (uint8_t r = 0; r < n; r++) {
+        int64_t acc = 0;
+        for (uint8_t k = d->row[r0 + r].n; k; k--, op++) {
+            acc >>= (op->dj >> 4); /* arithmetic (floor), as gcc does for a signed value */
+            acc += ((int64_t)v[op->dj & 0x0Fu] * op->m) >> 16;
         }
-        acc = sat_add(acc, t >> e); /* a state at its bound saturates, never wraps */
+        int8_t post = d->row[r0 + r].post;
+        if (post < 0) acc >>= (uint8_t)-post; /* at most 46 */
+        int32_t a = acc > INT32_MAX ? INT32_MAX : acc < -INT32_MAX ? -INT32_MAX : (int32_t)acc;
+        if (post > 0) {
+            int32_t lim = INT32_MAX >> post;
+            a = a > lim ? INT32_MAX : a < -lim ? -INT32_MAX : (int32_t)((uint32_t)a << post);
+        }
+        out[r] = a;
     }
-    int8_t sh = d->shift[r];
-    if (sh > 0) {
-        int32_t lim = INT32_MAX >> sh;
-        acc = acc > lim ? INT32_MAX : acc < -lim ? -INT32_MAX : (int32_t)((uint32_t)acc << sh);
-    } else if (sh < 0) {
-        acc >>= (uint8_t)(-sh);
-    }
-    return acc;
+}
+#endif
+
+/* The first term of row r. */
+static uint16_t row_at(const onboard_design *d, uint8_t r) {
+    uint16_t at = 0;
+    for (uint8_t i = 0; i < r; i++) at = (uint16_t)(at + d->row[i].n);
+    return at;
+}
+
+static int32_t row(const onboard_design *d, uint8_t r, const int32_t *v) {
+    int32_t out;
+    rows(d, row_at(d, r), r, 1, v, &out);
+    return out;
 }
 
 int32_t onboard_imc_step(const onboard_design *d, int32_t *z, int32_t y, int32_t alpha,
@@ -289,23 +466,19 @@ int32_t onboard_imc_step(const onboard_design *d, int32_t *z, int32_t y, int32_t
         *xi = 0;
         return 0;
     }
-    int32_t v[ONBOARD_NZ_MAX + 3u];
-    memcpy(v, z, (size_t)nz * sizeof(int32_t));
-    v[nz] = y;
-    v[nz + 1] = alpha;
-    v[nz + 2] = 0; /* v_cmd has no feed-through from v_a (its column is zero) */
-    uint16_t at = 0;
-    int32_t x = row_eval(d, &at, R_XI, v);
-    int32_t v_cmd = row_eval(d, &at, R_VCMD, v);
-    int32_t fx = row_eval(d, &at, R_FX, v);
+    /* z holds the operands after the states: [z_0 .. z_nz-1, y, alpha, v_a] */
+    z[nz] = y;
+    z[nz + 1] = alpha;
+    z[nz + 2] = 0; /* v_cmd has no feed-through from v_a (its column is zero) */
+    int32_t out[ONBOARD_NZ_MAX];
+    rows(d, 0, R_XI, 3, z, out); /* xi_hat, v_cmd, F x */
+    int32_t fx = out[2];
     /* Saturating sums, then the clamp: the torque never leaves the limit, whatever the state. */
-    int32_t u = clamp32(sat_add(fx, v_cmd), u_limit);
-    v[nz + 2] = sat_add(u, fx == INT32_MIN ? INT32_MAX : -fx); /* the v the actuator gets */
-    for (uint8_t i = 0; i < nz; i++) {
-        int32_t dz = row_eval(d, &at, (uint8_t)(R_DZ + i), v);
-        z[i] = clamp32(sat_add(z[i], dz), ONBOARD_Z_MAX);
-    }
-    *xi = x;
+    int32_t u = clamp32(sat_add(fx, out[1]), u_limit);
+    *xi = out[0];
+    z[nz + 2] = sat_add(u, fx == INT32_MIN ? INT32_MAX : -fx); /* the v the actuator gets */
+    rows(d, d->dz_at, R_DZ, nz, z, out);
+    for (uint8_t i = 0; i < nz; i++) z[i] = clamp32(sat_add(z[i], out[i]), ONBOARD_Z_MAX);
     return u;
 }
 
@@ -315,16 +488,13 @@ void onboard_bumpless(const onboard_design *d, int32_t *z, int32_t y, int32_t xi
     int32_t v[ONBOARD_NZ_MAX + 3u];
     memset(v, 0, sizeof v);
     v[nz] = y;
-    uint16_t at = 0;
-    for (uint8_t r = 0; r < R_FX; r++) at = (uint16_t)(at + d->n_ops[r]);
-    int32_t fx = row_eval(d, &at, R_FX, v);
-    for (uint8_t r = R_DZ; r < R_P(nz); r++) at = (uint16_t)(at + d->n_ops[r]);
+    int32_t fx = row(d, R_FX, v);
     int32_t in[4] = {clamp32(xi, ONBOARD_ALPHA_MAX), sat_add(clamp32(u, ONBOARD_U_MAX), -clamp32(fx, INT32_MAX)), y, alpha};
     int32_t w[3] = {y, 0, 0};
-    w[1] = clamp32(row_eval(d, &at, (uint8_t)R_P(nz), in), ONBOARD_W_MAX);
-    w[2] = clamp32(row_eval(d, &at, (uint8_t)(R_P(nz) + 1u), in), ONBOARD_W_MAX);
+    w[1] = clamp32(row(d, (uint8_t)R_P(nz), in), ONBOARD_W_MAX);
+    w[2] = clamp32(row(d, (uint8_t)(R_P(nz) + 1u), in), ONBOARD_W_MAX);
     for (uint8_t i = 0; i < nz; i++) {
-        z[i] = clamp32(row_eval(d, &at, (uint8_t)(R_T(nz) + i), w), ONBOARD_Z_MAX);
+        z[i] = clamp32(row(d, (uint8_t)(R_T(nz) + i), w), ONBOARD_Z_MAX);
     }
 }
 
@@ -393,10 +563,18 @@ int32_t onboard_step(onboard_state *s, uint32_t now_us, int32_t counts, int32_t 
         s->next_step_us = now_us + period_us; /* fell a whole period behind: resynchronise */
     }
     s->stepped = 1;
-    float yf = (float)counts * s->live.y_per_count;
-    const float ylim = (float)ONBOARD_V_MAX;
-    s->saturated = !(yf < ylim && yf > -ylim);
-    int32_t y = s->saturated ? (yf > 0.0f ? ONBOARD_V_MAX : -ONBOARD_V_MAX) : lroundf(yf);
+    int32_t y;
+    if (s->live.y_q16) { /* integers: round(counts y_per_count) to 2^-16 of a count's y */
+        int32_t cmax = s->live.y_counts_max;
+        s->saturated = counts > cmax || counts < -cmax;
+        y = s->saturated ? (counts > 0 ? ONBOARD_V_MAX : -ONBOARD_V_MAX)
+                         : mul_q16(counts, s->live.y_q16);
+    } else { /* an encoder too coarse for that: float */
+        float yf = (float)counts * s->live.y_per_count;
+        const float ylim = (float)ONBOARD_V_MAX;
+        s->saturated = !(yf < ylim && yf > -ylim);
+        y = s->saturated ? (yf > 0.0f ? ONBOARD_V_MAX : -ONBOARD_V_MAX) : lroundf(yf);
+    }
     int32_t alpha = onboard_alpha(s);
     if (s->restart_pending == 2 && counts == 0) {
         s->restart_pending = 0;
@@ -410,7 +588,7 @@ int32_t onboard_step(onboard_state *s, uint32_t now_us, int32_t counts, int32_t 
     for (uint8_t i = 0; i < s->live.nz; i++) {
         if (s->z[i] == ONBOARD_Z_MAX || s->z[i] == -ONBOARD_Z_MAX) s->saturated = 1;
     }
-    if (xi != s->xi_mnmm || s->xi_hat_nmm == 0.0f) s->xi_hat_nmm = (float)xi * 0.001f;
+    if (xi != s->xi_mnmm) s->xi_hat_nmm = (float)xi * 0.001f; /* xi_mnmm, xi_hat_nmm agree */
     if (alpha == s->alpha_host_mnmm) {
         s->alpha_nmm = s->alpha_host_nmm; /* the host's own float, as sent */
     } else if (alpha != s->alpha_mnmm || s->alpha_nmm == 0.0f) {

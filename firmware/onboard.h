@@ -68,15 +68,30 @@ typedef struct {
     float blk[ONBOARD_BLOCK_MAX];
 } onboard_block;
 
+/* One term of a row: the int16 mantissa, the operand, and the shift of the row's sum before
+ * this term is added (rows are evaluated Horner-fashion, their terms by falling exponent). */
+typedef struct {
+    int16_t m;
+    uint8_t dj; /* (d << 4) | j: acc >>= d, then acc += floor(v_j m / 2^16) */
+} onboard_op;
+
+/* A row: its number of terms and its final shift (the row's shift minus its last term's
+ * exponent; > 0 left, saturating; < 0 right, floor). */
+typedef struct {
+    uint8_t n;
+    int8_t post;
+} onboard_row;
+
 /* The running design: rows [xi, v_cmd, fx, dz_0.., P_0, P_1, T_0..] as lists of their
- * nonzero entries: m (int16 mantissa) and op = (e << 4) | operand index. */
+ * nonzero entries, largest exponent first. */
 typedef struct {
     uint8_t nz;
-    uint8_t n_ops[ONBOARD_ROWS_MAX];
-    int8_t shift[ONBOARD_ROWS_MAX];
-    int16_t m[ONBOARD_PROG_MAX];
-    uint8_t op[ONBOARD_PROG_MAX];
+    uint8_t dz_at; /* the first term of the dz rows */
+    onboard_row row[ONBOARD_ROWS_MAX];
+    onboard_op op[ONBOARD_PROG_MAX];
     float y_per_count; /* y_per_rad * rad per encoder count */
+    int32_t y_q16;     /* y_per_count * 2^16, rounded (0: too coarse an encoder, float path) */
+    int32_t y_counts_max; /* |counts| beyond this saturate y at ONBOARD_V_MAX */
     int32_t fb_full_scale, fb_half_step_q8, fb_hyst; /* mN.mm (half step: Q8) */
     int32_t release_mnmm, ramp_mnmm_per_step;
     uint32_t hold_steps;
@@ -91,7 +106,7 @@ typedef struct {
     onboard_design live;  /* the running design (valid when live.nz > 0); first member */
     onboard_block staged; /* being received */
     uint8_t restart_pending; /* 1 bumpless at the next step, 2 zero state if y == 0 */
-    int32_t z[ONBOARD_NZ_MAX];
+    int32_t z[ONBOARD_NZ_MAX + 3u]; /* the states, then the last step's y, alpha, v_a */
     int32_t xi_mnmm;
     int32_t u_mnmm;           /* torque of the last step (applied) */
     int32_t alpha_mnmm;       /* set point used last step (after hold/ramp) */
@@ -143,7 +158,8 @@ int32_t onboard_step(onboard_state *s, uint32_t now_us, int32_t counts, int32_t 
                      uint8_t feedback_levels);
 
 /* The pure controller step on a design (exposed for the host-side tests and the bench):
- * y in the design's y units, alpha in mN.mm; returns u (mN.mm), writes *xi (mN.mm); updates z.
+ * y in the design's y units, alpha in mN.mm; returns u (mN.mm), writes *xi (mN.mm); updates z
+ * (room for nz + 3 words: the step writes its operands y, alpha, v_a after the states).
  */
 int32_t onboard_imc_step(const onboard_design *d, int32_t *z, int32_t y, int32_t alpha,
                          int32_t u_limit, int32_t *xi);

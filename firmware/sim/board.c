@@ -81,6 +81,9 @@ typedef struct board {
     uint32_t resets;
     uint64_t last_reset_cycle;
     uint32_t rx_dropped, tx_dropped;
+    /* cycle profile (board_profile): cycles per flash word of the program counter */
+    uint64_t *profile;
+    uint32_t profile_words;
 } board;
 
 /* ---- UART ---------------------------------------------------------------------------------- */
@@ -310,7 +313,43 @@ void board_free(board *b) {
     if (!b) return;
     avr_terminate(b->avr);
     free(b->avr);
+    free(b->profile);
     free(b);
+}
+
+/* The cycle profile: the cycles of each step of the core go to the word the program counter
+ * was at, except a step that ends on an interrupt vector (the core took an interrupt after the
+ * instruction): those go to the vector's word, so a handler's cost includes its entry (at
+ * most the interrupted instruction's 1-4 cycles too many). The vector table is the first
+ * PROFILE_VECTOR_BYTES of flash (26 vectors of 4 bytes on the ATmega328P). */
+#define PROFILE_VECTOR_BYTES 104U
+static void profile_step(board *b, uint32_t pc0, uint64_t cycles) {
+    uint32_t pc = b->avr->pc;
+    uint32_t at = (pc < PROFILE_VECTOR_BYTES && pc0 >= PROFILE_VECTOR_BYTES) ? pc : pc0;
+    if (at / 2U < b->profile_words) b->profile[at / 2U] += cycles;
+}
+
+/* Start (on != 0, from zero) or stop profiling. */
+int board_profile(board *b, int on);
+int board_profile(board *b, int on) {
+    free(b->profile);
+    b->profile = NULL;
+    b->profile_words = 0;
+    if (!on) return 0;
+    uint32_t words = (b->avr->flashend + 1U) / 2U;
+    b->profile = calloc(words, sizeof *b->profile);
+    if (!b->profile) return -1;
+    b->profile_words = words;
+    return 0;
+}
+
+/* Copy the profile (cycles per flash word) into out[0..n); returns the words copied. */
+uint32_t board_profile_read(board *b, uint64_t *out, uint32_t n);
+uint32_t board_profile_read(board *b, uint64_t *out, uint32_t n) {
+    if (!b->profile) return 0;
+    if (n > b->profile_words) n = b->profile_words;
+    memcpy(out, b->profile, (size_t)n * sizeof *out);
+    return n;
 }
 
 /* Run the core until its cycle counter reaches `cycle`. Returns 0, or the simavr state
@@ -319,7 +358,10 @@ int board_run_until(board *b, uint64_t cycle) {
     avr_t *avr = b->avr;
     while (avr->cycle < cycle) {
         int resetting = avr->run != b->run_fn; /* the watchdog scheduled a reset for this step */
+        uint32_t pc0 = avr->pc;
+        avr_cycle_count_t c0 = avr->cycle;
         int state = avr_run(avr);
+        if (b->profile) profile_step(b, pc0, avr->cycle - c0);
         if (resetting) {
             b->resets++;
             b->last_reset_cycle = avr->cycle;

@@ -143,6 +143,12 @@ def _load_shim(path: Path) -> ctypes.CDLL:
     lib.board_take_outputs.argtypes = [vp, ctypes.POINTER(_Outputs)]
     lib.board_hang.argtypes = [vp]
     lib.board_hang.restype = ctypes.c_int
+    lib.board_profile.argtypes = [vp, ctypes.c_int]
+    lib.board_profile.restype = ctypes.c_int
+    lib.board_profile_read.argtypes = [vp, ctypes.POINTER(ctypes.c_uint64), ctypes.c_uint32]
+    lib.board_profile_read.restype = ctypes.c_uint32
+    lib.board_peek.argtypes = [vp, ctypes.c_uint16]
+    lib.board_peek.restype = ctypes.c_uint8
     return lib
 
 
@@ -207,6 +213,22 @@ class Board:
         """Stop the main loop (the PC parks on a self-jump in unused flash; ISRs still run)."""
         if self._lib.board_hang(self._handle()) != 0:
             raise BoardError("the firmware fills the flash: no free word to park the PC on")
+
+    def profile(self, on: bool = True) -> None:
+        """Start (from zero) or stop the cycle profile (``firmware/sim/profile.py``)."""
+        if self._lib.board_profile(self._handle(), int(on)) != 0:
+            raise BoardError("no memory for the cycle profile")
+
+    def profile_read(self) -> np.ndarray:
+        """Cycles per flash word of the program counter since :meth:`profile` (uint64)."""
+        out = np.zeros(16384, dtype=np.uint64)
+        ptr = out.ctypes.data_as(ctypes.POINTER(ctypes.c_uint64))
+        n = self._lib.board_profile_read(self._handle(), ptr, len(out))
+        return out[:n]
+
+    def peek(self, addr: int, n: int = 1) -> bytes:
+        """``n`` bytes of the core's data space from ``addr`` (RAM, I/O, registers)."""
+        return bytes(self._lib.board_peek(self._handle(), (addr + i) & 0xFFFF) for i in range(n))
 
     def take(self) -> PinReport:
         """What the pins did since the last call."""

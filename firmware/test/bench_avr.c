@@ -16,7 +16,9 @@
 #ifndef BENCH_PART
 /* 0 the whole hand_tick (onboard), 1 the controller step, 2 the feedback step, 3 one encoder
  * edge through the firmware's own INT0 handler (link with main_avr.c -Dmain=firmware_main),
- * 4 the whole hand_tick in host mode */
+ * 4 the whole hand_tick in host mode, 5 the controller step on pseudo-random operands and
+ * states (saturating ones too), its results out instead of its cycles: u, xi_hat, z (int32
+ * little-endian each), for the host to check bit for bit (firmware/sim/cycles.py) */
 #define BENCH_PART 0
 #endif
 #ifndef BENCH_TICKS
@@ -128,7 +130,39 @@ int main(void) {
         int32_t applied;
         uint8_t level;
         uint16_t t0 = TCNT1;
-#if BENCH_PART == 1
+#if BENCH_PART == 5
+        (void)applied;
+        (void)level;
+        (void)t0;
+        {
+            static uint32_t x = 12345u;
+            int32_t *z = hand.ob.z;
+            uint8_t nz = hand.ob.live.nz;
+            if (k == 0) memset(z, 0, sizeof hand.ob.z);
+            x = x * 1103515245u + 12345u;
+            int32_t y = (int32_t)x >> ((k & 7u) ? 9 : 1); /* now and then far beyond any grasp */
+            x = x * 1103515245u + 12345u;
+            int32_t alpha = (int32_t)(x % 4000001u) - 2000000L;
+            if ((k & 15u) == 15u) { /* any state at all, as a bug might leave it */
+                for (uint8_t i = 0; i < nz; i++) {
+                    x = x * 1103515245u + 12345u;
+                    z[i] = (int32_t)x;
+                }
+            }
+            int32_t xi;
+            int32_t u = onboard_imc_step(&hand.ob.live, z, y, alpha, 600000L, &xi);
+            uint8_t b[4];
+            proto_put_u32(b, (uint32_t)u);
+            for (uint8_t i = 0; i < 4; i++) put(b[i]);
+            proto_put_u32(b, (uint32_t)xi);
+            for (uint8_t i = 0; i < 4; i++) put(b[i]);
+            for (uint8_t j = 0; j < nz; j++) {
+                proto_put_u32(b, (uint32_t)z[j]);
+                for (uint8_t i = 0; i < 4; i++) put(b[i]);
+            }
+        }
+        continue;
+#elif BENCH_PART == 1
         int32_t xi;
         (void)applied;
         (void)level;

@@ -148,12 +148,6 @@ def _sat(v: int) -> int:
     return max(-I32, min(I32, v))
 
 
-def _floor_mul(v: int, c: float) -> int:
-    """``floor(v c / 2**16)`` for a block entry ``c = m 2**-e``: the firmware's term."""
-    m, e = _mantissa(c)
-    return (v * m) >> (16 + e)
-
-
 def _mantissa(c: float) -> tuple[int, int]:
     e = 0
     while c * 2.0**e != round(c * 2.0**e):
@@ -182,14 +176,27 @@ class FixedPointController:
         return int(self.T.shape[0])
 
     def _eval(self, row: NDArray[np.float64], shift: int, v: list[int]) -> int:
-        acc = 0
-        for x, c in zip(v, row, strict=True):
-            if c != 0.0:
-                acc = _sat(acc + _floor_mul(int(x), float(c)))  # saturating, as the firmware
-        if shift > 0:
-            lim = (2**31 - 1) >> shift
-            return 2**31 - 1 if acc > lim else -(2**31 - 1) if acc < -lim else acc << shift
-        return acc >> -shift
+        """One row as the firmware evaluates it (``rows_raw``, ``row_post``): Horner-fashion
+        over its terms by falling exponent (equal exponents by operand), each term
+        ``floor(v m / 2**16)``, the running sum shifted right (floor) by the exponent step
+        before each term, exact (the firmware's sum has 40 bits: no overflow); then saturated
+        at +-(2**31 - 1) and shifted by ``shift - e_last`` (left saturating, right floor)."""
+        terms = sorted(
+            ((e, j, m) for j, c in enumerate(row) if c != 0.0 for m, e in [_mantissa(float(c))]),
+            key=lambda t: (-t[0], t[1]),
+        )
+        acc, prev = 0, None
+        for e, j, m in terms:
+            if prev is not None:
+                acc >>= prev - e
+            acc += (int(v[j]) * m) >> 16
+            prev = e
+        post = shift - (prev or 0)
+        if post < 0:
+            return _sat(acc >> -post)
+        acc = _sat(acc)
+        lim = I32 >> post
+        return I32 if acc > lim else -I32 if acc < -lim else acc << post
 
     def y_units(self, y_rad: float) -> int:
         """``y`` (rad) as the hand holds it (saturated)."""

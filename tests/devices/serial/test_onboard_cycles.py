@@ -1,126 +1,106 @@
-"""Cycle budget of the firmware's tick, measured in simavr (firmware/test/bench_avr.c).
+"""Cycle budget of the firmware's tick, measured in simavr (``firmware/sim/cycles.py``).
 
-The bench ELF loads the paper's controller block through the firmware's own frame handler
-and times each ``hand_tick`` with Timer1 at the CPU clock; a variant times one encoder edge
-through the firmware's own INT0 handler. Figures (run with ``-s`` to print them) are in
-``firmware/README.md``, "Cycle budget". The budget is 16 000 cycles per 1 ms tick.
+The bench ELF (``firmware/test/bench_avr.c``) loads the paper's controller block through the
+firmware's own frame handler and times each ``hand_tick`` with Timer1 at the CPU clock; a
+variant times one encoder edge through the firmware's own INT0 handler, another returns the
+AVR's controller step on pseudo-random inputs (checked bit for bit against the host's
+emulation). On the simulated board, the firmware's cycles are profiled per function while it
+runs the grasp at 1 kHz: the interrupt handlers' cost under the real traffic, and the STATE
+frames' timestamps show whether any tick was late or lost. ``pytest -s`` prints the table
+(``firmware/README.md``, "Onboard mode and the cycle budget"). The budget is 16 000 cycles
+per 1 ms tick.
 """
 
 from __future__ import annotations
 
-import math
-import shutil
-import subprocess
-from collections.abc import Callable
-from pathlib import Path
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from numpy.typing import NDArray
 
-from controller.core.feedback import FeedbackParams
 from controller.core.imc import discretise_force_controller
-from controller.design.imc import HandModel, hand_design
-from controller.devices.serial.onboard import LinkLossParams, block_crc, onboard_block
-from firmware.sim.board import Board
-
-FIRMWARE = Path(__file__).resolve().parents[3] / "firmware"
-TICK_CYCLES = 16_000
-COUNTS_PER_REV = 32768  # ENCODER_COUNTS_PER_REV: one count per edge of A
-FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-Os", "-fno-ipa-icf"]
-MCU = ["-mmcu=atmega328p", "-DF_CPU=16000000UL"]
-
-Bench = Callable[..., NDArray[np.uint16]]
+from controller.design.imc import hand_design
+from controller.devices.serial.onboard import fixed_point
+from firmware.sim.cycles import (
+    PART_EDGE,
+    PART_HOST_TICK,
+    PART_STEP,
+    PART_TICK,
+    TICK_CYCLES,
+    Bench,
+    board_profile,
+    encoder_isr_cycles_per_ms,
+    fastest_edges_per_ms,
+    step_inputs,
+)
 
 
 @pytest.fixture(scope="module")
-def bench(tmp_path_factory: pytest.TempPathFactory) -> Bench:
-    assert shutil.which("avr-gcc"), "the cycle bench needs gcc-avr and avr-libc (see .ci/run)"
-    subprocess.run(["make", "-s", "-C", str(FIRMWARE), "sim"], check=True, timeout=300)
-    tmp = tmp_path_factory.mktemp("bench")
-
-    def run(part: int, period_s: float = 0.004) -> NDArray[np.uint16]:
-        ctrl = discretise_force_controller(hand_design(), period_s)
-        block = onboard_block(ctrl, FeedbackParams(), LinkLossParams())
-        values = ", ".join(f"{float(v)!r}f" for v in block)
-        (tmp / "bench_block.h").write_text(
-            f"#define BENCH_NZ {ctrl.n_states}u\n#define BENCH_FLOATS {block.size}u\n"
-            f"#define BENCH_CRC 0x{block_crc(block):04X}u\n"
-            f"static const float bench_block[{block.size}] = {{{values}}};\n"
-        )
-        elf = tmp / f"bench{part}.elf"
-        sources = [FIRMWARE / n for n in ("test/bench_avr.c", "protocol.c", "hand_logic.c")]
-        sources.append(FIRMWARE / "onboard.c")
-        if part == 3:  # the firmware's own ISR, its main() renamed away
-            obj = tmp / "main_avr.o"
-            cmd = ["avr-gcc", *FLAGS, *MCU, "-Dmain=firmware_main", "-c", "-o", str(obj)]
-            subprocess.run([*cmd, str(FIRMWARE / "main_avr.c")], check=True, timeout=120)
-            sources.append(obj)
-        cmd = ["avr-gcc", *FLAGS, *MCU, f"-DBENCH_PART={part}", f"-I{tmp}", "-o", str(elf)]
-        subprocess.run([*cmd, *map(str, sources)], check=True, timeout=120)
-        board = Board(elf)
-        data = b""
-        try:
-            for _ in range(400):
-                board.run_until(board.cycle + 160_000)
-                data += board.uart_read()
-                if len(data) >= 3 + 1200 + 1:
-                    break
-        finally:
-            board.close()
-        assert data[:1] == b"\xa5" and data[1203:1204] == b"\x5a", "the bench did not finish"
-        return np.frombuffer(data[3:1203], dtype="<u2")
-
-    return run
+def bench() -> Iterator[Bench]:
+    with Bench() as b:
+        yield b
 
 
-def _fastest_closing_rad_s() -> float:
-    """Free closing at the full 600 N·mm from rest (the hand's model, eqs 33-35): ``b u``,
-    the top speed (the spring only slows it afterwards)."""
-    _A, B, _C, _D = HandModel().state_space()
-    return float(B[0, 0] * 600.0)
+@pytest.mark.parametrize("period_s", [0.001, 0.004])
+def test_the_avr_step_is_the_hosts_emulation_bit_for_bit(bench: Bench, period_s: float) -> None:
+    """The assembly inner loop and the C around it, on the AVR, against FixedPointController:
+    600 steps of pseudo-random operands, every 16th from arbitrary int32 states."""
+    nz, rows = bench.step_results(period_s)
+    fp = fixed_point(discretise_force_controller(hand_design(), period_s))
+    z = [0] * nz
+    for (y, alpha, z_set), row in zip(step_inputs(nz), rows, strict=True):
+        if z_set is not None:
+            z = list(z_set)
+        u, xi = fp.step(z, y, alpha, 600_000)
+        assert [u, xi, *z] == [int(v) for v in row]
+    assert np.max(np.abs(rows[:, 0])) == 600_000  # the inputs reached the torque limit
+    assert np.max(np.abs(rows[:, 2:])) == 2**29  # and the states' saturation
 
 
 def test_cycle_budget(bench: Bench) -> None:
-    edge = bench(3)
-    host_tick = bench(4)
-    onboard_250 = bench(0, 0.004)
-    onboard_1k = bench(0, 0.001)
-    step_only = bench(1, 0.004)
-    ctrl_ticks = onboard_250[onboard_250 > 4000]
-    other_ticks = onboard_250[onboard_250 <= 4000]
-    edge_cycles = int(np.max(edge))
-    edges_per_ms = _fastest_closing_rad_s() * COUNTS_PER_REV / (2 * math.pi) / 1000.0
-    isr_per_ms = edges_per_ms * edge_cycles
-    # STATE (32 B) out and SETPOINT (11 B) in per ms, ~50 cycles per byte's interrupt (the
-    # handlers' listings: 33 and 36 instructions with entry and exit).
-    uart_per_ms = (32 + 11) * 50
-    avg_250 = (float(np.sum(onboard_250)) / len(onboard_250)) + isr_per_ms + uart_per_ms
-    top = f"encoder at {_fastest_closing_rad_s():.1f} rad/s ({edges_per_ms:.0f} edges/ms)"
+    edge = int(np.max(bench.run(PART_EDGE)))
+    host_tick = int(np.max(bench.run(PART_HOST_TICK)))
+    step = int(np.max(bench.run(PART_STEP, 0.001)))
+    tick_1k = bench.run(PART_TICK, 0.001)
+    tick_250 = bench.run(PART_TICK, 0.004)
+    edges_per_ms = fastest_edges_per_ms()
+    encoder = encoder_isr_cycles_per_ms(edges_per_ms)
     rows = {
-        "encoder edge (INT0)": edge_cycles,
-        top: isr_per_ms,
-        "UART (STATE out, SETPOINT in), per ms": uart_per_ms,
-        "host-mode tick": int(np.max(host_tick)),
-        "the Fig. 2 step alone (onboard_imc_step)": int(np.max(step_only)),
-        "onboard 250 Hz: controller tick": int(np.max(ctrl_ticks)),
-        "onboard 250 Hz: other ticks": int(np.max(other_ticks)),
-        "onboard 1 kHz: every tick": int(np.max(onboard_1k)),
-        "onboard 250 Hz + ISRs at the fastest closing, mean per ms": avg_250,
+        "encoder edge (INT0, bench)": edge,
+        f"encoder at the fastest closing ({edges_per_ms:.0f} edges/ms, on the board)": encoder,
+        "host-mode tick": host_tick,
+        "the Fig. 2 step alone (onboard_imc_step)": step,
+        "onboard 1 kHz: worst tick": int(np.max(tick_1k)),
+        "onboard 250 Hz: controller tick": int(np.max(tick_250)),
+        "onboard 250 Hz: other ticks": int(np.min(tick_250)),
     }
     for name, cycles in rows.items():
-        print(f"{name:60s} {cycles:8.0f} cycles  {100 * cycles / TICK_CYCLES:5.1f} %")
-    assert abs(len(ctrl_ticks) - len(onboard_250) / 4) <= 1  # the controller: every 4th tick
-    assert edge_cycles <= 60
-    assert np.max(host_tick) <= 2_000
-    assert np.max(other_ticks) <= 4_000
-    # A controller tick fits in one tick by itself, so a tick is late, never lost; the CPU
-    # keeps up on average even at the fastest closing. The fixed-point step (~6 400 cycles,
-    # was 10 880 in float32) is still far from the issue's 30 % for the worst tick
-    # (firmware/README.md says where the cycles go and what is left to do).
-    assert np.max(ctrl_ticks) < 0.7 * TICK_CYCLES
-    assert np.max(step_only) < 0.45 * TICK_CYCLES
-    assert avg_250 < 0.8 * TICK_CYCLES
-    # At 1 kHz a tick fits by itself but not with the encoder's interrupts at a fast closing.
-    assert np.max(onboard_1k) < 0.7 * TICK_CYCLES
-    assert np.max(onboard_1k) + isr_per_ms + uart_per_ms > TICK_CYCLES
+        print(f"{name:70s} {cycles:8.0f} cycles  {100 * cycles / TICK_CYCLES:5.1f} %")
+    assert abs(int(np.sum(tick_250 > 4000)) - len(tick_250) / 4) <= 1  # every 4th tick steps
+    assert edge <= 40
+    assert encoder == pytest.approx(edges_per_ms * edge, rel=0.1)
+    assert host_tick <= 2_000
+    assert np.max(tick_1k) < 0.55 * TICK_CYCLES
+    # The issue's 30 % for the worst tick is not met (firmware/README.md says where the
+    # cycles go); this is where it stands, so that a regression shows.
+    assert step < 0.3 * TICK_CYCLES
+
+
+def test_onboard_at_1khz_on_the_board_keeps_every_tick() -> None:
+    """The grasp at 1 kHz on the simulated board: no tick late or lost, and the interrupt
+    handlers' cost per byte and per ms measured under the real traffic."""
+    prof = board_profile(ticks_per_step=1, duration_s=0.6)
+    rx = prof.cycles.get("USART_RX", 0) / prof.bytes_in
+    tx = prof.cycles.get("USART_UDRE", 0) / prof.bytes_out
+    uart_per_ms = prof.per_ms("USART_RX") + prof.per_ms("USART_UDRE")
+    print(
+        f"board 1 kHz, {prof.board_ms:.0f} ms: {prof.states} STATE frames, late "
+        f"{prof.late_ticks}, lost {prof.missed_ticks}; UART RX {rx:.1f} cycles/byte, TX "
+        f"{tx:.1f} cycles/byte, {uart_per_ms:.0f} cycles/ms "
+        f"({100 * uart_per_ms / TICK_CYCLES:.1f} %); INT0 {prof.per_ms('INT0'):.0f}/ms; "
+        f"idle {prof.per_ms('main'):.0f}/ms"
+    )
+    assert prof.states >= prof.board_ms - 2
+    assert prof.missed_ticks == 0
+    assert 30 <= rx <= 90 and 30 <= tx <= 90
+    assert uart_per_ms < 0.25 * TICK_CYCLES
