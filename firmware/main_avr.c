@@ -53,12 +53,15 @@ ISR(USART_UDRE_vect) {
 }
 
 static void uart_send(const uint8_t *p, size_t n) {
+    /* the indices read and written once: the UDRE handler only moves tx_tail */
+    uint8_t head = tx_head;
     for (size_t i = 0; i < n; i++) {
-        uint8_t next = (uint8_t)((tx_head + 1U) % TX_SIZE);
+        uint8_t next = (uint8_t)((head + 1U) % TX_SIZE);
         if (next == tx_tail) break; /* full: drop the rest of the frame rather than block */
-        tx_buf[tx_head] = p[i];
-        tx_head = next;
+        tx_buf[head] = p[i];
+        head = next;
     }
+    tx_head = head;
     UCSR0B |= _BV(UDRIE0);
 }
 

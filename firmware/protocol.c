@@ -120,6 +120,11 @@ static int parser_check(proto_parser *p, proto_frame *out) {
 bool proto_parser_feed(proto_parser *p, uint8_t byte, proto_frame *out) {
     if (p->n >= PROTO_MAX_FRAME) parser_shift(p); /* cannot happen: a full buffer decides */
     p->buf[p->n++] = byte;
+    /* Mid-frame behind a good header: nothing to decide yet (the common case, cheaply). */
+    if (p->n > 5u && p->buf[2] <= PROTO_MAX_PAYLOAD && p->n < (uint8_t)(p->buf[2] + 7u) &&
+        p->buf[0] == PROTO_SYNC0 && p->buf[1] == PROTO_SYNC1) {
+        return false;
+    }
     for (;;) {
         int r = parser_check(p, out);
         if (r >= 0) {
@@ -174,7 +179,13 @@ size_t proto_encode_encoder(uint8_t seq, uint32_t timestamp_us, int32_t counts,
 size_t proto_encode_state(uint8_t seq, uint32_t timestamp_us, int32_t counts, int32_t torque_mnmm,
                           uint8_t status, uint8_t faults, uint8_t cmd_seq, float xi_hat_nmm,
                           float alpha_nmm, uint8_t level, uint8_t phase, uint8_t *out) {
-    uint8_t pl[25];
+    /* the payload written in place (no copy): STATE goes out every tick in onboard mode */
+    uint8_t *pl = out + 5;
+    out[0] = PROTO_SYNC0;
+    out[1] = PROTO_SYNC1;
+    out[2] = 25u;
+    out[3] = PROTO_STATE;
+    out[4] = seq;
     proto_put_u32(pl, timestamp_us);
     proto_put_u32(pl + 4, (uint32_t)counts);
     proto_put_u32(pl + 8, (uint32_t)torque_mnmm);
@@ -185,7 +196,8 @@ size_t proto_encode_state(uint8_t seq, uint32_t timestamp_us, int32_t counts, in
     proto_put_f32(pl + 19, alpha_nmm);
     pl[23] = level;
     pl[24] = phase;
-    return proto_encode(PROTO_STATE, seq, pl, sizeof pl, out);
+    proto_put_u16(out + 30, proto_crc16(out + 2, 28u, 0xFFFFu));
+    return 32u;
 }
 
 size_t proto_encode_ack(uint8_t seq, uint8_t acked_type, uint8_t acked_seq, uint8_t result,
