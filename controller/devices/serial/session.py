@@ -114,7 +114,9 @@ class SerialHandSettings:
         Onboard: what the hand does when the set points stop.
     onboard_period_s : float
         Onboard: the period of the default controller (``myohand design``'s paper design
-        until ``set_controller``), a whole number of the hand's 1 ms ticks (4 ms: 250 Hz).
+        until ``set_controller``), a whole number of the hand's 1 ms ticks (1 ms: the
+        controller steps every tick, as the console's own loop; firmware/README.md has the
+        cycle budget).
     """
 
     baudrate: int = 1_000_000
@@ -131,7 +133,7 @@ class SerialHandSettings:
     mode: str = "host"
     feedback: FeedbackParams = field(default_factory=FeedbackParams)
     link_loss: LinkLossParams = field(default_factory=LinkLossParams)
-    onboard_period_s: float = 0.004
+    onboard_period_s: float = 0.001
 
     def __post_init__(self) -> None:
         if self.mode not in ("host", "onboard"):

@@ -58,7 +58,7 @@ from firmware.sim import SimulatedBoard
 from firmware.sim.board import DEFAULT_ELF, FIRMWARE_DIR
 
 STEP_NMM = 150.0  # the grasp's largest set point (E = 1: alpha = -150 N·mm)
-TICKS_PER_STEP = 4  # the host's default onboard controller period (1 kHz)
+TICKS_PER_STEP = 1  # the host's default onboard controller period: every 1 ms tick
 LINK = LinkLossParams(hold_s=0.2, ramp_nmm_per_s=400.0, release_nmm=50.0)
 
 
@@ -121,14 +121,14 @@ class Lockstep:
                     return reply.result
         return None
 
-    def open(self, *, onboard: bool) -> float:
+    def open(self, *, onboard: bool, ticks_per_step: int = TICKS_PER_STEP) -> float:
         """Handshake (and the onboard block and mode); returns the encoder's counts/rad."""
         self.slices(40)  # the firmware boots
         self.send(Hello(1))
         (hello,) = [m for m in self.slices(8) if isinstance(m, HelloReply)]
         assert self.request(Config(1000, 100, 600_000)) == AckResult.OK
         if onboard:
-            ctrl = discretise_force_controller(hand_design(), TICKS_PER_STEP * 1e-3)
+            ctrl = discretise_force_controller(hand_design(), ticks_per_step * 1e-3)
             block = onboard_block(ctrl, FeedbackParams(), LINK)
             for msg in block_frames(block):
                 assert self.request(msg) == AckResult.OK
@@ -161,9 +161,11 @@ def reference(scenario: Scenario) -> SimResult:
     return simulate(scenario)
 
 
-def _run_grasp(host: Lockstep, ref: SimResult, *, onboard: bool) -> dict[str, NDArray[np.float64]]:
+def _run_grasp(
+    host: Lockstep, ref: SimResult, *, onboard: bool, ticks_per_step: int = TICKS_PER_STEP
+) -> dict[str, NDArray[np.float64]]:
     """The scenario's set points, one per 1 ms of board time; xi_hat and the true grip."""
-    counts_per_rad = host.open(onboard=onboard)
+    counts_per_rad = host.open(onboard=onboard, ticks_per_step=ticks_per_step)
     alpha = ref.columns["alpha_nmm"]
     n = len(alpha)
     xi_hat, grip = np.full(n, math.nan), np.full(n, math.nan)
@@ -201,19 +203,25 @@ def _settled(ref: SimResult, run: dict[str, NDArray[np.float64]]) -> list[tuple[
     return out
 
 
-@pytest.mark.parametrize("onboard", [False, True], ids=["host-mode", "onboard"])
+@pytest.mark.parametrize(
+    "ticks_per_step", [0, 1, 4], ids=["host-mode", "onboard-1kHz", "onboard-250Hz"]
+)
 def test_board_grasp_settles_as_the_python_simulator(
-    lockstep: Lockstep, reference: SimResult, onboard: bool
+    lockstep: Lockstep, reference: SimResult, ticks_per_step: int
 ) -> None:
-    run = _run_grasp(lockstep, reference, onboard=onboard)
+    """ticks_per_step 0: host mode (the host runs the controller at 1 kHz, TORQUE frames);
+    1: onboard at 1 kHz (the default); 4: onboard at 250 Hz (discretised at 4 ms)."""
+    onboard = ticks_per_step > 0
+    run = _run_grasp(lockstep, reference, onboard=onboard, ticks_per_step=max(ticks_per_step, 1))
     settled = _settled(reference, run)
     # The whole trace too (printed with -s; firmware/README.md): transients included.
     ok = ~np.isnan(run["xi_hat_nmm"])
     whole_xi = float(np.max(np.abs(run["xi_hat_nmm"][ok] - reference.columns["xi_hat_nmm"][ok])))
     whole_grip = float(np.max(np.abs(run["grip_nmm"] - reference.columns["xi_true_nmm"])))
+    err = [(round(rx - sx, 3), round(rg - sg, 3)) for sx, rx, sg, rg in settled]
     print(
-        f"{'onboard' if onboard else 'host'}: settled {settled}; whole trace |dxi_hat| "
-        f"{whole_xi:.2f}, |dgrip| {whole_grip:.2f} N.mm"
+        f"{'host' if not onboard else f'onboard/{ticks_per_step}'}: settled (dxi_hat, dgrip) "
+        f"{err} N.mm; whole trace |dxi_hat| {whole_xi:.2f}, |dgrip| {whole_grip:.2f} N.mm"
     )
     assert len(settled) == 2
     for sim_xi, run_xi, sim_grip, run_grip in settled:
@@ -225,6 +233,16 @@ def test_board_grasp_settles_as_the_python_simulator(
         assert len(states) > 0.99 * len(reference.columns["t_s"])  # no tick lost
         assert all(f.status & StatusFlags.ONBOARD and not f.faults for f in states)
         assert lockstep.board.stats()["resets"] == 0
+        # no tick lost or merged: the STATE frames' own timestamps (the firmware's clock when
+        # it served the tick) 1 ms apart, a tick served late by at most a fraction of one
+        gaps = np.diff([f.timestamp_us for f in states])
+        print(f"  tick spacing {gaps.min()}..{gaps.max()} us, {np.sum(gaps > 1100)} late > 0.1 ms")
+        assert np.all((gaps > 500) & (gaps < 1500)), np.unique(gaps)
+    if ticks_per_step == 1:
+        # At the console's own rate the onboard controller is the simulator's, discretised
+        # the same way: its transients follow the simulator's within a few N.mm
+        # (fixed point, the encoder's counts, the pins' PWM; measured ~11 and ~9).
+        assert whole_xi < 0.15 * STEP_NMM and whole_grip < 0.15 * STEP_NMM
 
 
 def test_onboard_link_loss_holds_ramps_then_stops_the_motor(
