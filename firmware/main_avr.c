@@ -19,6 +19,7 @@
 #include <avr/io.h>
 #include <avr/wdt.h>
 #include <util/atomic.h>
+#include <string.h>
 
 #include "hand_logic.h"
 #include "protocol.h"
@@ -31,37 +32,95 @@
 /* ---- UART: interrupt-driven ring buffers ------------------------------------------------ */
 #define RX_SIZE 128U
 #define TX_SIZE 128U
+/* the rings wrap by masking: their sizes are powers of two */
+typedef char ring_sizes_are_powers_of_two[((RX_SIZE & (RX_SIZE - 1U)) | (TX_SIZE & (TX_SIZE - 1U))) == 0U ? 1 : -1];
 static volatile uint8_t rx_buf[RX_SIZE], tx_buf[TX_SIZE];
 static volatile uint8_t rx_head, rx_tail, tx_head, tx_tail;
 
-ISR(USART_RX_vect) {
-    uint8_t b = UDR0;
-    uint8_t next = (uint8_t)((rx_head + 1U) % RX_SIZE);
-    if (next != rx_tail) { /* on overflow the byte is lost; the host's CRC catches it */
-        rx_buf[rx_head] = b;
-        rx_head = next;
-    }
+/* The UART's handlers in assembly (a byte in or out every 10 us at 1 Mbaud, 43 bytes a ms in
+ * onboard mode): avr-gcc's saved r0, r1 and cleared r1 for nothing; these save only what they
+ * use (r24, r25, r30, r31 and SREG). Same rings as before: the receiver drops a byte when its
+ * ring is full (the host's CRC catches it); the transmitter stops its interrupt when empty. */
+ISR(USART_RX_vect, ISR_NAKED) {
+    __asm__ __volatile__(
+        "push r24\n\t"
+        "in r24, __SREG__\n\t"
+        "push r24\n\t"
+        "push r25\n\t"
+        "push r30\n\t"
+        "push r31\n\t"
+        "lds r25, %[udr]\n\t"
+        "lds r30, rx_head\n\t"
+        "mov r24, r30\n\t"
+        "subi r24, 0xFF\n\t" /* head + 1 */
+        "andi r24, %[mask]\n\t"
+        "lds r31, rx_tail\n\t"
+        "cp r24, r31\n\t"
+        "breq 1f\n\t"
+        "ldi r31, 0\n\t"
+        "subi r30, lo8(-(rx_buf))\n\t"
+        "sbci r31, hi8(-(rx_buf))\n\t"
+        "st Z, r25\n\t"
+        "sts rx_head, r24\n"
+        "1:\n\t"
+        "pop r31\n\t"
+        "pop r30\n\t"
+        "pop r25\n\t"
+        "pop r24\n\t"
+        "out __SREG__, r24\n\t"
+        "pop r24\n\t"
+        "reti\n\t" ::[udr] "n"(_SFR_MEM_ADDR(UDR0)),
+        [mask] "n"(RX_SIZE - 1U));
 }
 
-ISR(USART_UDRE_vect) {
-    if (tx_head == tx_tail) {
-        UCSR0B &= (uint8_t)~_BV(UDRIE0);
-        return;
-    }
-    UDR0 = tx_buf[tx_tail];
-    tx_tail = (uint8_t)((tx_tail + 1U) % TX_SIZE);
+ISR(USART_UDRE_vect, ISR_NAKED) {
+    __asm__ __volatile__(
+        "push r24\n\t"
+        "in r24, __SREG__\n\t"
+        "push r24\n\t"
+        "push r30\n\t"
+        "push r31\n\t"
+        "lds r30, tx_tail\n\t"
+        "lds r24, tx_head\n\t"
+        "cp r24, r30\n\t"
+        "brne 1f\n\t"
+        "lds r24, %[ucsrb]\n\t" /* empty: UDRIE0 off */
+        "andi r24, %[noudrie]\n\t"
+        "sts %[ucsrb], r24\n\t"
+        "rjmp 2f\n"
+        "1:\n\t"
+        "mov r24, r30\n\t"
+        "subi r24, 0xFF\n\t" /* tail + 1 */
+        "andi r24, %[mask]\n\t"
+        "sts tx_tail, r24\n\t"
+        "ldi r31, 0\n\t"
+        "subi r30, lo8(-(tx_buf))\n\t"
+        "sbci r31, hi8(-(tx_buf))\n\t"
+        "ld r24, Z\n\t"
+        "sts %[udr], r24\n"
+        "2:\n\t"
+        "pop r31\n\t"
+        "pop r30\n\t"
+        "pop r24\n\t"
+        "out __SREG__, r24\n\t"
+        "pop r24\n\t"
+        "reti\n\t" ::[udr] "n"(_SFR_MEM_ADDR(UDR0)),
+        [ucsrb] "n"(_SFR_MEM_ADDR(UCSR0B)), [noudrie] "n"(0xFF & ~_BV(UDRIE0)),
+        [mask] "n"(TX_SIZE - 1U));
 }
 
 static void uart_send(const uint8_t *p, size_t n) {
-    /* the indices read and written once: the UDRE handler only moves tx_tail */
+    /* Whole frames or nothing past the free space, copied in at most two runs (a STATE frame
+     * every tick: byte by byte through the volatile ring this took ~24 cycles a byte). The
+     * UDRE handler only moves tx_tail; tx_head is published after the bytes are in. */
     uint8_t head = tx_head;
-    for (size_t i = 0; i < n; i++) {
-        uint8_t next = (uint8_t)((head + 1U) % TX_SIZE);
-        if (next == tx_tail) break; /* full: drop the rest of the frame rather than block */
-        tx_buf[head] = p[i];
-        head = next;
-    }
-    tx_head = head;
+    uint8_t room = (uint8_t)((tx_tail - head - 1U) & (TX_SIZE - 1U));
+    if (n > room) n = room; /* full: drop the rest of the frame rather than block */
+    uint8_t first = (uint8_t)(TX_SIZE - head);
+    if (first > n) first = (uint8_t)n;
+    memcpy((uint8_t *)&tx_buf[head], p, first);
+    memcpy((uint8_t *)tx_buf, p + first, n - first);
+    tx_head = (uint8_t)((head + n) & (TX_SIZE - 1U));
     UCSR0B |= _BV(UDRIE0);
 }
 
@@ -259,7 +318,7 @@ int main(void) {
         wdt_reset();
         int c;
         while ((c = uart_getc()) >= 0) {
-            if (proto_parser_feed(&parser, (uint8_t)c, &frame)) {
+            if (proto_parser_push(&parser, (uint8_t)c, &frame)) {
                 size_t n = hand_on_frame(&hand, &frame, micros(), read_faults(), out);
                 if (!hand.enabled) drive_motor(0); /* an e-stop acts now, not at the next tick */
                 if (n) uart_send(out, n);

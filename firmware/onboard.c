@@ -223,32 +223,8 @@ static inline __attribute__((always_inline)) int32_t sat_add(int32_t a, int32_t 
 }
 
 #if defined(__AVR_HAVE_MUL__)
-/* 16 x 16 -> 32 on the AVR's hardware multiplier (Atmel AVR201's muls16x16_32 and its
- * unsigned x signed variant): avr-gcc -Os calls the 32 x 32 __mulsi3 for these instead. */
-static inline __attribute__((always_inline)) int32_t mul_ss(int16_t a, int16_t b) {
-    int32_t r;
-    uint8_t zero;
-    __asm__("clr   %[z]\n\t"
-            "muls  %B[a], %B[b]\n\t"
-            "movw  %C[r], r0\n\t"
-            "mul   %A[a], %A[b]\n\t"
-            "movw  %A[r], r0\n\t"
-            "mulsu %B[a], %A[b]\n\t"
-            "sbc   %D[r], %[z]\n\t"
-            "add   %B[r], r0\n\t"
-            "adc   %C[r], r1\n\t"
-            "adc   %D[r], %[z]\n\t"
-            "mulsu %B[b], %A[a]\n\t"
-            "sbc   %D[r], %[z]\n\t"
-            "add   %B[r], r0\n\t"
-            "adc   %C[r], r1\n\t"
-            "adc   %D[r], %[z]\n\t"
-            "clr   __zero_reg__"
-            : [r] "=&r"(r), [z] "=&r"(zero)
-            : [a] "a"(a), [b] "a"(b));
-    return r;
-}
-
+/* unsigned 16 x signed 16 -> 32 on the AVR's hardware multiplier (after Atmel AVR201's
+ * muls16x16_32): avr-gcc calls the 32 x 32 __mulsi3 for it instead. */
 static inline __attribute__((always_inline)) int32_t mul_us(uint16_t a, int16_t b) {
     int32_t r;
     uint8_t zero;
@@ -272,7 +248,6 @@ static inline __attribute__((always_inline)) int32_t mul_us(uint16_t a, int16_t 
     return r;
 }
 #else
-static inline int32_t mul_ss(int16_t a, int16_t b) { return (int32_t)a * b; }
 static inline int32_t mul_us(uint16_t a, int16_t b) { return (int32_t)a * b; }
 #endif
 
@@ -289,17 +264,12 @@ static int32_t mul_q16(int32_t a, int32_t q) {
     return (int32_t)r;
 }
 
-/* floor(a m / 2^16), exact, from two 16 x 16 -> 32 multiplies: a m = ah m 2^16 + al m. */
-static inline __attribute__((always_inline)) int32_t mul_hi(int32_t a, int16_t m) {
-    return mul_ss((int16_t)(a >> 16), m) + (mul_us((uint16_t)a, m) >> 16);
-}
-
 /* Rows of a design, Horner-fashion over each row's terms by falling exponent e_1 >= e_2 >= ..:
  *   acc = 0; for each term k: acc = floor(acc / 2^(e_(k-1) - e_k)) + floor(v_j m_k / 2^16)
  * in 40 bits or more (a term is below 2^30 in magnitude and a row has at most nz + 3 of
- * them: no overflow), then acc saturated at +-INT32_MAX and shifted by the row's post (left,
- * saturating, if > 0; right, floor, if < 0). Each bit of shift is done once per row, not once
- * per term (the AVR shifts a 32-bit value one bit at a time).
+ * them: no overflow), then shifted by the row's post: right (floor) then saturated at
+ * +-INT32_MAX if post < 0, saturated then left (saturating) if post > 0. Each bit of shift is
+ * done once per row, not once per term (the AVR shifts a 32-bit value one bit at a time).
  *
  * rows: out[i] = row r0 + i for i < n (their terms start at op[at]). */
 #if defined(__AVR_HAVE_MUL__)

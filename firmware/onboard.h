@@ -11,16 +11,17 @@
  *
  *   operands  v = [z_0 .. z_nz-1, y, alpha, v_a], int32: z_i in the host's per-state scale,
  *             y in rad * y_per_rad (a power of two), alpha and v_a in mN.mm
- *   a row     r = (sum_j floor(v_j * m_j / 2^(16 + e_j))) shifted by the row's shift s
- *             (left, saturating, for s > 0; arithmetic right for s < 0); m_j int16, e_j 0..15:
- *             each coefficient m_j 2^-e_j keeps its own 15-bit mantissa
+ *   a row     its terms m_k 2^-e_k (m_k int16, e_k 0..15) largest exponent first, summed
+ *             Horner-fashion in 40 bits: acc = floor(acc / 2^(e_(k-1) - e_k)) +
+ *             floor(v_j m_k / 2^16); then shifted by post = s - e_last (right, floor, then
+ *             saturated; or saturated, then left, saturating); s the row's shift
  *   rows      xi_hat (mN.mm), v_cmd (mN.mm), F x (mN.mm), then dz_i: z_i+ = sat(z_i + dz_i)
  *             (delta form: Ad - I, so a pole near 1 keeps its precision)
  *   torque    u = clamp(F x + v_cmd, +-limit) in mN.mm, v_a = u - F x
  *
  * A state saturates at +-ONBOARD_Z_MAX, y at +-ONBOARD_V_MAX, alpha at +-ONBOARD_ALPHA_MAX;
- * every sum saturates at +-INT32_MAX (never wraps: an overflowing row is pinned at its
- * bound), and the torque is clamped after the sum: whatever the state, |u| <= limit.
+ * every row and sum saturates at +-INT32_MAX (never wraps: an overflowing row is pinned at
+ * its bound), and the torque is clamped after the sum: whatever the state, |u| <= limit.
  *
  * The block, float32 words as sent (every matrix entry an exact m 2^-e, shifts integers):
  *   y_per_rad | S (nz+3 rows x nz+3, row-major: xi, v_cmd, F x, dz_0 ..) |
@@ -34,7 +35,8 @@
  * next tick.
  *
  * ticks_per_step (1..10): the controller steps every that many 1 kHz ticks of the clock
- * (the block is discretised at that period; the torque is held in between). 1 by default.
+ * (the block is discretised at that period; the torque is held in between). The host's
+ * default is 1: the controller steps every tick.
  *
  * Link loss: SETPOINT frames stop for watchdog_ms -> HOLD the last alpha for hold_s, then
  * RAMP alpha to +release_nmm at ramp_nmm_per_s, then OFF (the caller disables the driver).

@@ -84,6 +84,19 @@ void proto_parser_init(proto_parser *p);
  * frame completes per byte. */
 bool proto_parser_feed(proto_parser *p, uint8_t byte, proto_frame *out);
 
+/* proto_parser_feed with its commonest case inline: a byte in the middle of a frame behind a
+ * good header only needs storing (the call itself cost ~60 cycles a byte on the AVR). */
+static inline bool proto_parser_push(proto_parser *p, uint8_t byte, proto_frame *out) {
+    uint8_t n = p->n;
+    if (n > 5u && p->buf[2] <= PROTO_MAX_PAYLOAD && (uint8_t)(n + 1u) < (uint8_t)(p->buf[2] + 7u) &&
+        p->buf[0] == PROTO_SYNC0 && p->buf[1] == PROTO_SYNC1) {
+        p->buf[n] = byte;
+        p->n = (uint8_t)(n + 1u);
+        return false;
+    }
+    return proto_parser_feed(p, byte, out);
+}
+
 /* Frame a payload into out (PROTO_MAX_FRAME bytes); returns the frame length, 0 if too long. */
 size_t proto_encode(uint8_t type, uint8_t seq, const uint8_t *payload, uint8_t len, uint8_t *out);
 

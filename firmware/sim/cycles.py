@@ -17,6 +17,7 @@ Needs gcc-avr, avr-libc, simavr and the shim (``make firmware``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import shutil
 import subprocess
@@ -193,6 +194,9 @@ class BoardProfile:
     tick_dt_us: NDArray[np.int64]
     """Spacing of consecutive STATE frames' timestamps (one per tick when on time)."""
     states: int
+    bad_frames: int
+    """Frames the host's parser refused (CRC, length) or bytes it dropped: a STATE frame the
+    firmware cut short (its TX ring full) would show here, not as a lost tick."""
     bytes_in: int
     bytes_out: int
     trace: dict[str, NDArray[np.float64]] = field(default_factory=dict)
@@ -207,13 +211,19 @@ class BoardProfile:
 
     @property
     def missed_ticks(self) -> int:
-        """Ticks never served (a spacing of ~2 ms or more counts the ticks it swallowed)."""
-        return int(np.sum(np.maximum(np.round(self.tick_dt_us / 1000.0) - 1, 0)))
+        """Ticks never served: the milliseconds the STATE frames span, less the frames (a tick
+        the main loop could not serve before the next one fired merged into it)."""
+        span_ms = float(np.sum(self.tick_dt_us)) / 1000.0
+        return max(0, round(span_ms) + 1 - self.states) if self.states else 0
 
 
-def board_profile(ticks_per_step: int = 1, duration_s: float = 1.0) -> BoardProfile:
+def board_profile(
+    ticks_per_step: int = 1, duration_s: float = 1.0, *, free_closing: bool = False
+) -> BoardProfile:
     """The paper grasp (E = 0.6 then 1.0) in onboard mode on the simulated board, lockstep,
-    its cycles profiled from the first set point on."""
+    its cycles profiled from the first set point on. ``free_closing``: nothing between the
+    fingers and a set point far beyond the torque limit, so the hand closes at full torque
+    (the encoder's fastest edge rate) until its stop."""
     from controller.core.feedback import FeedbackParams
     from controller.core.imc import discretise_force_controller
     from controller.design.imc import hand_design
@@ -236,6 +246,7 @@ def board_profile(ticks_per_step: int = 1, duration_s: float = 1.0) -> BoardProf
         Setpoint,
         State,
     )
+    from controller.plant import ContactParams
     from controller.sim.presets import preset
     from controller.sim.simulate import simulate
     from firmware.sim.board import DEFAULT_ELF, SimulatedBoard
@@ -246,7 +257,10 @@ def board_profile(ticks_per_step: int = 1, duration_s: float = 1.0) -> BoardProf
     emg = sc.emg.model_copy(update={"steps": [[0.0, 0.6], [duration_s / 2, 1.0]]})
     sc = sc.model_copy(update={"duration_s": duration_s, "emg": emg})
     ref = simulate(sc)
-    sim = SimulatedBoard(DEFAULT_ELF, sc.plant_params(), seed=sc.seed)
+    params = sc.plant_params()
+    if free_closing:
+        params = dataclasses.replace(params, contact=ContactParams(kind="none"))
+    sim = SimulatedBoard(DEFAULT_ELF, params, seed=sc.seed)
     host = LockstepHost(sim)
     try:
 
@@ -276,12 +290,14 @@ def board_profile(ticks_per_step: int = 1, duration_s: float = 1.0) -> BoardProf
         sim.board.profile(True)
         start = sim.board.cycle
         alpha = ref.columns["alpha_nmm"]
+        if free_closing:
+            alpha = np.full(len(alpha), -1500.0)
         grip = np.zeros(len(alpha))
         sent = 0
         for k, a in enumerate(alpha):
-            msg = Setpoint(float(a))
-            host.send(msg)
-            sent += len(msg.encode(0))
+            setpoint = Setpoint(float(a))
+            host.send(setpoint)
+            sent += len(setpoint.encode(0))
             host.run(1e-3)
             grip[k] = -sim.grip_nmm
         board_ms = (sim.board.cycle - start) / (TICK_CYCLES)
@@ -302,6 +318,9 @@ def board_profile(ticks_per_step: int = 1, duration_s: float = 1.0) -> BoardProf
             cycles=cycles,
             tick_dt_us=np.diff(ts),
             states=len(states),
+            bad_frames=host.parser.crc_errors
+            + host.parser.length_errors
+            + host.parser.dropped_bytes,
             bytes_in=sent,
             bytes_out=sum(len(s.encode(0)) for s in states),
             trace=trace,

@@ -14,11 +14,14 @@ tick, ``firmware/README.md``). Every number comes from here, computed once per d
   ``m 2**-e`` (``m`` int16, ``e`` 0..15) times the row's power-of-two shift;
 - the bumpless restart (``T``, ``P``) in the same arithmetic.
 
+Each row is evaluated Horner-fashion over its terms by falling exponent in a 40-bit sum
+(``docs/serial-protocol.md``, "The controller block"), so the AVR shifts once per row.
 :class:`FixedPointController` is that arithmetic, exactly (the firmware's results are
-bit-identical; ``tests/devices/serial/test_onboard.py``). :func:`onboard_block` refuses a
+bit-identical: the C on the host, ``tests/devices/serial/test_onboard.py``, and the AVR's
+assembly in simavr, ``test_onboard_cycles.py``). :func:`onboard_block` refuses a
 design the console's stability check rejects, a quantised realisation that is unstable
 (the eigenvalues of the quantised ``I + dz`` matrix). Overflow is handled on the hand: every
-sum saturates (never wraps), states, ``y`` and ``alpha`` saturate at fixed bounds, and the
+row saturates (never wraps), states, ``y`` and ``alpha`` saturate at fixed bounds, and the
 torque is clamped after the sum, so no state, however wrong, drives beyond the limit.
 """
 

@@ -254,6 +254,7 @@ def test_c_step_follows_the_python_step_on_the_same_inputs(
     # Fixed point: each coefficient keeps a 15-bit mantissa (3e-5 relative) and the step's
     # terms reach ~2000 N·mm (D_Q y), so ~0.07 N·mm of torque and ~0.02 N·mm of xi_hat
     # (measured 0.067 and 0.021) is the arithmetic; 1e-3 of the step is the bar.
+    print(f"C step vs float64 step: |du| <= {err_u:.4f}, |dxi_hat| <= {err_xi:.4f} N.mm")
     assert err_u < 1e-3 * STEP_NMM, err_u
     assert err_xi < 1e-3 * STEP_NMM, err_xi
     assert np.max(np.abs(cols["xi_hat_nmm"])) > 100.0  # the grasp did squeeze

@@ -104,3 +104,13 @@ def test_onboard_at_1khz_on_the_board_keeps_every_tick() -> None:
     assert prof.missed_ticks == 0
     assert 30 <= rx <= 90 and 30 <= tx <= 90
     assert uart_per_ms < 0.25 * TICK_CYCLES
+    # The worst case: a free closing at the full torque (the encoder's fastest edge rate).
+    # The tick, the frame handling and the interrupts then take about the whole millisecond:
+    # ticks are served late, but none may be lost.
+    free = board_profile(ticks_per_step=1, duration_s=0.3, free_closing=True)
+    print(
+        f"free closing at 600 N.mm: INT0 up to {fastest_edges_per_ms():.0f} edges/ms, late "
+        f"{free.late_ticks}, lost {free.missed_ticks}, spacing {free.tick_dt_us.max()} us max"
+    )
+    assert free.missed_ticks == 0
+    assert np.all(free.tick_dt_us < 1600)
