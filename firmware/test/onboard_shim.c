@@ -13,3 +13,4 @@ unsigned onboard_shim_nz(const onboard_state *s) { return s->live.nz; }
 unsigned onboard_shim_saturated(const onboard_state *s) { return s->saturated; }
 long onboard_shim_z(const onboard_state *s, unsigned i) { return (long)s->z[i]; }
 void onboard_shim_set_z(onboard_state *s, unsigned i, long v) { s->z[i] = (int32_t)v; }
+long onboard_shim_xi_mnmm(const onboard_state *s) { return (long)s->xi_mnmm; }

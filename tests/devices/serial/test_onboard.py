@@ -58,11 +58,11 @@ STEP_NMM = 150.0  # the paper grasp's largest set-point step (E = 1: alpha = -15
 class Onboard:
     """One onboard_state in a Python-owned buffer."""
 
-    def __init__(self, lib: ctypes.CDLL) -> None:
+    def __init__(self, lib: ctypes.CDLL, rad_per_count: float = RAD_PER_COUNT) -> None:
         self.lib = lib
         self.buf = ctypes.create_string_buffer(lib.onboard_shim_size())
         self.now_us = 0
-        lib.onboard_init(self.buf, 1000, RAD_PER_COUNT)
+        lib.onboard_init(self.buf, 1000, rad_per_count)
 
     def load(self, block: NDArray[np.float32], nz: int, *, crc: int | None = None) -> bool:
         data = np.ascontiguousarray(block, dtype="<f4")
@@ -129,6 +129,8 @@ def lib(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ctypes.CDLL]:
     for name in ("xi_hat", "alpha"):
         getattr(cdll, f"onboard_shim_{name}").argtypes = [p]
         getattr(cdll, f"onboard_shim_{name}").restype = f
+    cdll.onboard_shim_xi_mnmm.argtypes = [p]
+    cdll.onboard_shim_xi_mnmm.restype = ctypes.c_long
     cdll.onboard_shim_z.argtypes = [p, ctypes.c_uint]
     cdll.onboard_shim_z.restype = ctypes.c_long
     cdll.onboard_shim_set_z.argtypes = [p, ctypes.c_uint, ctypes.c_long]
@@ -258,6 +260,38 @@ def test_c_step_follows_the_python_step_on_the_same_inputs(
     assert err_u < 1e-3 * STEP_NMM, err_u
     assert err_xi < 1e-3 * STEP_NMM, err_xi
     assert np.max(np.abs(cols["xi_hat_nmm"])) > 100.0  # the grasp did squeeze
+
+
+def test_y_from_the_hands_encoder_count_in_integers(
+    lib: ctypes.CDLL, ctrl: DiscreteForceController
+) -> None:
+    """The hand's own encoder (2 pi / 32768 rad a count, y_per_count = 25 735.9...): y is
+    round(counts q / 2^16) with q = y_per_count rounded to 2^-16 (four 16 x 16 products on
+    the hand, no float), saturated beyond the count that reaches 2^30; the whole step then is
+    the host's emulation's, bit for bit, whatever the count's sign or size."""
+    rad_per_count = 2.0 * np.pi / 32768
+    board = Onboard(lib, rad_per_count)
+    assert board.load(onboard_block(ctrl, FEEDBACK, LINK), ctrl.n_states)
+    lib.onboard_start(board.buf)
+    lib.onboard_setpoint(board.buf, -120.0)
+    y_per_count = np.float32(2.0**27) * np.float32(rad_per_count)  # as the hand's float32
+    q = round(float(y_per_count) * 65536.0)
+    c_max = int(np.float32(2.0**30) / y_per_count)
+    fp, z = fixed_point(ctrl), [0] * ctrl.n_states
+    rng = np.random.default_rng(7)
+    counts_seq = [0, *rng.integers(-60_000, 60_000, 300), c_max, c_max + 1, -c_max - 1]
+    for counts in (int(c) for c in counts_seq):
+        board.now_us += 1000
+        u = lib.onboard_step(board.buf, board.now_us, counts, 600_000, 5)
+        # (the first step, at counts 0, starts from the zero state: onboard_start)
+        if abs(counts) <= c_max:
+            y = (counts * q + 2**15) >> 16
+        else:
+            y = 2**30 if counts > 0 else -(2**30)
+        u_fp, xi_fp = fp.step(z, y, -120_000, 600_000)
+        assert (u, lib.onboard_shim_xi_mnmm(board.buf)) == (u_fp, xi_fp), counts
+        assert [lib.onboard_shim_z(board.buf, i) for i in range(ctrl.n_states)] == z
+    assert lib.onboard_shim_saturated(board.buf) == 1  # the last count was beyond the bound
 
 
 def test_c_controller_closes_the_loop_like_the_python_simulator(
