@@ -1,4 +1,9 @@
-/* The onboard Fig. 2 force controller (see onboard.h and docs/serial-protocol.md). */
+/* The onboard Fig. 2 force controller in fixed point (see onboard.h and
+ * docs/serial-protocol.md, "Onboard mode"). */
+/* The controller step is the hot path of the onboard tick: -O2 here (inlined rows, no
+ * register spills to the stack), -Os elsewhere. */
+#pragma GCC optimize("O2")
+
 #include "onboard.h"
 
 #include <math.h>
@@ -7,209 +12,474 @@
 #include "protocol.h"
 
 /* Offsets of the parts of a block of size nz. */
-#define O_BD(nz) ((nz) * (nz))
-#define O_CD(nz) (O_BD(nz) + 3u * (nz))
-#define O_DD(nz) (O_CD(nz) + 2u * (nz))
-#define O_F(nz) (O_DD(nz) + 6u)
-#define O_CI(nz) (O_F(nz) + 1u)
-#define O_T(nz) (O_CI(nz) + 1u)
-#define O_P(nz) (O_T(nz) + 3u * (nz))
-#define O_TAIL(nz) (O_P(nz) + 8u)
+#define O_S 1u
+#define O_P(nz) (O_S + ((nz) + 3u) * ((nz) + 3u))
+#define O_T(nz) (O_P(nz) + 8u)
+#define O_SHIFT(nz) (O_T(nz) + 3u * (nz))
+#define O_TAIL(nz) (O_SHIFT(nz) + ONBOARD_ROWS(nz))
+
+/* Rows of the compiled program. */
+#define R_XI 0u
+#define R_VCMD 1u
+#define R_FX 2u
+#define R_DZ 3u
+#define R_P(nz) (3u + (nz))
+#define R_T(nz) (5u + (nz))
 
 enum { TAIL_FULL_SCALE = 0, TAIL_N_STEPS, TAIL_HYST, TAIL_RELEASE, TAIL_RAMP, TAIL_HOLD, TAIL_TICKS };
 
-static float tail(const onboard_block *b, uint8_t nz, uint8_t i) { return b->blk[O_TAIL(nz) + i]; }
+#define SHIFT_MIN (-31)
+#define SHIFT_MAX 15
 
-void onboard_init(onboard_state *s) { memset(s, 0, sizeof *s); }
+void onboard_init(onboard_state *s, uint32_t tick_us, float rad_per_count) {
+    memset(s, 0, sizeof *s);
+    s->tick_us = tick_us ? tick_us : 1000u;
+    s->rad_per_count = rad_per_count;
+}
 
 bool onboard_stage(onboard_state *s, uint8_t off, const uint8_t *bytes, uint8_t n) {
-    s->swap_pending = 0;
     if ((uint16_t)off + n > ONBOARD_BLOCK_MAX) return false;
     memcpy(&s->staged.blk[off], bytes, (size_t)n * sizeof(float));
     return true;
 }
 
-bool onboard_commit(onboard_state *s, uint8_t nz, uint16_t crc) {
-    s->swap_pending = 0;
-    if (nz < 1 || nz > ONBOARD_NZ_MAX) return false;
-    onboard_block *d = &s->staged;
-    uint16_t n = ONBOARD_BLOCK_FLOATS(nz);
-    if (proto_crc16((const uint8_t *)d->blk, (size_t)n * sizeof(float), 0xFFFFu) != crc) {
+/* k == m 2^-e exactly with |m| <= 32767 and 0 <= e <= 15 (k != 0)? */
+static bool decompose(float k, int16_t *m, uint8_t *e) {
+    uint32_t bits;
+    memcpy(&bits, &k, sizeof bits);
+    int16_t ex = (int16_t)((bits >> 23) & 0xFFu);
+    if (ex == 0 || ex == 0xFF) return false; /* zero is skipped by the caller; no subnormals */
+    uint32_t mant = (bits & 0x7FFFFFUL) | 0x800000UL;
+    int16_t p = (int16_t)(ex - 150); /* |k| = mant 2^p */
+    while (!(mant & 1u)) {
+        mant >>= 1;
+        p++;
+    }
+    if (p >= 0) {
+        if (p > 15 || (mant << p) > 32767UL) return false;
+        mant <<= p;
+        p = 0;
+    } else if (p < -15 || mant > 32767UL) {
         return false;
     }
-    for (uint16_t i = 0; i < n; i++) {
-        if (!isfinite(d->blk[i])) return false;
-    }
-    float steps = tail(d, nz, TAIL_N_STEPS), ticks = tail(d, nz, TAIL_TICKS);
-    if (!(tail(d, nz, TAIL_FULL_SCALE) > 0.0f) || !(steps >= 1.0f && steps <= 100.0f) ||
-        !(tail(d, nz, TAIL_HYST) >= 0.0f) || !(tail(d, nz, TAIL_RAMP) > 0.0f) ||
-        !(tail(d, nz, TAIL_HOLD) >= 0.0f) || !(ticks >= 1.0f && ticks <= 10.0f) ||
-        ticks != (float)(uint8_t)ticks) {
-        return false;
-    }
-    d->nz = nz;
-    s->swap_pending = 1;
+    *m = (int16_t)((bits & 0x80000000UL) ? -(int16_t)mant : (int16_t)mant);
+    *e = (uint8_t)(-p);
     return true;
 }
 
-/* Append the nonzero entries of row[0..n) (operands first_op..) to the program. */
-static uint8_t compile_row(onboard_design *d, uint8_t *at, const float *row, uint8_t n,
-                           uint8_t first_op) {
+static bool integral_in(float v, float lo, float hi) {
+    return v >= lo && v <= hi && v == (float)(int16_t)v;
+}
+
+/* Append the nonzero entries of row[0..n) to the program, largest exponent first (equal
+ * exponents by operand), each with the shift of the running sum before it is added; the
+ * row's final shift is its shift minus its last exponent. False if an entry is not exact. */
+static bool compile_row(onboard_design *d, uint16_t *at, uint8_t r, const float *row, uint8_t n,
+                        int8_t shift) {
+    int16_t m[ONBOARD_NZ_MAX + 3u];
+    uint8_t e[ONBOARD_NZ_MAX + 3u], j_of[ONBOARD_NZ_MAX + 3u];
     uint8_t count = 0;
     for (uint8_t j = 0; j < n; j++) {
         if (row[j] == 0.0f) continue;
-        d->coef[*at] = row[j];
-        d->op[*at] = (uint8_t)((first_op + j) | (row[j] == 1.0f ? 0x80u : 0u));
-        (*at)++;
-        count++;
+        int16_t mj;
+        uint8_t ej;
+        if (!decompose(row[j], &mj, &ej)) return false;
+        /* insertion by (falling exponent, rising operand) */
+        uint8_t k = count++;
+        while (k > 0 && e[k - 1] < ej) {
+            m[k] = m[k - 1];
+            e[k] = e[k - 1];
+            j_of[k] = j_of[k - 1];
+            k--;
+        }
+        m[k] = mj;
+        e[k] = ej;
+        j_of[k] = j;
     }
-    return count;
+    if (!d) return true; /* checking only */
+    for (uint8_t k = 0; k < count; k++) {
+        onboard_op *o = &d->op[*at + k];
+        o->m = m[k];
+        o->dj = (uint8_t)(((k ? e[k - 1] - e[k] : 0) << 4) | j_of[k]);
+    }
+    *at = (uint16_t)(*at + count);
+    d->row[r].n = count;
+    d->row[r].post = (int8_t)(shift - (count ? e[count - 1] : 0));
+    return true;
 }
 
-/* The checked block b becomes the running design d (at a tick boundary). */
-static void compile(onboard_design *d, const onboard_block *b) {
-    uint8_t nz = b->nz;
-    const float *k = b->blk;
-    uint8_t at = 0;
-    for (uint8_t r = 0; r < 2; r++) { /* xi_hat, v_cmd: Cd row, then Dd's y and alpha */
-        d->n_ops[r] = (uint8_t)(compile_row(d, &at, &k[O_CD(nz) + (uint16_t)r * nz], nz, 0) +
-                                compile_row(d, &at, &k[O_DD(nz) + 3u * r], 2, nz));
+static bool compile_all(onboard_design *d, const float *k, uint8_t nz) {
+    uint16_t at = 0;
+    uint8_t ns = (uint8_t)(nz + 3u);
+    const float *sh = &k[O_SHIFT(nz)];
+    for (uint8_t r = 0; r < ns; r++) {
+        if (!compile_row(d, &at, r, &k[O_S + (uint16_t)r * ns], ns, (int8_t)sh[r])) return false;
+        if (d && r == R_FX) d->dz_at = (uint8_t)at;
     }
-    for (uint8_t i = 0; i < nz; i++) { /* z_i+: Ad row, then Bd's y, alpha, v_a */
-        d->n_ops[2 + i] = (uint8_t)(compile_row(d, &at, &k[(uint16_t)i * nz], nz, 0) +
-                                    compile_row(d, &at, &k[O_BD(nz) + 3u * i], 3, nz));
+    for (uint8_t r = 0; r < 2; r++) {
+        uint8_t rr = (uint8_t)(R_P(nz) + r);
+        if (!compile_row(d, &at, rr, &k[O_P(nz) + 4u * r], 4, (int8_t)sh[rr])) return false;
     }
-    d->f = k[O_F(nz)];
-    d->c_inv = k[O_CI(nz)];
-    d->fc = d->f * d->c_inv;
-    memcpy(d->T, &k[O_T(nz)], 3u * nz * sizeof(float));
-    memcpy(d->P, &k[O_P(nz)], 8u * sizeof(float));
-    d->full_scale = tail(b, nz, TAIL_FULL_SCALE);
-    d->n_steps = (uint8_t)tail(b, nz, TAIL_N_STEPS);
-    d->inv_n_steps = 1.0f / (float)d->n_steps;
-    d->hysteresis = tail(b, nz, TAIL_HYST);
-    d->release_nmm = tail(b, nz, TAIL_RELEASE);
-    d->ramp_nmm_per_s = tail(b, nz, TAIL_RAMP);
-    d->hold_s = tail(b, nz, TAIL_HOLD);
-    d->ticks_per_step = (uint8_t)tail(b, nz, TAIL_TICKS);
-    d->fb_k = 0xFFu; /* thresholds not cached yet */
-    d->nz = nz;
+    for (uint8_t r = 0; r < nz; r++) {
+        uint8_t rr = (uint8_t)(R_T(nz) + r);
+        if (!compile_row(d, &at, rr, &k[O_T(nz) + 3u * r], 3, (int8_t)sh[rr])) return false;
+    }
+    return true;
+}
+
+bool onboard_commit(onboard_state *s, uint8_t nz, uint16_t crc) {
+    if (nz < 1 || nz > ONBOARD_NZ_MAX) return false;
+    const float *k = s->staged.blk;
+    uint16_t n = ONBOARD_BLOCK_FLOATS(nz);
+    if (proto_crc16((const uint8_t *)k, (size_t)n * sizeof(float), 0xFFFFu) != crc) return false;
+    for (uint16_t i = 0; i < n; i++) {
+        if (!isfinite(k[i])) return false;
+    }
+    const float *t = &k[O_TAIL(nz)];
+    float steps = t[TAIL_N_STEPS], ticks = t[TAIL_TICKS];
+    if (!(k[0] > 0.0f) || !(t[TAIL_FULL_SCALE] > 0.0f && t[TAIL_FULL_SCALE] < 4000.0f) ||
+        !integral_in(steps, 1.0f, 100.0f) || !(t[TAIL_HYST] >= 0.0f && t[TAIL_HYST] < 1.0f) ||
+        !(fabsf(t[TAIL_RELEASE]) <= 1e4f) || !(t[TAIL_RAMP] > 0.0f && t[TAIL_RAMP] < 1e6f) ||
+        !(t[TAIL_HOLD] >= 0.0f && t[TAIL_HOLD] < 1e5f) || !integral_in(ticks, 1.0f, 10.0f)) {
+        return false;
+    }
+    for (uint8_t r = 0; r < ONBOARD_ROWS(nz); r++) {
+        if (!integral_in(k[O_SHIFT(nz) + r], (float)SHIFT_MIN, (float)SHIFT_MAX)) return false;
+    }
+    /* Every coefficient checked first (a pass that writes nothing), so a refused block leaves
+     * the running design untouched; then compiled into it. */
+    if (!compile_all(NULL, k, nz)) return false;
+    uint8_t had_design = s->live.nz != 0;
+    onboard_design *dp = &s->live;
+    (void)compile_all(dp, k, nz);
+    float period_s = (float)s->tick_us * 1e-6f * ticks;
+    dp->y_per_count = k[0] * s->rad_per_count;
+    /* y = counts * y_per_count in integers when it fits (2^16 y_per_count < 2^31) */
+    float yq = dp->y_per_count * 65536.0f;
+    dp->y_q16 = (yq >= 1.0f && yq < 2147483520.0f) ? lroundf(yq) : 0;
+    dp->y_counts_max = dp->y_q16 ? (int32_t)((float)ONBOARD_V_MAX / dp->y_per_count) : 0;
+    dp->n_steps = (uint8_t)steps;
+    dp->fb_full_scale = lroundf(t[TAIL_FULL_SCALE] * 1000.0f);
+    dp->fb_half_step_q8 = lroundf(t[TAIL_FULL_SCALE] * 1000.0f * 256.0f / (2.0f * steps));
+    dp->fb_hyst = lroundf(t[TAIL_HYST] * t[TAIL_FULL_SCALE] * 1000.0f);
+    dp->release_mnmm = lroundf(t[TAIL_RELEASE] * 1000.0f);
+    dp->ramp_mnmm_per_step = lroundf(t[TAIL_RAMP] * period_s * 1000.0f);
+    if (dp->ramp_mnmm_per_step < 1) dp->ramp_mnmm_per_step = 1;
+    dp->hold_steps = (uint32_t)ceilf(t[TAIL_HOLD] / period_s - 1e-3f);
+    dp->ticks_per_step = (uint8_t)ticks;
+    dp->fb_k = 0xFFu; /* thresholds not cached yet */
+    dp->nz = nz;
+    /* Between two ticks of the main loop: the next step restarts from the running estimate
+     * and torque with the new design. */
+    s->stepped = 0; /* the new design steps at the next tick */
+    if (!had_design) s->u_mnmm = 0;
+    if (!s->restart_pending) s->restart_pending = 1;
+    return true;
 }
 
 void onboard_restart(onboard_state *s) {
     s->stepped = 0;
     s->restart_pending = 1;
-    s->u_nmm = 0.0f;
+    s->u_mnmm = 0;
 }
 
 void onboard_start(onboard_state *s) {
     s->stepped = 0;
     s->restart_pending = 2;
-    s->u_nmm = 0.0f;
+    s->u_mnmm = 0;
+    s->xi_mnmm = 0;
     s->xi_hat_nmm = 0.0f;
     s->fb_step = 0;
     s->phase = ONBOARD_TRACK;
-    s->hold_ticks = 0;
+    s->hold_steps = 0;
 }
+
+static int32_t clamp32(int32_t v, int32_t lim) { return v > lim ? lim : v < -lim ? -lim : v; }
 
 void onboard_setpoint(onboard_state *s, float alpha_nmm) {
     if (!isfinite(alpha_nmm)) return;
-    s->alpha_host_nmm = alpha_nmm;
+    float a = alpha_nmm * 1000.0f;
+    const float lim = (float)ONBOARD_ALPHA_MAX;
+    s->alpha_host_mnmm = lroundf(a > lim ? lim : a < -lim ? -lim : a);
+    s->alpha_host_nmm = (float)s->alpha_host_mnmm == a ? alpha_nmm : (float)s->alpha_host_mnmm / 1000.0f;
     if (s->phase != ONBOARD_OFF) {
         s->phase = ONBOARD_TRACK;
-        s->hold_ticks = 0;
+        s->hold_steps = 0;
     }
 }
 
 void onboard_link_silent(onboard_state *s) {
     if (s->phase == ONBOARD_TRACK) {
         s->phase = ONBOARD_HOLD;
-        s->hold_ticks = 0;
+        s->hold_steps = 0;
     }
 }
 
-/* One row of the program: sum of coef[j] * v[op[j]] over its n entries (n may be 0). */
-static inline __attribute__((always_inline)) float row_sum(const float *coef, const uint8_t *op,
-                                                           uint8_t n, const float *v) {
-    float acc = 0.0f;
-    for (uint8_t j = 0; j < n; j++) {
-        uint8_t o = op[j];
-        float term = (o & 0x80u) ? v[o & 0x7Fu] : coef[j] * v[o];
-        acc = j ? acc + term : term; /* the first term needs no add */
-    }
-    return acc;
+/* a + b, saturated at +-INT32_MAX (never wraps). */
+static inline __attribute__((always_inline)) int32_t sat_add(int32_t a, int32_t b) {
+    int32_t r;
+    if (__builtin_add_overflow(a, b, &r)) r = a < 0 ? -INT32_MAX : INT32_MAX;
+    return r;
 }
 
-float onboard_imc_step(const onboard_design *d, float *z, float y, float alpha, float u_limit,
-                       float *xi_hat) {
+#if defined(__AVR_HAVE_MUL__)
+/* unsigned 16 x signed 16 -> 32 on the AVR's hardware multiplier (after Atmel AVR201's
+ * muls16x16_32): avr-gcc calls the 32 x 32 __mulsi3 for it instead. */
+static inline __attribute__((always_inline)) int32_t mul_us(uint16_t a, int16_t b) {
+    int32_t r;
+    uint8_t zero;
+    __asm__("clr   %[z]\n\t"
+            "mulsu %B[b], %B[a]\n\t"
+            "movw  %C[r], r0\n\t"
+            "mul   %A[a], %A[b]\n\t"
+            "movw  %A[r], r0\n\t"
+            "mul   %B[a], %A[b]\n\t"
+            "add   %B[r], r0\n\t"
+            "adc   %C[r], r1\n\t"
+            "adc   %D[r], %[z]\n\t"
+            "mulsu %B[b], %A[a]\n\t"
+            "sbc   %D[r], %[z]\n\t"
+            "add   %B[r], r0\n\t"
+            "adc   %C[r], r1\n\t"
+            "adc   %D[r], %[z]\n\t"
+            "clr   __zero_reg__"
+            : [r] "=&r"(r), [z] "=&r"(zero)
+            : [a] "a"(a), [b] "a"(b));
+    return r;
+}
+#else
+static inline int32_t mul_us(uint16_t a, int16_t b) { return (int32_t)a * b; }
+#endif
+
+/* round(a q / 2^16) (halves up) for q > 0 when the result fits in int32: the four 16 x 16
+ * products, summed mod 2^32 (the true value fits, so the wrap-arounds cancel). The same as
+ * ((int64_t)a * q + 2^15) >> 16, without the 64-bit multiply and shift (~270 cycles). */
+static int32_t mul_q16(int32_t a, int32_t q) {
+    int16_t ah = (int16_t)(a >> 16), qh = (int16_t)(q >> 16);
+    uint16_t al = (uint16_t)a, ql = (uint16_t)q;
+    uint32_t r = (uint32_t)(uint16_t)((uint32_t)(uint16_t)ah * (uint16_t)qh) << 16;
+    r += (uint32_t)mul_us(ql, ah);
+    r += (uint32_t)mul_us(al, qh);
+    r += ((uint32_t)al * ql + 0x8000UL) >> 16;
+    return (int32_t)r;
+}
+
+/* Rows of a design, Horner-fashion over each row's terms by falling exponent e_1 >= e_2 >= ..:
+ *   acc = 0; for each term k: acc = floor(acc / 2^(e_(k-1) - e_k)) + floor(v_j m_k / 2^16)
+ * in 40 bits or more (a term is below 2^30 in magnitude and a row has at most nz + 3 of
+ * them: no overflow), then shifted by the row's post: right (floor) then saturated at
+ * +-INT32_MAX if post < 0, saturated then left (saturating) if post > 0. Each bit of shift is
+ * done once per row, not once per term (the AVR shifts a 32-bit value one bit at a time).
+ *
+ * rows: out[i] = row r0 + i for i < n (their terms start at op[at]). */
+#if defined(__AVR_HAVE_MUL__)
+typedef struct {
+    const onboard_op *op;
+    const onboard_row *row;
+    const int32_t *v;
+    int32_t *out;
+    uint8_t rows;
+} rows_job;
+
+/* The AVR's inner loop in assembly (avr-gcc's ABI: the job in r24:r25; r2-r17, r28, r29
+ * saved; r1 zero on return). Per term: the operand's 4 bytes, the running sum's shift, the
+ * exact 32 x 16 product's upper 32 bits from 8 hardware multiplies, a 40-bit add.
+ *   a0..a4 r2..r6 (the sum), z r8 (zero), c r9 (byte 1 of the product), n r10, rows r11,
+ *   out r12:r13, vbase r14:r15, m r16:r17, v r18..r21, t r22..r25, X v, Y rows, Z op. */
+void onboard_rows_avr(rows_job *job);
+__asm__(
+    ".section .text.onboard_rows_avr,\"ax\",@progbits\n"
+    ".global onboard_rows_avr\n"
+    ".type onboard_rows_avr, @function\n"
+    "onboard_rows_avr:\n"
+    "  push r2\n  push r3\n  push r4\n  push r5\n  push r6\n  push r8\n  push r9\n"
+    "  push r10\n  push r11\n  push r12\n  push r13\n  push r14\n  push r15\n"
+    "  push r16\n  push r17\n  push r28\n  push r29\n"
+    "  movw r26, r24\n"
+    "  ld r30, X+\n  ld r31, X+\n" /* Z = op */
+    "  ld r28, X+\n  ld r29, X+\n" /* Y = the rows' (n, post) */
+    "  ld r14, X+\n  ld r15, X+\n" /* vbase */
+    "  ld r12, X+\n  ld r13, X+\n" /* out */
+    "  ld r11, X\n"                /* rows */
+    "  clr r8\n"
+    "  tst r11\n  brne .Lrow\n  rjmp .Ldone\n"
+    ".Lrow:\n"
+    "  clr r2\n  clr r3\n  clr r4\n  clr r5\n  clr r6\n"
+    "  ld r10, Y+\n"
+    "  tst r10\n  brne .Lterm\n  rjmp .Lstore\n"
+    ".Lterm:\n"
+    "  ld r16, Z+\n  ld r17, Z+\n  ld r22, Z+\n" /* m, dj */
+    "  mov r23, r22\n  andi r22, 0x0F\n  lsl r22\n  lsl r22\n"
+    "  movw r26, r14\n  add r26, r22\n  adc r27, r8\n"
+    "  ld r18, X+\n  ld r19, X+\n  ld r20, X+\n  ld r21, X\n"
+    "  swap r23\n  andi r23, 0x0F\n  breq .Lmul\n"
+    "  cpi r23, 8\n  brlo .Lbits\n"
+    "  mov r2, r3\n  mov r3, r4\n  mov r4, r5\n  mov r5, r6\n"
+    "  lsl r6\n  sbc r6, r6\n"
+    "  subi r23, 8\n  breq .Lmul\n"
+    ".Lbits:\n"
+    "  asr r6\n  ror r5\n  ror r4\n  ror r3\n  ror r2\n"
+    "  dec r23\n  brne .Lbits\n"
+    ".Lmul:\n"
+    /* t:c = floor(v m / 2^8) (bytes 1..5 of the 48-bit product), byte 0 dropped */
+    "  mul r19, r16\n  mov r9, r0\n  mov r22, r1\n"          /* v1 m0  uu, bytes 1-2 */
+    "  mul r18, r16\n  add r9, r1\n  adc r22, r8\n"          /* v0 m0  uu, bytes 0-1 */
+    "  mulsu r17, r18\n  sbc r23, r23\n  mov r24, r23\n  mov r25, r23\n" /* m1 v0 su 1-2 */
+    "  add r9, r0\n  adc r22, r1\n  adc r23, r8\n  adc r24, r8\n  adc r25, r8\n"
+    "  mulsu r17, r19\n  sbc r24, r8\n  sbc r25, r8\n"       /* m1 v1  su, bytes 2-3 */
+    "  add r22, r0\n  adc r23, r1\n  adc r24, r8\n  adc r25, r8\n"
+    "  mul r20, r16\n"                                       /* v2 m0  uu, bytes 2-3 */
+    "  add r22, r0\n  adc r23, r1\n  adc r24, r8\n  adc r25, r8\n"
+    "  mulsu r17, r20\n  sbc r25, r8\n"                      /* m1 v2  su, bytes 3-4 */
+    "  add r23, r0\n  adc r24, r1\n  adc r25, r8\n"
+    "  mulsu r21, r16\n  sbc r25, r8\n"                      /* v3 m0  su, bytes 3-4 */
+    "  add r23, r0\n  adc r24, r1\n  adc r25, r8\n"
+    "  muls r21, r17\n"                                      /* v3 m1  ss, bytes 4-5 */
+    "  add r24, r0\n  adc r25, r1\n"
+    /* a += t (sign-extended to 40 bits) */
+    "  mov r0, r25\n  lsl r0\n  sbc r0, r0\n"
+    "  add r2, r22\n  adc r3, r23\n  adc r4, r24\n  adc r5, r25\n  adc r6, r0\n"
+    "  dec r10\n  breq .Lstore\n  rjmp .Lterm\n"
+    ".Lstore:\n"
+    /* a right post shift (floor) on the 40-bit sum */
+    "  ld r22, Y+\n"
+    "  tst r22\n  brpl .Lsat\n"
+    "  neg r22\n"
+    ".Lpbyte:\n"
+    "  cpi r22, 8\n  brlo .Lpbits\n"
+    "  mov r2, r3\n  mov r3, r4\n  mov r4, r5\n  mov r5, r6\n"
+    "  lsl r6\n  sbc r6, r6\n"
+    "  subi r22, 8\n  rjmp .Lpbyte\n"
+    ".Lpbits:\n"
+    "  tst r22\n  breq .Lsat\n"
+    ".Lpbit:\n"
+    "  asr r6\n  ror r5\n  ror r4\n  ror r3\n  ror r2\n"
+    "  dec r22\n  brne .Lpbit\n"
+    ".Lsat:\n"
+    /* saturate the 40-bit sum at +-INT32_MAX */
+    "  mov r0, r5\n  lsl r0\n  sbc r0, r0\n"
+    "  cp r0, r6\n  brne .Lover\n"
+    /* a left post shift (r22 > 0 here; 0 after a right one), saturating */
+    "  tst r22\n  breq .Lmin\n"
+    "  mov r6, r5\n" /* the sign, for .Lover */
+    ".Lleft:\n"
+    "  mov r0, r5\n  lsl r0\n  eor r0, r5\n  brmi .Lover\n" /* bits 31 and 30 differ */
+    "  lsl r2\n  rol r3\n  rol r4\n  rol r5\n"
+    "  dec r22\n  brne .Lleft\n"
+    ".Lmin:\n"
+    /* INT32_MIN is -INT32_MAX (the bounds are symmetric) */
+    "  mov r0, r2\n  or r0, r3\n  or r0, r4\n  brne .Lfits\n"
+    "  ldi r22, 0x80\n  cpse r5, r22\n  rjmp .Lfits\n"
+    "  inc r2\n  rjmp .Lfits\n"
+    ".Lover:\n"
+    "  ldi r22, 0xFF\n  mov r2, r22\n  mov r3, r22\n  mov r4, r22\n  ldi r22, 0x7F\n  mov r5, r22\n"
+    "  sbrs r6, 7\n  rjmp .Lfits\n"
+    "  ldi r22, 0x01\n  mov r2, r22\n  clr r3\n  clr r4\n  ldi r22, 0x80\n  mov r5, r22\n"
+    ".Lfits:\n"
+    "  movw r26, r12\n"
+    "  st X+, r2\n  st X+, r3\n  st X+, r4\n  st X+, r5\n"
+    "  movw r12, r26\n"
+    "  dec r11\n  breq .Ldone\n  rjmp .Lrow\n"
+    ".Ldone:\n"
+    "  clr r1\n"
+    "  pop r29\n  pop r28\n  pop r17\n  pop r16\n  pop r15\n  pop r14\n  pop r13\n"
+    "  pop r12\n  pop r11\n  pop r10\n  pop r9\n  pop r8\n  pop r6\n  pop r5\n  pop r4\n"
+    "  pop r3\n  pop r2\n"
+    "  ret\n"
+    ".size onboard_rows_avr, .-onboard_rows_avr\n"
+    ".text\n");
+
+static void rows(const onboard_design *d, uint16_t at, uint8_t r0, uint8_t n,
+                     const int32_t *v, int32_t *out) {
+    rows_job job = {&d->op[at], &d->row[r0], v, out, n};
+    onboard_rows_avr(&job);
+}
+#else
+static void rows(const onboard_design *d, uint16_t at, uint8_t r0, uint8_t n,
+                     const int32_t *v, int32_t *out) {
+    const onboard_op *op = &d->op[at];
+    for (uint8_t r = 0; r < n; r++) {
+        int64_t acc = 0;
+        for (uint8_t k = d->row[r0 + r].n; k; k--, op++) {
+            acc >>= (op->dj >> 4); /* arithmetic (floor), as gcc does for a signed value */
+            acc += ((int64_t)v[op->dj & 0x0Fu] * op->m) >> 16;
+        }
+        int8_t post = d->row[r0 + r].post;
+        if (post < 0) acc >>= (uint8_t)-post; /* at most 46 */
+        int32_t a = acc > INT32_MAX ? INT32_MAX : acc < -INT32_MAX ? -INT32_MAX : (int32_t)acc;
+        if (post > 0) {
+            int32_t lim = INT32_MAX >> post;
+            a = a > lim ? INT32_MAX : a < -lim ? -INT32_MAX : (int32_t)((uint32_t)a << post);
+        }
+        out[r] = a;
+    }
+}
+#endif
+
+/* The first term of row r. */
+static uint16_t row_at(const onboard_design *d, uint8_t r) {
+    uint16_t at = 0;
+    for (uint8_t i = 0; i < r; i++) at = (uint16_t)(at + d->row[i].n);
+    return at;
+}
+
+static int32_t row(const onboard_design *d, uint8_t r, const int32_t *v) {
+    int32_t out;
+    rows(d, row_at(d, r), r, 1, v, &out);
+    return out;
+}
+
+int32_t onboard_imc_step(const onboard_design *d, int32_t *z, int32_t y, int32_t alpha,
+                         int32_t u_limit, int32_t *xi) {
     uint8_t nz = d->nz;
-    if (!isfinite(y) || !isfinite(alpha) || nz == 0) {
-        /* as _imc_core: hold z, no torque, no estimate */
-        *xi_hat = 0.0f;
-        return 0.0f;
+    if (nz == 0) {
+        *xi = 0;
+        return 0;
     }
-    float v[ONBOARD_NZ_MAX + 3u];
-    memcpy(v, z, (size_t)nz * sizeof(float));
-    v[nz] = y;
-    v[nz + 1] = alpha;
-    const float *coef = d->coef;
-    const uint8_t *op = d->op;
-    /* outputs first: v_cmd has no feed-through from v_a (its column of Dd is skipped) */
-    uint8_t n = d->n_ops[0];
-    float xi = row_sum(coef, op, n, v);
-    coef += n;
-    op += n;
-    n = d->n_ops[1];
-    float v_cmd = row_sum(coef, op, n, v);
-    coef += n;
-    op += n;
-    float fx = d->fc * y;
-    float u = fx + v_cmd;
-    if (u > u_limit) {
-        u = u_limit;
-    } else if (u < -u_limit) {
-        u = -u_limit;
-    }
-    v[nz + 2] = u - fx; /* the v the actuator really gets */
-    for (uint8_t i = 0; i < nz; i++) {
-        n = d->n_ops[2 + i];
-        z[i] = row_sum(coef, op, n, v);
-        coef += n;
-        op += n;
-    }
-    *xi_hat = xi;
+    /* z holds the operands after the states: [z_0 .. z_nz-1, y, alpha, v_a] */
+    z[nz] = y;
+    z[nz + 1] = alpha;
+    z[nz + 2] = 0; /* v_cmd has no feed-through from v_a (its column is zero) */
+    int32_t out[ONBOARD_NZ_MAX];
+    rows(d, 0, R_XI, 3, z, out); /* xi_hat, v_cmd, F x */
+    int32_t fx = out[2];
+    /* Saturating sums, then the clamp: the torque never leaves the limit, whatever the state. */
+    int32_t u = clamp32(sat_add(fx, out[1]), u_limit);
+    *xi = out[0];
+    z[nz + 2] = sat_add(u, fx == INT32_MIN ? INT32_MAX : -fx); /* the v the actuator gets */
+    rows(d, d->dz_at, R_DZ, nz, z, out);
+    for (uint8_t i = 0; i < nz; i++) z[i] = clamp32(sat_add(z[i], out[i]), ONBOARD_Z_MAX);
     return u;
 }
 
-void onboard_bumpless(const onboard_design *d, float *z, float y, float xi_hat, float u,
-                      float alpha) {
-    const float *P = d->P;
-    const float *T = d->T;
-    float v_target = u - d->f * (d->c_inv * y);
-    float in[4] = {xi_hat, v_target, y, alpha};
-    float w[3] = {y, 0.0f, 0.0f};
-    for (uint8_t k = 0; k < 2; k++) {
-        float acc = 0.0f;
-        for (uint8_t j = 0; j < 4; j++) acc += P[4u * k + j] * in[j];
-        w[1 + k] = acc;
-    }
-    for (uint8_t i = 0; i < d->nz; i++) {
-        z[i] = T[3u * i] * w[0] + T[3u * i + 1] * w[1] + T[3u * i + 2] * w[2];
+void onboard_bumpless(const onboard_design *d, int32_t *z, int32_t y, int32_t xi, int32_t u,
+                      int32_t alpha) {
+    uint8_t nz = d->nz;
+    int32_t v[ONBOARD_NZ_MAX + 3u];
+    memset(v, 0, sizeof v);
+    v[nz] = y;
+    int32_t fx = row(d, R_FX, v);
+    int32_t in[4] = {clamp32(xi, ONBOARD_ALPHA_MAX), sat_add(clamp32(u, ONBOARD_U_MAX), -clamp32(fx, INT32_MAX)), y, alpha};
+    int32_t w[3] = {y, 0, 0};
+    w[1] = clamp32(row(d, (uint8_t)R_P(nz), in), ONBOARD_W_MAX);
+    w[2] = clamp32(row(d, (uint8_t)(R_P(nz) + 1u), in), ONBOARD_W_MAX);
+    for (uint8_t i = 0; i < nz; i++) {
+        z[i] = clamp32(row(d, (uint8_t)(R_T(nz) + i), w), ONBOARD_Z_MAX);
     }
 }
 
-/* |xi_hat| thresholds (N.mm) that move the step up from k and down from k. */
+/* |xi_hat| thresholds (mN.mm) that move the step up from k and down from k:
+ * ((k +- 1/2) / n +- h) full_scale. */
 static void feedback_thresholds(onboard_design *d, uint8_t k) {
-    float fk = (float)k;
-    d->fb_up = ((fk + 0.5f) * d->inv_n_steps + d->hysteresis) * d->full_scale;
-    d->fb_down = ((fk - 0.5f) * d->inv_n_steps - d->hysteresis) * d->full_scale;
+    int32_t h = d->fb_half_step_q8;
+    d->fb_up = (int32_t)(((int32_t)(2u * k + 1u) * h) >> 8) + d->fb_hyst;
+    d->fb_down = (int32_t)(((int32_t)(2 * (int16_t)k - 1) * h) >> 8) - d->fb_hyst;
     d->fb_k = k;
 }
 
-uint8_t onboard_feedback(onboard_design *d, uint8_t step, float xi_hat, uint8_t max_step) {
-    /* level = min(|xi_hat| / full_scale, 1) against (k +- 1/2)/n +- h, in N.mm */
-    float a = isfinite(xi_hat) ? fabsf(xi_hat) : 0.0f;
-    if (a > d->full_scale) a = d->full_scale;
+uint8_t onboard_feedback(onboard_design *d, uint8_t step, int32_t xi_mnmm, uint8_t max_step) {
+    int32_t a = xi_mnmm < 0 ? -xi_mnmm : xi_mnmm;
+    if (a > d->fb_full_scale || a < 0) a = d->fb_full_scale;
     uint8_t n = d->n_steps;
     uint8_t k = step;
     if (d->fb_k != k) feedback_thresholds(d, k);
@@ -218,21 +488,20 @@ uint8_t onboard_feedback(onboard_design *d, uint8_t step, float xi_hat, uint8_t 
     return k > max_step ? max_step : k;
 }
 
-/* The set point this tick after the link-loss hold and ramp. */
-static float onboard_alpha(onboard_state *s, float dt_s) {
+/* The set point this step after the link-loss hold and ramp. */
+static int32_t onboard_alpha(onboard_state *s) {
     const onboard_design *d = &s->live;
-    float release = d->release_nmm;
+    int32_t release = d->release_mnmm;
     switch (s->phase) {
     case ONBOARD_HOLD:
-        s->hold_ticks++;
-        if ((float)s->hold_ticks * dt_s >= d->hold_s) s->phase = ONBOARD_RAMP;
-        return s->alpha_host_nmm;
+        if (++s->hold_steps >= d->hold_steps) s->phase = ONBOARD_RAMP;
+        return s->alpha_host_mnmm;
     case ONBOARD_RAMP: {
-        float step = d->ramp_nmm_per_s * dt_s;
-        float a = s->alpha_nmm;
-        if (release > a + step) {
+        int32_t step = d->ramp_mnmm_per_step;
+        int32_t a = s->alpha_mnmm;
+        if (release - a > step) {
             a += step;
-        } else if (release < a - step) {
+        } else if (a - release > step) {
             a -= step;
         } else {
             a = release;
@@ -243,53 +512,61 @@ static float onboard_alpha(onboard_state *s, float dt_s) {
     case ONBOARD_OFF:
         return release;
     default:
-        return s->alpha_host_nmm;
+        return s->alpha_host_mnmm;
     }
 }
 
-float onboard_step(onboard_state *s, uint32_t now_us, float y_rad, float u_limit_nmm,
-                   float dt_s, uint8_t feedback_levels) {
-    if (s->swap_pending) {
-        /* a tick boundary: swap the checked design in, continuing xi_hat and the torque */
-        s->swap_pending = 0;
-        uint8_t had_design = s->live.nz != 0;
-        compile(&s->live, &s->staged);
-        s->stepped = 0; /* the new design steps at this tick */
-        if (!had_design) s->u_nmm = 0.0f;
-        if (!s->restart_pending) s->restart_pending = 1;
-    }
-    if (s->live.nz == 0 || !isfinite(y_rad)) {
-        s->u_nmm = 0.0f;
-        return 0.0f;
+int32_t onboard_step(onboard_state *s, uint32_t now_us, int32_t counts, int32_t u_limit_mnmm,
+                     uint8_t feedback_levels) {
+    if (s->live.nz == 0) {
+        s->u_mnmm = 0;
+        return 0;
     }
     /* Due when the clock reaches the next step (half a tick early counts: ticks jitter). */
-    if (!s->tick_us) s->tick_us = (uint32_t)(dt_s * 1e6f + 0.5f);
     uint32_t tick_us = s->tick_us;
     uint32_t period_us = tick_us * s->live.ticks_per_step;
     if (s->stepped && (int32_t)(now_us + tick_us / 2u - s->next_step_us) < 0) {
-        /* between controller steps: hold the torque (within this tick's limit) */
-        float u = s->u_nmm;
-        return u > u_limit_nmm ? u_limit_nmm : u < -u_limit_nmm ? -u_limit_nmm : u;
+        return clamp32(s->u_mnmm, u_limit_mnmm); /* between steps: hold the torque */
     }
     s->next_step_us = s->stepped ? s->next_step_us + period_us : now_us + period_us;
     if ((int32_t)(now_us + tick_us / 2u - s->next_step_us) >= 0) {
         s->next_step_us = now_us + period_us; /* fell a whole period behind: resynchronise */
     }
     s->stepped = 1;
-    dt_s = (float)period_us * 1e-6f;
-    float alpha = onboard_alpha(s, dt_s);
-    if (s->restart_pending == 2 && y_rad == 0.0f) {
+    int32_t y;
+    if (s->live.y_q16) { /* integers: round(counts y_per_count) to 2^-16 of a count's y */
+        int32_t cmax = s->live.y_counts_max;
+        s->saturated = counts > cmax || counts < -cmax;
+        y = s->saturated ? (counts > 0 ? ONBOARD_V_MAX : -ONBOARD_V_MAX)
+                         : mul_q16(counts, s->live.y_q16);
+    } else { /* an encoder too coarse for that: float */
+        float yf = (float)counts * s->live.y_per_count;
+        const float ylim = (float)ONBOARD_V_MAX;
+        s->saturated = !(yf < ylim && yf > -ylim);
+        y = s->saturated ? (yf > 0.0f ? ONBOARD_V_MAX : -ONBOARD_V_MAX) : lroundf(yf);
+    }
+    int32_t alpha = onboard_alpha(s);
+    if (s->restart_pending == 2 && counts == 0) {
         s->restart_pending = 0;
         memset(s->z, 0, sizeof s->z);
     } else if (s->restart_pending) {
         s->restart_pending = 0;
-        onboard_bumpless(&s->live, s->z, y_rad, s->xi_hat_nmm, s->u_nmm, alpha);
+        onboard_bumpless(&s->live, s->z, y, s->xi_mnmm, s->u_mnmm, alpha);
     }
-    float xi;
-    float u = onboard_imc_step(&s->live, s->z, y_rad, alpha, u_limit_nmm, &xi);
-    s->xi_hat_nmm = xi;
-    s->u_nmm = u;
-    s->alpha_nmm = alpha;
+    int32_t xi;
+    int32_t u = onboard_imc_step(&s->live, s->z, y, alpha, u_limit_mnmm, &xi);
+    for (uint8_t i = 0; i < s->live.nz; i++) {
+        if (s->z[i] == ONBOARD_Z_MAX || s->z[i] == -ONBOARD_Z_MAX) s->saturated = 1;
+    }
+    if (xi != s->xi_mnmm) s->xi_hat_nmm = (float)xi * 0.001f; /* xi_mnmm, xi_hat_nmm agree */
+    if (alpha == s->alpha_host_mnmm) {
+        s->alpha_nmm = s->alpha_host_nmm; /* the host's own float, as sent */
+    } else if (alpha != s->alpha_mnmm || s->alpha_nmm == 0.0f) {
+        s->alpha_nmm = (float)alpha / 1000.0f; /* hold and ramp: exact at whole N.mm */
+    }
+    s->xi_mnmm = xi;
+    s->u_mnmm = u;
+    s->alpha_mnmm = alpha;
     s->fb_step = onboard_feedback(&s->live, s->fb_step, xi,
                                   (uint8_t)(feedback_levels ? feedback_levels - 1u : 0u));
     return u;
