@@ -13,7 +13,15 @@ import math
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidatorFunctionWrapHandler,
+    field_validator,
+    model_validator,
+)
 
 from controller.core.feedback import FeedbackParams
 from controller.core.setpoint import SetpointParams
@@ -43,6 +51,19 @@ MAX_EMG_STEPS = 10_000
 
 MAX_NAME_CHARS = 200
 """Longest trial ``name``."""
+
+MAX_TRACE_LEVELS = 36_000_000
+"""Most levels in an inline ``emg.levels`` trace (one hour at the top rate, 10 kHz); a
+server's ``max_trial_samples`` and body size bound it further."""
+
+MAX_TRACE_SEGMENTS = 10_000
+"""Most metric segments in ``emg.segments`` (as many as EMG steps)."""
+
+MAX_SETTLE_S = 60.0
+"""Longest ``emg.settle_s`` pre-roll, s."""
+
+TRIAL_ID_PATTERN = r"^[0-9a-f]{12}$"
+"""A stored trial's id (``controller.trials.store.new_trial_id``)."""
 
 
 class _Model(BaseModel):
@@ -112,6 +133,55 @@ class EmgSpec(_Model):
         return steps
 
 
+class TraceSegment(_Model):
+    """One metric segment of a trace: ``[t_start_s, t_end_s)`` at level ``emg`` (when known)."""
+
+    t_start_s: FiniteFloat = Field(ge=0)
+    t_end_s: FiniteFloat = Field(gt=0)
+    emg: FiniteFloat | None = None
+
+    @model_validator(mode="after")
+    def _ordered(self) -> TraceSegment:
+        if not self.t_end_s > self.t_start_s:
+            raise ValueError("t_end_s must be > t_start_s")
+        return self
+
+
+class EmgTraceSpec(_Model):
+    """``emg`` of kind ``trace``: a recorded EMG level per tick.
+
+    ``levels[i]`` is the level at tick ``i`` (``t_s = i / rate_hz``), the last one held to the
+    end. The levels are inline (``levels``) or the ``emg`` column of a stored trial
+    (``trial_id``: a replay, ``controller.trials.replay``; the trial store reads them, so a
+    document naming a trial runs through the trial service, not ``myohand simulate``).
+    ``settle_s`` runs the closed loop that long at ``levels[0]`` before tick 0 (a recording
+    starts mid-session, with the hand already settled); ``segments`` are the metric segments
+    (the source trial's, so the metrics of a replay compare segment by segment), else they
+    are found where ``alpha`` changes, as for a recording.
+    """
+
+    kind: Literal["trace"]
+    levels: list[FiniteFloat] | None = Field(default=None, min_length=1, max_length=MAX_TRACE_LEVELS)
+    trial_id: str | None = Field(default=None, pattern=TRIAL_ID_PATTERN)
+    settle_s: FiniteFloat = Field(default=0.0, ge=0, le=MAX_SETTLE_S)
+    segments: list[TraceSegment] | None = Field(default=None, max_length=MAX_TRACE_SEGMENTS)
+
+    @field_validator("levels")
+    @classmethod
+    def _levels_valid(cls, levels: list[float] | None) -> list[float] | None:
+        if levels is not None:
+            for i, level in enumerate(levels):
+                if not 0.0 <= level <= 10.0:
+                    raise ValueError(f"level {i}: E must be in [0, 10], got {level}")
+        return levels
+
+    @model_validator(mode="after")
+    def _one_source(self) -> EmgTraceSpec:
+        if (self.levels is None) == (self.trial_id is None):
+            raise ValueError("give exactly one of levels (inline) and trial_id (a stored trial)")
+        return self
+
+
 class ControllerSpec(_Model):
     """``controller``: the design parameters of eq. 5 and eq. 6."""
 
@@ -169,13 +239,25 @@ class Scenario(_Model):
     rate_hz: FiniteFloat = Field(default=1000.0, ge=100, le=10000)
     hand: HandSpec = HandSpec()
     object: ObjectSpec = ObjectSpec()
-    emg: EmgSpec = EmgSpec()
+    emg: EmgSpec | EmgTraceSpec = EmgSpec()
     controller: ControllerSpec = ControllerSpec()
     setpoint: SetpointSpec = SetpointSpec()
     feedback: FeedbackSpec = FeedbackSpec()
     seed: int = 0
     name: str = Field(default="", max_length=MAX_NAME_CHARS)
     pace: Literal["fast", "realtime"] = "fast"
+
+    @field_validator("emg", mode="wrap")
+    @classmethod
+    def _emg_by_kind(cls, value: Any, handler: ValidatorFunctionWrapHandler) -> Any:
+        """``kind: "trace"`` is a trace, anything else (``kind`` left out too, as in every
+        document before traces) the steps: the errors then name ``emg.steps``, not a union
+        member."""
+        if isinstance(value, dict):
+            if value.get("kind") == "trace":
+                return EmgTraceSpec.model_validate(value)
+            return EmgSpec.model_validate(value)
+        return handler(value)
 
     @property
     def dt_s(self) -> float:
@@ -232,7 +314,14 @@ def describe_errors(exc: ValidationError) -> str:
 
 
 def emg_level_at(scenario: Scenario, t_s: float) -> float:
-    """The scripted EMG level at ``t_s`` (0 before the first step)."""
+    """The scripted EMG level at ``t_s`` (0 before the first step; a trace's level at the
+    tick, NaN when its levels are in the trial store)."""
+    if isinstance(scenario.emg, EmgTraceSpec):
+        levels = scenario.emg.levels
+        if levels is None:
+            return math.nan
+        i = min(len(levels) - 1, max(0, math.floor(t_s * scenario.rate_hz + 1e-9)))
+        return float(levels[i])
     level = 0.0
     for t0, e in scenario.emg.steps:
         if t0 <= t_s or math.isclose(t0, t_s):

@@ -40,7 +40,7 @@ from controller.plant.true_plant import (
     plant_reset,
 )
 from controller.sim.samples import SAMPLE_COLUMNS
-from controller.sim.scenario import Scenario, load_scenario
+from controller.sim.scenario import EmgTraceSpec, Scenario, load_scenario
 
 SETTLE_FRACTION = 0.2
 """Segment summaries average over the last 20 % of each EMG segment."""
@@ -83,8 +83,14 @@ class SimResult:
     def segments(self) -> list[SegmentSummary]:
         """One summary per EMG step that starts inside the run."""
         t = self.columns["t_s"]
-        steps = self.scenario.emg.steps
         duration = self.scenario.duration_s
+        emg = self.scenario.emg
+        if isinstance(emg, EmgTraceSpec):
+            # A trace's segments are its metric segments (if it names them), at their level.
+            steps = [(seg.t_start_s, seg.emg if seg.emg is not None else math.nan)
+                     for seg in (emg.segments or [])]  # fmt: skip
+        else:
+            steps = list(emg.steps)
         out: list[SegmentSummary] = []
         for k, (t0, level) in enumerate(steps):
             if t0 >= duration:
@@ -169,14 +175,22 @@ def run_closed_loop(
 
 @dataclass(eq=False)
 class PreparedRun:
-    """Everything :func:`run_closed_loop` needs, built from a scenario (Python side, once)."""
+    """Everything :func:`run_closed_loop` needs, built from a scenario (Python side, once).
+
+    ``settle_args`` and ``settle_out``: a pre-roll run before tick 0 on the same states (an
+    EMG trace's ``settle_s``), its samples discarded; ``None`` without one.
+    """
 
     scenario: Scenario
     args: tuple[Any, ...]
     out: NDArray[np.float64]
+    settle_args: tuple[Any, ...] | None = None
+    settle_out: NDArray[np.float64] | None = None
 
     def run(self) -> SimResult:
         """Run the jitted loop and wrap the columns (call once per preparation)."""
+        if self.settle_args is not None and self.settle_out is not None:
+            cast(Any, run_closed_loop)(*self.settle_args, self.settle_out)
         cast(Any, run_closed_loop)(*self.args, self.out)
         columns = {name: self.out[j] for j, name in enumerate(SAMPLE_COLUMNS)}
         return SimResult(columns=columns, scenario=self.scenario)
@@ -188,10 +202,53 @@ def force_controller(scenario: Scenario) -> DiscreteForceController:
     return discretise_force_controller(design, scenario.dt_s)
 
 
-def prepare(scenario: Scenario, controller: DiscreteForceController | None = None) -> PreparedRun:
+def trace_steps(
+    levels: NDArray[np.float64], rate_hz: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A per-tick level trace as the kernel's steps: one step where the level changes
+    (tick ``i`` at ``i / rate_hz``, the kernel's own tick times), so holding each step gives
+    tick ``i`` exactly ``levels[i]``."""
+    e = np.ascontiguousarray(levels, dtype=np.float64).ravel()
+    if e.size == 0:
+        raise ValueError("emg.levels: a trace needs at least one level")
+    idx = np.concatenate(([0], np.flatnonzero(e[1:] != e[:-1]) + 1))
+    return np.ascontiguousarray(idx / float(rate_hz)), np.ascontiguousarray(e[idx])
+
+
+def emg_step_arrays(
+    scenario: Scenario, emg_levels: NDArray[np.float64] | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``(t_s, E)`` step arrays of the scenario's EMG: its steps, or its trace (inline
+    levels, or ``emg_levels`` for a trace whose levels are in the trial store)."""
+    emg = scenario.emg
+    if isinstance(emg, EmgTraceSpec):
+        if emg_levels is not None:
+            levels = np.asarray(emg_levels, dtype=np.float64)
+        elif emg.levels is not None:
+            levels = np.asarray(emg.levels, dtype=np.float64)
+        else:
+            raise ValueError(
+                f"emg.trial_id: the levels of trial {emg.trial_id} are in the trial store; "
+                "replay it there (myohand replay, POST /api/trials/{id}/replay) or give "
+                "emg.levels"
+            )
+        return trace_steps(levels, scenario.rate_hz)
+    if emg_levels is not None:
+        raise ValueError("emg_levels: only a trace (emg.kind 'trace') takes levels")
+    steps = np.array(emg.steps, dtype=float).reshape(-1, 2)
+    return np.ascontiguousarray(steps[:, 0]), np.ascontiguousarray(steps[:, 1])
+
+
+def prepare(
+    scenario: Scenario,
+    controller: DiscreteForceController | None = None,
+    *,
+    emg_levels: NDArray[np.float64] | None = None,
+) -> PreparedRun:
     """Design and discretise the controller (unless ``controller`` is given: the one
     :func:`force_controller` returns for this scenario, e.g. cached by a sweep), pack every
-    kernel's arrays, allocate the output."""
+    kernel's arrays, allocate the output. ``emg_levels``: the per-tick levels of a trace
+    whose levels are not inline (a replay's, read from the trial store)."""
     ctrl = controller if controller is not None else force_controller(scenario)
     plant_params = scenario.plant_params()
     plant_p = pack_plant_params(plant_params)
@@ -199,8 +256,8 @@ def prepare(scenario: Scenario, controller: DiscreteForceController | None = Non
     rng = new_rng(scenario.seed)
     theta0 = min(max(0.0, plant_params.theta_min_rad), plant_params.theta_max_rad)
     plant_reset(plant_p, plant_s, rng, theta0)
-    steps = np.array(scenario.emg.steps, dtype=float).reshape(-1, 2)
-    args = (
+    step_t, step_e = emg_step_arrays(scenario, emg_levels)
+    states = (
         plant_p,
         plant_s,
         rng,
@@ -211,21 +268,31 @@ def prepare(scenario: Scenario, controller: DiscreteForceController | None = Non
         new_setpoint_state(),
         scenario.feedback.to_params().pack(),
         new_feedback_state(),
-        np.ascontiguousarray(steps[:, 0]),
-        np.ascontiguousarray(steps[:, 1]),
-        float(scenario.rate_hz),
     )
+    args = (*states, step_t, step_e, float(scenario.rate_hz))
     out = np.empty((len(SAMPLE_COLUMNS), scenario.n_samples))
-    return PreparedRun(scenario=scenario, args=args, out=out)
+    settle_s = scenario.emg.settle_s if isinstance(scenario.emg, EmgTraceSpec) else 0.0
+    n_settle = round(settle_s * scenario.rate_hz)
+    if n_settle <= 0:
+        return PreparedRun(scenario=scenario, args=args, out=out)
+    # The pre-roll holds the trace's first level; the states carry over into tick 0.
+    settle = (*states, np.zeros(1), step_e[:1].copy(), float(scenario.rate_hz))
+    settle_out = np.empty((len(SAMPLE_COLUMNS), n_settle))
+    return PreparedRun(
+        scenario=scenario, args=args, out=out, settle_args=settle, settle_out=settle_out
+    )
 
 
-def simulate(scenario: Scenario | dict[str, Any]) -> SimResult:
+def simulate(
+    scenario: Scenario | dict[str, Any], *, emg_levels: NDArray[np.float64] | None = None
+) -> SimResult:
     """Run a scenario's closed loop as fast as possible; deterministic for its ``seed``.
 
-    ``hand.kind`` is ignored: the simulator always runs the simulated hand.
+    ``hand.kind`` is ignored: the simulator always runs the simulated hand. ``emg_levels``:
+    the per-tick levels of an ``emg`` trace that names a stored trial (see :func:`prepare`).
     """
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-    return prepare(sc).run()
+    return prepare(sc, emg_levels=emg_levels).run()
 
 
 def warm_up() -> None:

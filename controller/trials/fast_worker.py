@@ -36,7 +36,9 @@ def execute_fast_trial(data_dir: str, trial_id: str, document: Mapping[str, Any]
         if not store.mark_running(trial_id):
             log.info("trial %s was %s before it ran", trial_id, store.get_trial(trial_id).status)
             return 0
-        result = simulate(scenario)
+        source = _replay_source(store, scenario)
+        levels = None if source is None else source[2]
+        result = simulate(scenario, emg_levels=levels)
         columns = result.columns
         n = len(columns["t_s"])
         store.update_trial(trial_id, progress=50.0)
@@ -53,11 +55,38 @@ def execute_fast_trial(data_dir: str, trial_id: str, document: Mapping[str, Any]
         finally:
             conn.close()
         metrics = compute_metrics(document, columns)
+        if source is not None:
+            from controller.trials.replay import compare
+
+            src_id, (seq, src_cols), _ = source
+            metrics["replay"] = {
+                "source_id": src_id,
+                **compare(store.get_trial(src_id).metrics, metrics, seq, src_cols, columns),
+            }
         if not store.finish_trial(trial_id, "done", metrics=metrics):
             store.recount(trial_id)  # aborted while the last chunk was written
         return n
     finally:
         store.close()
+
+
+def _replay_source(store: TrialStore, scenario: Any) -> tuple[str, Any, Any] | None:
+    """For a replay (an EMG trace naming a stored trial): ``(source id, (seq, columns),
+    per-tick levels)`` read from the store; ``None`` for any other trial. A source deleted
+    meanwhile fails the trial with that reason."""
+    from controller.sim.scenario import EmgTraceSpec
+    from controller.trials.replay import trace_levels
+    from controller.trials.store import TrialNotFound
+
+    emg = scenario.emg
+    if not isinstance(emg, EmgTraceSpec) or emg.trial_id is None:
+        return None
+    try:
+        store.get_trial(emg.trial_id)
+    except TrialNotFound:
+        raise RuntimeError(f"the source trial {emg.trial_id} was deleted before the replay ran")
+    seq, cols = store.read_samples(emg.trial_id)
+    return emg.trial_id, (seq, cols), trace_levels(seq, cols["emg"], scenario.n_samples)
 
 
 def warm_up_worker() -> None:

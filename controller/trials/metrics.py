@@ -274,8 +274,19 @@ def all_segment_metrics(
 def protocol_segments(
     protocol: Mapping[str, Any], columns: Mapping[str, NDArray[np.float64]]
 ) -> list[Segment]:
-    """Segments of a stored trial: from its EMG steps when it has them, else from ``alpha``."""
+    """Segments of a stored trial: from its EMG steps when it has them, a trace's own
+    ``segments`` (a replay's: its source's), else from ``alpha``."""
     emg = protocol.get("emg") if isinstance(protocol, Mapping) else None
+    if isinstance(emg, Mapping) and emg.get("kind") == "trace" and emg.get("segments"):
+        return [
+            Segment(
+                i,
+                float(seg["t_start_s"]),
+                float(seg["t_end_s"]),
+                math.nan if seg.get("emg") is None else float(seg["emg"]),
+            )
+            for i, seg in enumerate(emg["segments"])
+        ]
     if isinstance(emg, Mapping) and emg.get("kind") == "steps" and emg.get("steps"):
         duration = float(protocol.get("duration_s", 0.0))
         t = columns["t_s"]

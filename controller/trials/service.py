@@ -39,6 +39,7 @@ from controller.sim.samples import samples_to_csv_text
 from controller.trials.fast_runner import FastRunner, FastRunnerStopped
 from controller.trials.fast_worker import execute_fast_trial
 from controller.trials.live import LiveLink, LiveRun
+from controller.trials.replay import ReplayError, ReplayPlan, ReplayRequest, plan_replay
 from controller.trials.snapshot import scenario_snapshot
 from controller.trials.store import (
     FINAL_STATUSES,
@@ -60,12 +61,14 @@ that transient (and what the allocator keeps of it, per thread) near 2 MiB."""
 
 __all__ = [
     "RecordingRequest",
+    "ReplayRequest",
     "TrialConflict",
     "TrialLimits",
     "TrialNotFound",
     "TrialQueueFull",
     "TrialRequestError",
     "TrialService",
+    "run_replay_inline",
 ]
 
 
@@ -236,13 +239,50 @@ class TrialService:
                 self._submit_fast(tid, protocol)
             return self.store.get_trial(tid)
         self._check_live_duration("duration_s", scenario.duration_s)
+        if scenario.emg.kind != "steps":
+            raise TrialRequestError(
+                "emg.kind", "a realtime trial drives the slider from steps; a trace runs fast"
+            )
         return self._start_live(
             protocol,
             name=name,
             kind="scripted",
-            steps=[(float(t), float(e)) for t, e in scenario.emg.steps],
+            steps=[(float(t), float(e)) for t, e in getattr(scenario.emg, "steps", [])],
             duration_s=scenario.duration_s,
         )
+
+    def replay(self, trial_id: str, request: Mapping[str, Any] | ReplayRequest) -> TrialRecord:
+        """Replay a stored trial's recorded EMG through the fast simulator with ``request``'s
+        changes (:mod:`controller.trials.replay`): a new fast trial linked to its source.
+
+        Raises
+        ------
+        TrialNotFound
+            No trial ``trial_id`` (404).
+        pydantic.ValidationError
+            A bad request field, or a combination that is no valid trial document (422).
+        TrialConflict
+            The source is still running or has no samples, or the service is not running (409).
+        TrialRequestError, TrialQueueFull
+            Beyond ``max_trial_samples`` (422) or a full fast queue (429).
+        """
+        if not self._started:
+            raise TrialConflict("the trial service is not running")
+        if not isinstance(request, ReplayRequest):
+            if not isinstance(request, Mapping):
+                raise TrialRequestError("body", "must be a JSON object")
+            request = ReplayRequest.model_validate(dict(request))
+        plan = _plan(self.store, trial_id, request)
+        scenario = plan.scenario
+        self._check_samples("duration_s", scenario.duration_s, scenario.rate_hz, "rate_hz")
+        snapshot = {**scenario_snapshot(scenario), "replay": plan.info}
+        with self._queue_lock:
+            self._check_queue()
+            tid = self.store.create_trial(
+                plan.protocol, pace="fast", name=plan.name, snapshot=snapshot, source_id=trial_id
+            )
+            self._submit_fast(tid, plan.protocol)
+        return self.store.get_trial(tid)
 
     # -- bounds ------------------------------------------------------------------------------
 
@@ -376,6 +416,7 @@ class TrialService:
         status: str | None = None,
         limit: int = 100,
         offset: int = 0,
+        source_id: str | None = None,
     ) -> list[TrialRecord]:
         if status is not None and status not in STATUSES:
             raise TrialRequestError("status", f"must be one of {', '.join(STATUSES)}")
@@ -383,7 +424,9 @@ class TrialService:
             raise TrialRequestError("limit", "must be between 1 and 1000")
         if offset < 0:
             raise TrialRequestError("offset", "must be >= 0")
-        return self.store.list_trials(name=name, status=status, limit=limit, offset=offset)
+        return self.store.list_trials(
+            name=name, status=status, limit=limit, offset=offset, source_id=source_id
+        )
 
     def get(self, trial_id: str) -> TrialRecord:
         return self.store.get_trial(trial_id)
@@ -517,6 +560,37 @@ def run_fast_inline(store: TrialStore, document: Mapping[str, Any]) -> TrialReco
     )
     try:
         execute_fast_trial(str(store.data_dir), tid, protocol)
+    except BaseException as exc:
+        store.finish_trial(tid, "failed", error=f"{type(exc).__name__}: {exc}")
+        raise
+    return store.get_trial(tid)
+
+
+def _plan(store: TrialStore, trial_id: str, request: ReplayRequest) -> ReplayPlan:
+    """The replay plan of a stored trial (``TrialNotFound``; ``TrialConflict`` for a source
+    that is running or has no samples)."""
+    source = store.get_trial(trial_id)
+    count, ticks = store.seq_extent(trial_id)
+    try:
+        return plan_replay(source, request, n_ticks=ticks, gaps=ticks - count)
+    except ReplayError as exc:
+        raise TrialConflict(exc.message) from exc
+
+
+def run_replay_inline(
+    store: TrialStore, trial_id: str, request: Mapping[str, Any] | ReplayRequest
+) -> TrialRecord:
+    """Replay a stored trial on the calling thread (``myohand replay`` without ``--server``);
+    the errors of :meth:`TrialService.replay`."""
+    if not isinstance(request, ReplayRequest):
+        request = ReplayRequest.model_validate(dict(request))
+    plan = _plan(store, trial_id, request)
+    snapshot = {**scenario_snapshot(plan.scenario), "replay": plan.info}
+    tid = store.create_trial(
+        plan.protocol, pace="fast", name=plan.name, snapshot=snapshot, source_id=trial_id
+    )
+    try:
+        execute_fast_trial(str(store.data_dir), tid, plan.protocol)
     except BaseException as exc:
         store.finish_trial(tid, "failed", error=f"{type(exc).__name__}: {exc}")
         raise

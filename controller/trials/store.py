@@ -6,7 +6,8 @@ Layout (``<data_dir>/trials.sqlite3``; schema version in ``PRAGMA user_version``
   ``status`` (``queued`` | ``running`` | ``done`` | ``aborted`` | ``interrupted`` | ``failed``),
   ``pace`` (``fast`` | ``realtime``), ISO-8601 UTC ``created_at`` / ``started_at`` /
   ``ended_at``, ``protocol`` / ``snapshot`` / ``metrics`` as JSON text, ``progress`` (percent)
-  and ``error``.
+  and ``error``; ``source_id`` (v5): the trial a replay re-ran (``controller.trials.replay``),
+  NULL for every other trial.
 - ``samples``: ``(trial_id, seq)`` primary key (``WITHOUT ROWID``: the rows are clustered by
   trial and sequence, so a trial's samples are one range scan) and one ``REAL`` column per
   sample column of docs/design.md §7. NaN is stored as NULL (SQLite does that itself) and read back
@@ -181,11 +182,20 @@ def _migrate_v4(conn: sqlite3.Connection) -> None:
     )
 
 
+def _migrate_v5(conn: sqlite3.Connection) -> None:
+    """Replays (``controller.trials.replay``): ``trials.source_id``, the trial a replay re-ran
+    through another controller, set point or plant (NULL for every trial before, and for
+    every trial that is not a replay), indexed to list a trial's replays."""
+    conn.execute("ALTER TABLE trials ADD COLUMN source_id TEXT")
+    conn.execute("CREATE INDEX trials_source ON trials (source_id)")
+
+
 MIGRATIONS: tuple[Callable[[sqlite3.Connection], None], ...] = (
     _migrate_v1,
     _migrate_v2,
     _migrate_v3,
     _migrate_v4,
+    _migrate_v5,
 )
 SCHEMA_VERSION = len(MIGRATIONS)
 
@@ -272,6 +282,8 @@ class TrialRecord:
     progress: float
     error: str | None
     n_samples: int = 0
+    source_id: str | None = None
+    """The trial this one replayed (``None``: not a replay)."""
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready dict (the ``GET /api/trials/{id}`` body)."""
@@ -287,6 +299,7 @@ class TrialRecord:
             "progress": self.progress,
             "error": self.error,
             "n_samples": self.n_samples,
+            "source_id": self.source_id,
             "protocol": self.protocol,
             "snapshot": self.snapshot,
             "metrics": self.metrics,
@@ -295,7 +308,7 @@ class TrialRecord:
 
 _TRIAL_FIELDS = (
     "id, name, kind, status, pace, created_at, started_at, ended_at, protocol, snapshot, "
-    "metrics, progress, error, n_samples"
+    "metrics, progress, error, n_samples, source_id"
 )
 _COUNT_SQL = "(SELECT COUNT(*) FROM samples WHERE samples.trial_id = trials.id)"
 
@@ -434,8 +447,9 @@ class TrialStore:
         status: str = "queued",
         snapshot: Mapping[str, Any] | None = None,
         trial_id: str | None = None,
+        source_id: str | None = None,
     ) -> str:
-        """Insert a trial and return its id."""
+        """Insert a trial and return its id (``source_id``: the trial a replay re-runs)."""
         if pace not in PACES:
             raise ValueError(f"pace must be one of {PACES}, got {pace!r}")
         if kind not in KINDS:
@@ -444,8 +458,8 @@ class TrialStore:
             raise ValueError(f"status must be one of {STATUSES}, got {status!r}")
         tid = trial_id or new_trial_id()
         self._conn().execute(
-            "INSERT INTO trials (id, name, kind, status, pace, created_at, protocol, snapshot) "
-            "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            "INSERT INTO trials (id, name, kind, status, pace, created_at, protocol, snapshot, "
+            "source_id) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
             (
                 tid,
                 name,
@@ -455,6 +469,7 @@ class TrialStore:
                 utc_now(),
                 _dumps(json_safe(dict(protocol))),
                 _dumps(json_safe(snapshot)),
+                source_id,
             ),
         )
         return tid
@@ -540,7 +555,7 @@ class TrialStore:
         """A record from a ``_TRIAL_FIELDS`` row; the sample count is stored for a finished
         trial and counted for one that is still writing."""
         (tid, name, kind, status, pace, created, started, ended, protocol, snapshot, metrics,
-         progress, error, stored_count) = row  # fmt: skip
+         progress, error, stored_count, source_id) = row  # fmt: skip
         n_samples = stored_count
         if n_samples is None or status not in FINAL_STATUSES:
             n_samples = self.count_samples(tid)
@@ -559,6 +574,7 @@ class TrialStore:
             progress=float(progress),
             error=error,
             n_samples=int(n_samples),
+            source_id=source_id,
         )
 
     def get_trial(self, trial_id: str) -> TrialRecord:
@@ -578,10 +594,15 @@ class TrialStore:
         status: str | None = None,
         limit: int = 100,
         offset: int = 0,
+        source_id: str | None = None,
     ) -> list[TrialRecord]:
-        """Trials newest first, optionally filtered by exact ``status`` and ``name`` substring."""
+        """Trials newest first, optionally filtered by exact ``status``, ``name`` substring
+        and ``source_id`` (the replays of that trial)."""
         where: list[str] = []
         params: list[Any] = []
+        if source_id is not None:
+            where.append("source_id = ?")
+            params.append(source_id)
         if status is not None:
             where.append("status = ?")
             params.append(status)
@@ -622,6 +643,16 @@ class TrialStore:
             raise
 
     # -- samples ---------------------------------------------------------------------------
+
+    def seq_extent(self, trial_id: str) -> tuple[int, int]:
+        """``(count, ticks)`` of the trial's samples: how many are stored, and the largest
+        ``seq`` plus one (more than the count when the recording has gaps; 0 without any)."""
+        row = (
+            self._conn()
+            .execute("SELECT COUNT(*), MAX(seq) FROM samples WHERE trial_id = ?", (trial_id,))
+            .fetchone()
+        )
+        return int(row[0]), (0 if row[1] is None else int(row[1]) + 1)
 
     def count_samples(self, trial_id: str) -> int:
         row = (
