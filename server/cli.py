@@ -1,4 +1,4 @@
-"""The ``myohand`` command line: ``serve``, ``design``, ``simulate``, ``trial``, ``sweep``,
+"""The ``myohand`` command line: ``serve``, ``design``, ``simulate``, ``trial``, ``replay``, ``sweep``,
 ``emulate``, ``config``.
 
 Exit codes: 0 success, 1 a run that failed, 2 bad input (with a message naming the field).
@@ -19,6 +19,7 @@ COMMANDS = {
     "design": "design",
     "simulate": "simulate",
     "trial": "trial",
+    "replay": "replay",
     "sweep": "sweep",
     "emulate": "emulate",
     "config": "config",

@@ -419,3 +419,59 @@ def compare(
             },
         }
     )
+
+
+def _cell(value: Any, digits: int = 4) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return str(value)
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return f"{value:.{digits}g}"
+    return str(value)
+
+
+def format_comparison(comparison: Mapping[str, Any]) -> str:
+    """A plain-text table of :func:`compare`'s result (for the CLI): the summary and the
+    per-segment metrics side by side with ``diff`` = replay - source, then the largest
+    sample differences."""
+    lines = [f"{'summary':<34}  {'source':>12}  {'replay':>12}  {'diff':>12}"]
+    for key, row in (comparison.get("summary") or {}).items():
+        lines.append(
+            f"{key:<34}  {_cell(row.get('source')):>12}  {_cell(row.get('replay')):>12}  "
+            f"{_cell(row.get('diff')):>12}"
+        )
+    segs = comparison.get("segments") or []
+    if segs:
+        lines.append("")
+        head = ["seg", "t0_s", "E"]
+        fields = ("target_grip_nmm", "settled_grip_true_nmm", "steady_state_error_nmm",
+                  "settling_time_s", "overshoot_pct")  # fmt: skip
+        short = ("target", "grip_true", "ss_err", "settle_s", "ovs_%")
+        for s in short:
+            head += [f"{s}:src", f"{s}:rep", f"{s}:diff"]
+        rows = []
+        for seg in segs:
+            row = [_cell(seg.get("index")), _cell(seg.get("t_start_s")), _cell(seg.get("emg"))]
+            for f in fields:
+                cell = seg.get(f) or {}
+                row += [_cell(cell.get("source")), _cell(cell.get("replay")), _cell(cell.get("diff"))]
+            rows.append(row)
+        widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
+        lines.append("  ".join(h.rjust(w) for h, w in zip(head, widths, strict=True)))
+        lines += ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
+    samples = comparison.get("samples") or {}
+    if samples:
+        lines.append("")
+        lines.append(
+            f"samples compared: {samples.get('n_compared')}, source target span "
+            f"{_cell(samples.get('target_span_nmm'))} N·mm"
+        )
+        rel = samples.get("max_abs_diff_rel_span") or {}
+        for col, value in (samples.get("max_abs_diff") or {}).items():
+            share = rel.get(col)
+            tail = f"  ({share * 100:.3g} % of the span)" if isinstance(share, float) else ""
+            lines.append(f"  max |replay - source| {col:<12} {_cell(value)}{tail}")
+    return "\n".join(lines)

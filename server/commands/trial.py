@@ -251,6 +251,7 @@ def _list_rows(records: list[dict[str, Any]]) -> None:
         print(
             f"{r['id']:<12}  {r['created_at'][:26]:<26}  {r['status']:<11}  {r['pace']:<8}  "
             f"{r.get('n_samples', 0):>8}  {r.get('name') or ''}"
+            + (f"  (replay of {r['source_id']})" if r.get("source_id") else "")
         )
 
 

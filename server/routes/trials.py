@@ -25,6 +25,13 @@ Endpoints (JSON unless said otherwise):
 - ``GET /api/trials/{id}``: status, progress, protocol, snapshot, metrics, markers, events.
 - ``GET /api/trials/{id}/samples``: CSV (the columns of ``myohand simulate``), streamed;
   ``?format=json`` or ``Accept: application/json`` for column arrays.
+- ``POST /api/trials/{id}/replay`` with the overrides (:class:`~controller.trials.replay.ReplayRequest`:
+  ``epsilon``, ``rho``, ``gain_nmm``, ``offset_nmm``, ``mode``, ``object_kind``, ``contact_rad``,
+  ``stiffness_nmm_per_rad``, ``object_damping_nmms_per_rad``, ``k_scale``, ``c_scale``, ``seed``,
+  ``settle_s``, ``name``; all optional): the trial's recorded EMG through the fast simulator, a
+  new fast trial linked to its source (``source_id``); 201 with ``Location``; 404 unknown
+  trial; 409 when the source is queued, running or has no samples; 422 naming the field; 429
+  when the fast queue is full. ``GET /api/trials?source_id=ID`` lists a trial's replays.
 - ``POST /api/trials/{id}/abort``, ``POST /api/trials/{id}/stop`` (a recording's Stop),
   ``POST /api/trials/{id}/markers`` ``{"label", "t_s"?}``, ``DELETE /api/trials/{id}``
   (409 while running).
@@ -46,6 +53,7 @@ from fastapi import APIRouter, Body, Depends, HTTPException, Query, Request, Res
 from fastapi.responses import JSONResponse, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from controller.trials.replay import ReplayRequest
 from controller.trials.service import (
     TrialConflict,
     TrialLimits,
@@ -233,10 +241,15 @@ def list_trials(
     ] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
+    source_id: Annotated[
+        str | None, Query(max_length=12, description="only the replays of this trial")
+    ] = None,
 ) -> Any:
-    """Trials, newest first: ids, status, progress and the metrics summary."""
+    """Trials, newest first: ids, status, progress, ``source_id`` and the metrics summary."""
     try:
-        records = service.list_trials(name=name, status=status_, limit=limit, offset=offset)
+        records = service.list_trials(
+            name=name, status=status_, limit=limit, offset=offset, source_id=source_id
+        )
     except TrialRequestError as exc:
         return _request_error(exc)
     return {"trials": [_summary(r) for r in records]}
@@ -289,6 +302,47 @@ def _change(trial_id: str, fn: Any, *args: Any) -> Any:
         raise _not_found(trial_id) from None
     except TrialConflict as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+
+
+@router.post(
+    "/{trial_id}/replay",
+    status_code=status.HTTP_201_CREATED,
+    responses={
+        201: {"description": "the replay (a fast trial, queued); Location names it"},
+        **problem_responses(404, 409, 422),
+    },
+    openapi_extra={
+        "requestBody": {
+            "required": False,
+            "content": {"application/json": {"schema": ReplayRequest.model_json_schema()}},
+        }
+    },
+)
+def replay_trial(
+    trial_id: str,
+    service: Trials,
+    response: Response,
+    body: Annotated[dict[str, Any] | None, Body(examples=[{"epsilon": 0.008}])] = None,
+) -> Any:
+    """Run the trial's recorded EMG trace (its ``emg`` column) through the fast simulator
+    with another controller, set point or plant: a new trial linked to its source, whose
+    metrics end with ``replay`` (side by side, with the differences)."""
+    try:
+        record = service.replay(trial_id, body or {})
+    except ValidationError as exc:
+        return _validation_response(exc)
+    except TrialRequestError as exc:
+        return _request_error(exc)
+    except TrialNotFound:
+        raise _not_found(trial_id) from None
+    except TrialConflict as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    except TrialQueueFull as exc:
+        raise HTTPException(
+            status.HTTP_429_TOO_MANY_REQUESTS, str(exc), headers={"Retry-After": "1"}
+        ) from exc
+    response.headers["Location"] = f"/api/trials/{record.id}"
+    return record.as_dict()
 
 
 @router.post("/{trial_id}/abort", responses=_CHANGE)
