@@ -46,6 +46,7 @@ export class TelemetryCharts {
     this.source = null; // () => {t_s: ArrayLike, [column]: ArrayLike}
     this.mode = "live"; // "live": scroll with the newest sample; "replay": whole trial + cursor
     this.cursorT = null;
+    this.overlay = null; // {columns: {[column]: array aligned with the source's t_s}, series}
     this.dirty = false;
     this.rafPending = false;
     this.plots = CHART_SPECS.map((spec) => this.makePlot(spec));
@@ -118,6 +119,30 @@ export class TelemetryCharts {
     if (grip.plot.series[idx].show !== available) grip.plot.setSeries(idx, { show: available });
   }
 
+  /**
+   * Draw extra series on the grip chart (a replay's target, estimate and true grip over the
+   * trial shown), or none (`null`). `overlay.series`: [{column, label, color, dash}], each
+   * column an array aligned with the source's `t_s` (null where there is no value).
+   */
+  setOverlay(overlay) {
+    const grip = this.plots[0];
+    const base = 1 + grip.spec.series.length;
+    while (grip.plot.series.length > base) grip.plot.delSeries(grip.plot.series.length - 1);
+    this.overlay = overlay;
+    for (const s of overlay?.series ?? []) {
+      grip.plot.addSeries({
+        label: s.label,
+        stroke: cssVar(s.color),
+        width: s.width ?? 1.5,
+        dash: s.dash,
+        value: fmt(1),
+        spanGaps: false,
+      });
+    }
+    grip.el.dataset.overlay = overlay ? String(overlay.id ?? "") : "";
+    this.invalidate();
+  }
+
   /** Use `source()` for the data and schedule a redraw. */
   setSource(source, mode) {
     this.source = source;
@@ -143,8 +168,9 @@ export class TelemetryCharts {
     if (!this.dirty || !this.source) return;
     this.dirty = false;
     const cols = this.source();
-    for (const { spec, plot, el } of this.plots) {
-      plot.setData([cols.t_s, ...spec.series.map((s) => cols[s.column])]);
+    for (const [k, { spec, plot, el }] of this.plots.entries()) {
+      const extra = k === 0 && this.overlay ? this.overlay.series.map((s) => this.overlay.columns[s.column]) : [];
+      plot.setData([cols.t_s, ...spec.series.map((s) => cols[s.column]), ...extra]);
       el.dataset.points = String(cols.t_s.length);
     }
   }

@@ -11,6 +11,7 @@ import { TelemetryClient } from "./telemetry.js";
 import { EmgPanel } from "./emg.js";
 import { TrialsPanel } from "./trials.js";
 import { StudiesPanel } from "./studies.js";
+import { WhatIfPanel } from "./replay.js";
 
 const WINDOW_S = 10;
 // Charts keep every 5th sample (200 Hz at a 1 kHz loop): smooth traces, 2000 points per chart.
@@ -71,6 +72,7 @@ class Console {
     this.sim = new SimHandPanel();
     this.trials = new TrialsPanel(this);
     this.studies = new StudiesPanel(this);
+    this.whatIf = new WhatIfPanel(this);
     this.emgPanel = new EmgPanel((settable, level) => this.setSliderEnabled(settable, level));
 
     this.paused = false;
@@ -123,6 +125,7 @@ class Console {
     }
     this.trials.start(paths);
     this.studies.start(paths);
+    this.whatIf.start(paths);
     this.emgPanel.start(paths);
   }
 

@@ -164,6 +164,11 @@ export class TrialsPanel {
         td.textContent = String(c ?? "");
       });
       if (t.error) tr.cells[2].title = t.error;
+      if (t.source_id) {
+        // A replay (web/src/js/replay.js): linked to the trial whose EMG it re-ran.
+        tr.dataset.source = String(t.source_id);
+        tr.cells[1].title = `replay of trial ${t.source_id}`;
+      }
       const actions = tr.insertCell();
       actions.className = "col-actions";
       const label = t.name ? `${t.name} (${id})` : id;
@@ -332,6 +337,8 @@ export class TrialsPanel {
     this.moveCursor(t[0]);
     for (const tr of this.body.rows) tr.toggleAttribute("aria-current", tr.dataset.id === id);
     this.setMessage(`Replaying trial ${id}.`, "ok");
+    // The "what if" replay (web/src/js/replay.js) offers to re-run this trial's EMG.
+    document.dispatchEvent(new CustomEvent("myohand:replay-open", { detail: { id, detail, columns, stride } }));
   }
 
   showMarkers(markers) {
@@ -431,6 +438,7 @@ export class TrialsPanel {
   }
 
   exitReplay() {
+    if (this.replay) document.dispatchEvent(new CustomEvent("myohand:replay-close"));
     this.replay = null;
     $("replay-bar").hidden = true;
     for (const tr of this.body.rows) tr.removeAttribute("aria-current");
