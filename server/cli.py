@@ -1,5 +1,5 @@
-"""The ``myohand`` command line: ``serve``, ``design``, ``simulate``, ``trial``, ``replay``, ``sweep``,
-``emulate``, ``config``.
+"""The ``myohand`` command line: ``serve``, ``design``, ``simulate``, ``trial``, ``replay``,
+``sweep``, ``emulate``, ``config``.
 
 Exit codes: 0 success, 1 a run that failed, 2 bad input (with a message naming the field).
 """

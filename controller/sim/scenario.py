@@ -161,7 +161,9 @@ class EmgTraceSpec(_Model):
     """
 
     kind: Literal["trace"]
-    levels: list[FiniteFloat] | None = Field(default=None, min_length=1, max_length=MAX_TRACE_LEVELS)
+    levels: list[FiniteFloat] | None = Field(
+        default=None, min_length=1, max_length=MAX_TRACE_LEVELS
+    )
     trial_id: str | None = Field(default=None, pattern=TRIAL_ID_PATTERN)
     settle_s: FiniteFloat = Field(default=0.0, ge=0, le=MAX_SETTLE_S)
     segments: list[TraceSegment] | None = Field(default=None, max_length=MAX_TRACE_SEGMENTS)

@@ -84,7 +84,9 @@ def _replay_source(store: TrialStore, scenario: Any) -> tuple[str, Any, Any] | N
     try:
         store.get_trial(emg.trial_id)
     except TrialNotFound:
-        raise RuntimeError(f"the source trial {emg.trial_id} was deleted before the replay ran")
+        raise RuntimeError(
+            f"the source trial {emg.trial_id} was deleted before the replay ran"
+        ) from None
     seq, cols = store.read_samples(emg.trial_id)
     return emg.trial_id, (seq, cols), trace_levels(seq, cols["emg"], scenario.n_samples)
 

@@ -119,9 +119,7 @@ class ReplayRequest(BaseModel):
     contact_rad: Finite | None = Field(
         default=None, ge=CONTACT_RAD_RANGE[0], le=CONTACT_RAD_RANGE[1]
     )
-    stiffness_nmm_per_rad: Finite | None = Field(
-        default=None, gt=0, le=STIFFNESS_MAX_NMM_PER_RAD
-    )
+    stiffness_nmm_per_rad: Finite | None = Field(default=None, gt=0, le=STIFFNESS_MAX_NMM_PER_RAD)
     object_damping_nmms_per_rad: Finite | None = Field(
         default=None, ge=0, le=DAMPING_MAX_NMMS_PER_RAD
     )
@@ -260,7 +258,9 @@ def plan_replay(
             f"first level for {settle_s:g} s before tick 0 (a settled hand starts settled)"
         )
     if live and gaps:
-        notes.append(f"{gaps} ticks are missing in the source: the replay holds the level over them")
+        notes.append(
+            f"{gaps} ticks are missing in the source: the replay holds the level over them"
+        )
     segments = _source_segments(source.metrics)
     doc = {
         **base,
@@ -313,7 +313,9 @@ def _source_segments(metrics: Mapping[str, Any] | None) -> list[dict[str, Any]] 
     return out or None
 
 
-def trace_levels(seq: NDArray[np.int64], emg: NDArray[np.float64], n_ticks: int) -> NDArray[np.float64]:
+def trace_levels(
+    seq: NDArray[np.int64], emg: NDArray[np.float64], n_ticks: int
+) -> NDArray[np.float64]:
     """The per-tick level of a stored trial: ``emg`` at each recorded ``seq``, the last
     level held over missing ticks (a gap) and non-finite levels (0 before any)."""
     levels = np.zeros(n_ticks)
@@ -457,7 +459,11 @@ def format_comparison(comparison: Mapping[str, Any]) -> str:
             row = [_cell(seg.get("index")), _cell(seg.get("t_start_s")), _cell(seg.get("emg"))]
             for f in fields:
                 cell = seg.get(f) or {}
-                row += [_cell(cell.get("source")), _cell(cell.get("replay")), _cell(cell.get("diff"))]
+                row += [
+                    _cell(cell.get("source")),
+                    _cell(cell.get("replay")),
+                    _cell(cell.get("diff")),
+                ]
             rows.append(row)
         widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
         lines.append("  ".join(h.rjust(w) for h, w in zip(head, widths, strict=True)))

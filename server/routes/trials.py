@@ -25,10 +25,11 @@ Endpoints (JSON unless said otherwise):
 - ``GET /api/trials/{id}``: status, progress, protocol, snapshot, metrics, markers, events.
 - ``GET /api/trials/{id}/samples``: CSV (the columns of ``myohand simulate``), streamed;
   ``?format=json`` or ``Accept: application/json`` for column arrays.
-- ``POST /api/trials/{id}/replay`` with the overrides (:class:`~controller.trials.replay.ReplayRequest`:
-  ``epsilon``, ``rho``, ``gain_nmm``, ``offset_nmm``, ``mode``, ``object_kind``, ``contact_rad``,
-  ``stiffness_nmm_per_rad``, ``object_damping_nmms_per_rad``, ``k_scale``, ``c_scale``, ``seed``,
-  ``settle_s``, ``name``; all optional): the trial's recorded EMG through the fast simulator, a
+- ``POST /api/trials/{id}/replay`` with the overrides
+  (:class:`~controller.trials.replay.ReplayRequest`: ``epsilon``, ``rho``, ``gain_nmm``,
+  ``offset_nmm``, ``mode``, ``object_kind``, ``contact_rad``, ``stiffness_nmm_per_rad``,
+  ``object_damping_nmms_per_rad``, ``k_scale``, ``c_scale``, ``seed``, ``settle_s``, ``name``;
+  all optional): the trial's recorded EMG through the fast simulator, a
   new fast trial linked to its source (``source_id``); 201 with ``Location``; 404 unknown
   trial; 409 when the source is queued, running or has no samples; 422 naming the field; 429
   when the fast queue is full. ``GET /api/trials?source_id=ID`` lists a trial's replays.

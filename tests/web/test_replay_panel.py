@@ -48,6 +48,7 @@ def test_replay_a_recording_with_another_epsilon(server: str, browser: Browser) 
         page.goto(server + "/")
         expect(page.locator("#conn-state")).to_have_text("connected", timeout=15_000)
         expect(page.locator(".panel-trials")).to_be_visible(timeout=10_000)
+
         # Record from the page while E steps from 0 (target grip 100 N·mm) to 1.0 (150 N·mm).
         # The level is set as the page's operator over REST (the slider's own flow is
         # tests/web/test_trials_panel.py's; on a loaded machine its status round trips lag).

@@ -137,7 +137,9 @@ def test_trace_levels_hold_over_gaps() -> None:
 
 def test_the_trace_kind_is_backwards_compatible_and_validated() -> None:
     # Documents without emg.kind, and steps documents, are as before (errors name emg.steps).
-    assert Scenario.model_validate({"duration_s": 1, "emg": {"steps": [[0, 0.5]]}}).emg.kind == "steps"
+    assert (
+        Scenario.model_validate({"duration_s": 1, "emg": {"steps": [[0, 0.5]]}}).emg.kind == "steps"
+    )
     with pytest.raises(ValidationError) as err:
         Scenario.model_validate({"duration_s": 1, "emg": {"steps": [[0, 0], [-1, 1]]}})
     assert err.value.errors()[0]["loc"] == ("emg", "steps")
