@@ -32,7 +32,7 @@ grip, the angle and the torque, also relative to the source target's span (:func
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
@@ -205,10 +205,11 @@ def plan_replay(
     *,
     n_ticks: int,
     gaps: int = 0,
+    events: Sequence[Mapping[str, Any]] | None = None,
 ) -> ReplayPlan:
     """The replay of ``source`` (a :class:`~controller.trials.store.TrialRecord` that has
-    ended, with ``n_ticks`` ticks of samples, ``gaps`` of them missing) with ``request``'s
-    changes.
+    ended, with ``n_ticks`` ticks of samples, ``gaps`` of them missing, and its stored
+    ``events``) with ``request``'s changes.
 
     Raises
     ------
@@ -261,6 +262,18 @@ def plan_replay(
         notes.append(
             f"{gaps} ticks are missing in the source: the replay holds the level over them"
         )
+    trips = [e for e in events or [] if e.get("kind") == "trip"]
+    if trips:
+        seen = []
+        for trip in trips[:3]:
+            raw = trip.get("cause")
+            cause: Mapping[str, Any] = raw if isinstance(raw, Mapping) else {}
+            seen.append(f"{cause.get('cause') or 'safety'} at {float(trip.get('t_s', 0.0)):.3f} s")
+        more = ", ..." if len(trips) > 3 else ""
+        notes.append(
+            f"the source's supervisor tripped {len(trips)} time(s) ({', '.join(seen)}{more}): "
+            "the replay models no trips, nor the disabled hand after one"
+        )
     segments = _source_segments(source.metrics)
     doc = {
         **base,
@@ -293,6 +306,7 @@ def plan_replay(
         "settle_s": settle_s,
         "n_ticks": n_ticks,
         "gaps": gaps,
+        "source_trips": len(trips),
         "notes": notes,
     }
     return ReplayPlan(

@@ -572,7 +572,9 @@ def _plan(store: TrialStore, trial_id: str, request: ReplayRequest) -> ReplayPla
     source = store.get_trial(trial_id)
     count, ticks = store.seq_extent(trial_id)
     try:
-        return plan_replay(source, request, n_ticks=ticks, gaps=ticks - count)
+        return plan_replay(
+            source, request, n_ticks=ticks, gaps=ticks - count, events=store.events(trial_id)
+        )
     except ReplayError as exc:
         raise TrialConflict(exc.message) from exc
 

@@ -7,6 +7,7 @@ import sqlite3
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -237,15 +238,37 @@ def console() -> Iterator[Console]:
     c.stop()
 
 
+def _untripped(store: TrialStore, console: Console, record: Any, attempts: int = 3) -> Any:
+    """A finished live trial from ``record()`` whose loop did not trip. On a loaded machine the
+    loop can stall past the watchdog (a trip disables the hand: physics a replay does not
+    model, and says so in its notes); then the console is reset and the trial recorded again."""
+    reasons = []
+    for _ in range(attempts):
+        if console.safety()["tripped"]:  # tripped before the trial: not a session to replay
+            console.reset()
+            time.sleep(2.0)
+        live = record()
+        assert live.status == "done", live.error
+        trips = [e for e in store.events(live.id) if e["kind"] == "trip"]
+        if not trips:
+            return live
+        reasons.append(trips[0]["cause"].get("message", "trip"))
+        console.reset()
+        time.sleep(2.0)  # settle again
+    pytest.fail(f"the live loop tripped in every attempt: {reasons}")
+
+
 def test_an_unchanged_replay_of_a_live_recording_is_within_1_percent_of_the_step(
     store: TrialStore, console: Console
 ) -> None:
     steps = [[0.0, 0.0], [0.6, 0.6], [1.6, 1.0], [2.4, 0.2]]
     with TrialService(store, console, fast_mode="thread", flush_interval_s=0.1) as service:
-        live = service.create({"duration_s": 3.0, "pace": "realtime",
-                               "emg": {"kind": "steps", "steps": steps}})  # fmt: skip
-        live = service.wait(live.id, timeout_s=30)
-        assert live.status == "done", live.error
+
+        def record() -> Any:
+            doc = {"duration_s": 3.0, "pace": "realtime", "emg": {"kind": "steps", "steps": steps}}
+            return service.wait(service.create(doc).id, timeout_s=30)
+
+        live = _untripped(store, console, record)
         replay = service.replay(live.id, {})
         replay = service.wait(replay.id, timeout_s=60)
         assert replay.status == "done", replay.error
@@ -284,3 +307,61 @@ def test_a_running_live_trial_cannot_be_replayed(store: TrialStore, console: Con
         replay = service.wait(service.replay(rec.id, {}).id, timeout_s=60)
         assert replay.status == "done", replay.error
         assert replay.n_samples >= done.n_samples
+
+
+def test_a_recording_of_a_device_like_emg_source_replays_within_1_percent(
+    store: TrialStore,
+) -> None:
+    """A recording whose EMG comes from a source the trial does not drive (a script on the
+    wall clock, as a device or LSL stream would be): its level changes land on whatever tick
+    the loop polled them, and the replay uses the recorded level of each tick."""
+    from controller.devices.emg.script import ScriptedEmg
+
+    console = Console(SimulatedHand(), ScriptedEmg([[0.0, 0.2], [4.0, 0.9]], loop_s=8.0))
+    console.start()
+    try:
+        with TrialService(store, console, fast_mode="thread", flush_interval_s=0.1) as service:
+
+            def record() -> Any:
+                # From script time 2.5 s (settled at E = 0.2) over the change at 4 s.
+                elapsed = (time.monotonic() - started) % 8.0
+                time.sleep((2.5 - elapsed) % 8.0)
+                rec = service.create({"kind": "recording", "name": "script source"})
+                time.sleep(3.0)
+                return service.stop_recording(rec.id)
+
+            started = time.monotonic()
+            live = _untripped(store, console, record)
+            replay = service.wait(service.replay(live.id, {}).id, timeout_s=60)
+            assert replay.status == "done", replay.error
+    finally:
+        console.stop()
+    seq, a = store.read_samples(live.id)
+    _, b = store.read_samples(replay.id)
+    assert set(np.unique(a["emg"])) == {0.2, 0.9}, "the recording spans the level change"
+    np.testing.assert_array_equal(b["emg"][seq], a["emg"])
+    step = 50.0 * (0.9 - 0.2)
+    assert np.max(np.abs(b["alpha_nmm"][seq] - a["alpha_nmm"])) <= 0.01 * step
+    assert np.max(np.abs(b["xi_true_nmm"][seq] - a["xi_true_nmm"])) <= 0.01 * step
+    assert replay.snapshot["replay"]["source_kind"] == "recording"
+
+
+def test_a_trip_in_the_source_is_named_in_the_replay(store: TrialStore, console: Console) -> None:
+    console.reset()  # a loaded machine may have tripped the module's console already
+    time.sleep(1.0)
+    with TrialService(store, console, fast_mode="thread", flush_interval_s=0.1) as service:
+        rec = service.create({"kind": "recording", "name": "tripped"})
+        time.sleep(0.3)
+        console.estop("test")
+        time.sleep(0.3)
+        live = service.stop_recording(rec.id)
+        console.reset()
+        replay = service.wait(service.replay(live.id, {}).id, timeout_s=60)
+    assert replay.status == "done", replay.error
+    info = replay.snapshot["replay"]
+    trips = [e for e in store.events(live.id) if e["kind"] == "trip"]
+    assert trips and info["source_trips"] == len(trips)
+    # The e-stop (or, on a loaded machine, a watchdog trip that came first) is named.
+    note = next(n for n in info["notes"] if "tripped" in n)
+    assert trips[0]["cause"]["cause"] in note, note
+    time.sleep(1.5)  # the module's console settles again for the next test
