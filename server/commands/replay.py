@@ -18,20 +18,18 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from typing import Any
 
 from pydantic import ValidationError
 
 from server.commands import UsageError
 from server.commands.trial import (
-    FINAL,
     _client,
     _http_error,
     _open_store,
     _print_result,
-    _progress,
     _write_chunks,
+    follow_remote,
 )
 
 FLAGS: tuple[tuple[str, str, Any, str], ...] = (
@@ -158,30 +156,4 @@ def _run_remote(args: argparse.Namespace, body: dict[str, Any]) -> int:
         if resp.status_code != 201:
             print(f"myohand replay: {_http_error(resp)}", file=sys.stderr)
             return 1
-        record: dict[str, Any] = resp.json()
-        tid = record["id"]
-        started = time.monotonic()
-        try:
-            while record["status"] not in FINAL:
-                if time.monotonic() - started > args.timeout:
-                    print(f"\nmyohand replay: gave up after {args.timeout:g} s", file=sys.stderr)
-                    return 1
-                _progress(record, started)
-                time.sleep(0.25)
-                record = client.get(f"/api/trials/{tid}").json()
-        except KeyboardInterrupt:
-            client.post(f"/api/trials/{tid}/abort")
-            sys.stderr.write("\naborted\n")
-            return 130
-        _progress(record, started)
-        sys.stderr.write("\n")
-        code = _print_result(record)
-        _print_comparison(record)
-        if args.out:
-            with client.stream("GET", f"/api/trials/{tid}/samples") as stream:
-                if stream.status_code != 200:
-                    print(f"myohand replay: samples: HTTP {stream.status_code}", file=sys.stderr)
-                    return 1
-                _write_chunks(stream.iter_text(), args.out)
-            print(f"samples written to {args.out}")
-        return code
+        return follow_remote(client, args, resp.json(), "replay", _print_comparison)

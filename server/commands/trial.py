@@ -216,32 +216,46 @@ def _run_remote(args: argparse.Namespace, doc: dict[str, Any]) -> int:
         if resp.status_code != 201:
             print(f"myohand trial: {_http_error(resp)}", file=sys.stderr)
             return 1
-        tid = resp.json()["id"]
-        started = time.monotonic()
-        record: dict[str, Any] = resp.json()
-        try:
-            while record["status"] not in FINAL:
-                if time.monotonic() - started > args.timeout:
-                    print(f"\nmyohand trial: gave up after {args.timeout:g} s", file=sys.stderr)
-                    return 1
-                _progress(record, started)
-                time.sleep(0.25)
-                record = client.get(f"/api/trials/{tid}").json()
-        except KeyboardInterrupt:
-            client.post(f"/api/trials/{tid}/abort")
-            sys.stderr.write("\naborted\n")
-            return 130
-        _progress(record, started)
-        sys.stderr.write("\n")
-        code = _print_result(record)
-        if args.out:
-            with client.stream("GET", f"/api/trials/{tid}/samples") as stream:
-                if stream.status_code != 200:
-                    print(f"myohand trial: samples: HTTP {stream.status_code}", file=sys.stderr)
-                    return 1
-                _write_chunks(stream.iter_text(), args.out)
-            print(f"samples written to {args.out}")
-        return code
+        return follow_remote(client, args, resp.json(), "trial")
+
+
+def follow_remote(
+    client: Any,
+    args: argparse.Namespace,
+    record: dict[str, Any],
+    command: str,
+    after: Any = None,
+) -> int:
+    """Follow a trial the server accepted until it ends (a progress bar on stderr; Ctrl-C
+    aborts it; ``args.timeout``), print its result and ``after(record)`` if given, then write
+    its samples to ``args.out``. Returns the exit code (``myohand trial``, ``myohand replay``)."""
+    tid = record["id"]
+    started = time.monotonic()
+    try:
+        while record["status"] not in FINAL:
+            if time.monotonic() - started > args.timeout:
+                print(f"\nmyohand {command}: gave up after {args.timeout:g} s", file=sys.stderr)
+                return 1
+            _progress(record, started)
+            time.sleep(0.25)
+            record = client.get(f"/api/trials/{tid}").json()
+    except KeyboardInterrupt:
+        client.post(f"/api/trials/{tid}/abort")
+        sys.stderr.write("\naborted\n")
+        return 130
+    _progress(record, started)
+    sys.stderr.write("\n")
+    code = _print_result(record)
+    if after is not None:
+        after(record)
+    if args.out:
+        with client.stream("GET", f"/api/trials/{tid}/samples") as stream:
+            if stream.status_code != 200:
+                print(f"myohand {command}: samples: HTTP {stream.status_code}", file=sys.stderr)
+                return 1
+            _write_chunks(stream.iter_text(), args.out)
+        print(f"samples written to {args.out}")
+    return code
 
 
 def _list_rows(records: list[dict[str, Any]]) -> None:

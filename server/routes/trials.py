@@ -217,8 +217,14 @@ def create_trial(
     ],
 ) -> Any:
     """Create and start a trial (fast or realtime) or a recording of the live session."""
+    return _created(response, service.create, body)
+
+
+def _created(response: Response, create: Any, *args: Any) -> Any:
+    """``create(*args)`` as a 201 answer with ``Location`` (a new trial), its errors as
+    422 (naming the field), 409 and 429."""
     try:
-        record = service.create(body)
+        record = create(*args)
     except ValidationError as exc:
         return _validation_response(exc)
     except TrialRequestError as exc:
@@ -329,21 +335,9 @@ def replay_trial(
     with another controller, set point or plant: a new trial linked to its source, whose
     metrics end with ``replay`` (side by side, with the differences)."""
     try:
-        record = service.replay(trial_id, body or {})
-    except ValidationError as exc:
-        return _validation_response(exc)
-    except TrialRequestError as exc:
-        return _request_error(exc)
+        return _created(response, service.replay, trial_id, body or {})
     except TrialNotFound:
         raise _not_found(trial_id) from None
-    except TrialConflict as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
-    except TrialQueueFull as exc:
-        raise HTTPException(
-            status.HTTP_429_TOO_MANY_REQUESTS, str(exc), headers={"Retry-After": "1"}
-        ) from exc
-    response.headers["Location"] = f"/api/trials/{record.id}"
-    return record.as_dict()
 
 
 @router.post("/{trial_id}/abort", responses=_CHANGE)
