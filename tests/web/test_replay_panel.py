@@ -75,7 +75,7 @@ def test_replay_a_recording_with_another_epsilon(server: str, browser: Browser) 
         expect(row).to_have_attribute("data-status", "done", timeout=30_000)
 
         # Pick it: the what-if panel opens with the recording's own values as placeholders.
-        row.get_by_role("button", name="Replay").click()
+        row.locator('button[data-action="replay"]').click()
         panel = page.locator("#whatif")
         expect(panel).to_be_visible()
         expect(panel).to_have_attribute("data-source", source_id)
@@ -174,6 +174,13 @@ def test_replay_a_recording_with_another_epsilon(server: str, browser: Browser) 
         expect(panel).to_be_hidden()
         assert page.evaluate("window.myohand.charts.plots[0].plot.series.length") == 4
         expect(grip).to_have_attribute("data-overlay", "")
+
+        # The replay itself, opened from the list, shows its comparison with its source.
+        page.locator(f'#trials-body tr[data-id="{replay_id}"] button[data-action="replay"]').click()
+        expect(panel).to_be_visible()
+        expect(page.locator("#whatif-table caption")).to_contain_text(source_id)
+        key = "worst_settling_time_s"
+        assert _close(_cell(page, key, "diff"), comparison["summary"][key]["diff"])
         assert log.errors == []
     finally:
         context.close()
