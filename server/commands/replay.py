@@ -27,9 +27,8 @@ from server.commands.trial import (
     _client,
     _http_error,
     _open_store,
-    _print_result,
-    _write_chunks,
     follow_remote,
+    report_local,
 )
 
 FLAGS: tuple[tuple[str, str, Any, str], ...] = (
@@ -112,7 +111,6 @@ def run(args: argparse.Namespace) -> int:
         TrialConflict,
         TrialNotFound,
         TrialRequestError,
-        TrialService,
         run_replay_inline,
     )
 
@@ -128,14 +126,7 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(describe_errors(exc)) from None
         except TrialRequestError as exc:
             raise UsageError(str(exc)) from None
-        result = record.as_dict()
-        code = _print_result(result)
-        _print_comparison(result)
-        print(f"stored in {store.path} (id {record.id}, source {args.id})")
-        if args.out:
-            _write_chunks(TrialService(store, None).samples_csv(record.id), args.out)
-            print(f"samples written to {args.out}")
-        return code
+        return report_local(store, record, args, _print_comparison, f", source {args.id}")
     finally:
         store.close()
 

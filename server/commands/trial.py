@@ -182,7 +182,7 @@ def run_trial(args: argparse.Namespace) -> int:
     if args.server:
         return _run_remote(args, doc)
     from controller.sim.scenario import describe_errors
-    from controller.trials.service import TrialRequestError, TrialService, run_fast_inline
+    from controller.trials.service import TrialRequestError, run_fast_inline
 
     store = _open_store(args, must_exist=False)
     try:
@@ -192,14 +192,27 @@ def run_trial(args: argparse.Namespace) -> int:
             raise UsageError(f"{args.file}: {describe_errors(exc)}") from None
         except TrialRequestError as exc:
             raise UsageError(f"{args.file}: {exc}") from None
-        code = _print_result(record.as_dict())
-        print(f"stored in {store.path} (id {record.id})")
-        if args.out:
-            _write_chunks(TrialService(store, None).samples_csv(record.id), args.out)
-            print(f"samples written to {args.out}")
-        return code
+        return report_local(store, record, args)
     finally:
         store.close()
+
+
+def report_local(
+    store: Any, record: Any, args: argparse.Namespace, after: Any = None, stored: str = ""
+) -> int:
+    """Print a locally run trial's result (and ``after(record dict)``), where it is stored,
+    and write its samples to ``args.out``; returns the exit code."""
+    from controller.trials.service import TrialService
+
+    result = record.as_dict()
+    code = _print_result(result)
+    if after is not None:
+        after(result)
+    print(f"stored in {store.path} (id {record.id}{stored})")
+    if args.out:
+        _write_chunks(TrialService(store, None).samples_csv(record.id), args.out)
+        print(f"samples written to {args.out}")
+    return code
 
 
 def _run_remote(args: argparse.Namespace, doc: dict[str, Any]) -> int:
