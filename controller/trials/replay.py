@@ -34,7 +34,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -50,6 +50,7 @@ from controller.plant.contact import (
 )
 from controller.plant.true_plant import SCALE_RANGE
 from controller.sim.scenario import MAX_NAME_CHARS, MAX_SETTLE_S, Scenario
+from controller.sim.scenario import FiniteFloat as Finite
 
 __all__ = [
     "COMPARED_COLUMNS",
@@ -90,8 +91,6 @@ SEGMENT_FIELDS = (
     "overshoot_pct",
     "grip_std_nmm",
 )
-
-Finite = Annotated[float, Field(allow_inf_nan=False)]
 
 
 class ReplayError(ValueError):
