@@ -182,7 +182,7 @@ def run_trial(args: argparse.Namespace) -> int:
     if args.server:
         return _run_remote(args, doc)
     from controller.sim.scenario import describe_errors
-    from controller.trials.service import TrialRequestError, TrialService, run_fast_inline
+    from controller.trials.service import TrialRequestError, run_fast_inline
 
     store = _open_store(args, must_exist=False)
     try:
@@ -192,14 +192,27 @@ def run_trial(args: argparse.Namespace) -> int:
             raise UsageError(f"{args.file}: {describe_errors(exc)}") from None
         except TrialRequestError as exc:
             raise UsageError(f"{args.file}: {exc}") from None
-        code = _print_result(record.as_dict())
-        print(f"stored in {store.path} (id {record.id})")
-        if args.out:
-            _write_chunks(TrialService(store, None).samples_csv(record.id), args.out)
-            print(f"samples written to {args.out}")
-        return code
+        return report_local(store, record, args)
     finally:
         store.close()
+
+
+def report_local(
+    store: Any, record: Any, args: argparse.Namespace, after: Any = None, stored: str = ""
+) -> int:
+    """Print a locally run trial's result (and ``after(record dict)``), where it is stored,
+    and write its samples to ``args.out``; returns the exit code."""
+    from controller.trials.service import TrialService
+
+    result = record.as_dict()
+    code = _print_result(result)
+    if after is not None:
+        after(result)
+    print(f"stored in {store.path} (id {record.id}{stored})")
+    if args.out:
+        _write_chunks(TrialService(store, None).samples_csv(record.id), args.out)
+        print(f"samples written to {args.out}")
+    return code
 
 
 def _run_remote(args: argparse.Namespace, doc: dict[str, Any]) -> int:
@@ -216,32 +229,46 @@ def _run_remote(args: argparse.Namespace, doc: dict[str, Any]) -> int:
         if resp.status_code != 201:
             print(f"myohand trial: {_http_error(resp)}", file=sys.stderr)
             return 1
-        tid = resp.json()["id"]
-        started = time.monotonic()
-        record: dict[str, Any] = resp.json()
-        try:
-            while record["status"] not in FINAL:
-                if time.monotonic() - started > args.timeout:
-                    print(f"\nmyohand trial: gave up after {args.timeout:g} s", file=sys.stderr)
-                    return 1
-                _progress(record, started)
-                time.sleep(0.25)
-                record = client.get(f"/api/trials/{tid}").json()
-        except KeyboardInterrupt:
-            client.post(f"/api/trials/{tid}/abort")
-            sys.stderr.write("\naborted\n")
-            return 130
-        _progress(record, started)
-        sys.stderr.write("\n")
-        code = _print_result(record)
-        if args.out:
-            with client.stream("GET", f"/api/trials/{tid}/samples") as stream:
-                if stream.status_code != 200:
-                    print(f"myohand trial: samples: HTTP {stream.status_code}", file=sys.stderr)
-                    return 1
-                _write_chunks(stream.iter_text(), args.out)
-            print(f"samples written to {args.out}")
-        return code
+        return follow_remote(client, args, resp.json(), "trial")
+
+
+def follow_remote(
+    client: Any,
+    args: argparse.Namespace,
+    record: dict[str, Any],
+    command: str,
+    after: Any = None,
+) -> int:
+    """Follow a trial the server accepted until it ends (a progress bar on stderr; Ctrl-C
+    aborts it; ``args.timeout``), print its result and ``after(record)`` if given, then write
+    its samples to ``args.out``. Returns the exit code (``myohand trial``, ``myohand replay``)."""
+    tid = record["id"]
+    started = time.monotonic()
+    try:
+        while record["status"] not in FINAL:
+            if time.monotonic() - started > args.timeout:
+                print(f"\nmyohand {command}: gave up after {args.timeout:g} s", file=sys.stderr)
+                return 1
+            _progress(record, started)
+            time.sleep(0.25)
+            record = client.get(f"/api/trials/{tid}").json()
+    except KeyboardInterrupt:
+        client.post(f"/api/trials/{tid}/abort")
+        sys.stderr.write("\naborted\n")
+        return 130
+    _progress(record, started)
+    sys.stderr.write("\n")
+    code = _print_result(record)
+    if after is not None:
+        after(record)
+    if args.out:
+        with client.stream("GET", f"/api/trials/{tid}/samples") as stream:
+            if stream.status_code != 200:
+                print(f"myohand {command}: samples: HTTP {stream.status_code}", file=sys.stderr)
+                return 1
+            _write_chunks(stream.iter_text(), args.out)
+        print(f"samples written to {args.out}")
+    return code
 
 
 def _list_rows(records: list[dict[str, Any]]) -> None:
@@ -251,6 +278,7 @@ def _list_rows(records: list[dict[str, Any]]) -> None:
         print(
             f"{r['id']:<12}  {r['created_at'][:26]:<26}  {r['status']:<11}  {r['pace']:<8}  "
             f"{r.get('n_samples', 0):>8}  {r.get('name') or ''}"
+            + (f"  (replay of {r['source_id']})" if r.get("source_id") else "")
         )
 
 
