@@ -22,12 +22,29 @@ Phases 2-4 run for each mode of ``MYOHAND_BENCH_LOOP_MODES`` (default all three)
   (``loop_cpu="off"``);
 - ``thread`` (no prefix): the loop as a thread of the server (``loop_process=False``).
 
+In ``process`` mode the server runs in three variants of the telemetry (issue 14), one after
+the other in the same run, so the new figures have their baseline beside them:
+
+- ``legacy`` (prefix ``process_legacy_``): frames on the period only, JSON clients — the
+  server and clients as they were before issue 14;
+- ``pushjson`` (prefix ``process_pushjson_``): push on command, JSON clients;
+- the default (no extra prefix): push on command and binary frames (``?format=binary``);
+
+with ``..._emg_to_frame_p50_over_legacy`` / ``_p95_over_legacy`` the ratios of each to the
+legacy figure of the same client count. In every loaded phase one client also speaks the
+page's part of the latency budget (``clock`` and ``latency`` messages; its "drawn" time is
+when it has decoded the frame), and the budget the server then reports is a figure too:
+``..._latency_<stage>_p50_ms`` / ``_p95_ms`` per stage (``server.latency``) and
+``..._latency_total_p50_ms``. ``MYOHAND_BENCH_LOOP_VARIANTS`` (default
+``legacy,pushjson,binary``) picks the variants.
+
 Each phase lasts ``PHASE_S``; lateness percentiles are over the phase's ticks. Where the OS
 allows SCHED_FIFO (root or CAP_SYS_NICE), everything runs again with the loop thread (and
 the bare pacer) at real-time priority (``MYOHAND_LOOP_RT_PRIORITY``); those figures are
 ``rt_*``. Goals: ``process_clients20_lateness_p99_ms <= 1.5 x bare`` (issue 3),
 ``emg_to_frame_p95_ms <= 40``, ``process_clients50_overruns`` no more than the bare loop's
-(issue 6).
+(issue 6); ``process_clients20_emg_to_frame_p95_ms <= 25`` and
+``process_clients50_emg_to_frame_p95_ms <= 40`` with the lateness within 1.5 x bare (issue 14).
 
 ``MYOHAND_BENCH_LOOP_RT`` (``1``; ``0`` skips the real-time runs, ``only`` runs just them).
 
@@ -67,6 +84,17 @@ _MODE_SETTINGS: dict[str, tuple[str, dict[str, Any]]] = {
     "thread": ("", {"loop_process": False}),
 }
 """Mode: (figure prefix, the settings that make it)."""
+_VARIANTS: dict[str, tuple[str, bool, str]] = {
+    "legacy": ("legacy_", False, "json"),
+    "pushjson": ("pushjson_", True, "json"),
+    "binary": ("", True, "binary"),
+}
+"""Telemetry variant: (figure prefix, ``ws_push_on_command``, the clients' frame format)."""
+VARIANTS = tuple(
+    v.strip()
+    for v in os.environ.get("MYOHAND_BENCH_LOOP_VARIANTS", "legacy,pushjson,binary").split(",")
+    if v.strip()
+)
 RUN_RT = os.environ.get("MYOHAND_BENCH_LOOP_RT", "1")
 """``1``: normal and real-time runs (where allowed); ``0``: normal only; ``only``: RT only."""
 RATE_HZ = 1000.0
@@ -147,17 +175,21 @@ def _rt_allowed() -> bool:
     return True
 
 
-def _server_phases(prefix: str, rt_priority: int, mode: str) -> list[tuple[str, object]]:
-    """Idle and loaded phases of one server; ``mode`` is a key of ``_MODE_SETTINGS``."""
+def _server_phases(
+    prefix: str, rt_priority: int, mode: str, variant: str = "binary"
+) -> list[tuple[str, object]]:
+    """Idle and loaded phases of one server; ``mode`` is a key of ``_MODE_SETTINGS``,
+    ``variant`` of ``_VARIANTS``."""
     import uvicorn
 
     from server.app import create_app
-    from server.commands.serve import WS_MAX_SIZE_BYTES
+    from server.commands.serve import WS_MAX_SIZE_BYTES, WS_PER_MESSAGE_DEFLATE
 
     if mode not in _MODE_SETTINGS:
         raise ValueError(f"unknown mode {mode!r}; use one of {sorted(_MODE_SETTINGS)}")
     mode_prefix, mode_settings = _MODE_SETTINGS[mode]
-    prefix = f"{prefix}{mode_prefix}"
+    variant_prefix, push, fmt = _VARIANTS[variant]
+    prefix = f"{prefix}{mode_prefix}{variant_prefix}"
     out: list[tuple[str, object]] = []
     port, viser_port = free_port(), free_port()
     with tempfile.TemporaryDirectory() as tmp:
@@ -167,6 +199,10 @@ def _server_phases(prefix: str, rt_priority: int, mode: str) -> list[tuple[str, 
             data_dir=Path(tmp),
             rate_hz=RATE_HZ,
             loop_rt_priority=rt_priority,
+            ws_push_on_command=push,
+            # 50 clients and the probe from one address: above the per-peer default (16).
+            ws_connections_per_peer=128,
+            ws_connections_total=256,
             **mode_settings,
         )
         app = create_app(settings)
@@ -177,6 +213,8 @@ def _server_phases(prefix: str, rt_priority: int, mode: str) -> list[tuple[str, 
                 port=port,
                 log_level="warning",
                 ws_max_size=WS_MAX_SIZE_BYTES,
+                # legacy: as myohand serve was before issue 14 (deflate on, uvicorn's default)
+                ws_per_message_deflate=WS_PER_MESSAGE_DEFLATE if push else True,
             )
         )
         thread = threading.Thread(target=server.run, name="bench-uvicorn", daemon=True)
@@ -195,7 +233,7 @@ def _server_phases(prefix: str, rt_priority: int, mode: str) -> list[tuple[str, 
             ]
             for n_clients in N_CLIENTS:
                 name = f"{prefix}clients{n_clients}_"
-                out += _loaded_phase(console, name, n_clients, port, viser_port)
+                out += _loaded_phase(console, name, n_clients, port, viser_port, fmt, app.state.ctx)
         finally:
             server.should_exit = True
             thread.join(15)
@@ -203,7 +241,13 @@ def _server_phases(prefix: str, rt_priority: int, mode: str) -> list[tuple[str, 
 
 
 def _loaded_phase(
-    console: Any, name: str, n_clients: int, port: int, viser_port: int
+    console: Any,
+    name: str,
+    n_clients: int,
+    port: int,
+    viser_port: int,
+    fmt: str = "binary",
+    ctx: Any = None,
 ) -> list[tuple[str, object]]:
     """``n_clients`` websocket clients and a viser client in another process, one phase."""
     client = subprocess.Popen(
@@ -219,6 +263,8 @@ def _loaded_phase(
             str(viser_port),
             "--seconds",
             str(PHASE_S + 3.0),
+            "--format",
+            fmt,
         ],
         stdout=subprocess.PIPE,
         text=True,
@@ -227,6 +273,8 @@ def _loaded_phase(
     cpu0 = time.process_time()
     trips0 = console.safety().get("watchdog_trips", 0)
     late, overruns = _phase(console, PHASE_S)
+    hub = ctx.services.get("telemetry") if ctx is not None else None
+    budget = hub.latency() if hub is not None else {"stages": []}
     watchdog_trips = console.safety().get("watchdog_trips", 0) - trips0
     server_cpu = (time.process_time() - cpu0) / PHASE_S
     children0 = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -253,7 +301,18 @@ def _loaded_phase(
         (f"{name}emg_to_frame_p50_ms", _p(latency, 50)),
         (f"{name}emg_to_frame_p95_ms", _p(latency, 95)),
         (f"{name}emg_to_frame_probes", int(latency.size)),
+        *_budget_figures(name, budget),
     ]
+
+
+def _budget_figures(name: str, budget: dict[str, Any]) -> list[tuple[str, object]]:
+    """The server's latency budget after a phase: p50/p95 per stage (ms), the p50 sum."""
+    out: list[tuple[str, object]] = []
+    for stage in budget.get("stages", []):
+        for q in ("p50", "p95"):
+            out.append((f"{name}latency_{stage['stage']}_{q}_ms", float(stage[f"{q}_ms"])))
+    out.append((f"{name}latency_total_p50_ms", float(budget.get("total_p50_ms", float("nan")))))
+    return out
 
 
 def _bare_figures(name: str, late: np.ndarray, overruns: int) -> list[tuple[str, object]]:
@@ -277,7 +336,8 @@ def run() -> list[tuple[str, object]]:
         out += _bare_figures(f"{prefix}bare", late, overruns)
         block: list[tuple[str, object]] = []
         for mode in MODES:
-            block += _server_phases(prefix, priority, mode)
+            for variant in VARIANTS if mode == "process" else ("binary",):
+                block += _server_phases(prefix, priority, mode, variant)
         out += block
         late_after, overruns_after = bare_loop(PHASE_S, priority)
         out += _bare_figures(f"{prefix}bare_after", late_after, overruns_after)
@@ -288,39 +348,114 @@ def run() -> list[tuple[str, object]]:
             for name, value in block
             if "clients" in name and name.endswith("lateness_p99_ms") and isinstance(value, float)
         ]
+        out += _over_legacy(prefix, dict(block))
+    return out
+
+
+def _over_legacy(prefix: str, figures: dict[str, object]) -> list[tuple[str, object]]:
+    """EMG command -> frame of each process variant over the legacy one (same run)."""
+    out: list[tuple[str, object]] = []
+    for n_clients in N_CLIENTS:
+        for q in ("p50", "p95"):
+            base = figures.get(f"{prefix}process_legacy_clients{n_clients}_emg_to_frame_{q}_ms")
+            if not isinstance(base, float) or not base > 0:
+                continue
+            for variant in VARIANTS:
+                if variant == "legacy":
+                    continue
+                vp = _VARIANTS[variant][0]
+                key = f"{prefix}process_{vp}clients{n_clients}_emg_to_frame_{q}_ms"
+                value = figures.get(key)
+                if isinstance(value, float):
+                    out.append((key.replace(f"{q}_ms", f"{q}_over_legacy"), value / base))
     return out
 
 
 # ---------------------------------------------------------------------- client process
-async def _clients(n: int, port: int, viser_port: int, seconds: float) -> dict[str, Any]:
+def _decoder(fmt: str) -> Any:
+    """``decode(message) -> frame dict or None`` for the client's format (JSON or binary)."""
+    import struct
+
+    header = struct.Struct("<4sIqqII")
+    layout: dict[str, list[str]] = {"columns": []}
+
+    def decode(message: str | bytes) -> dict[str, Any] | None:
+        if isinstance(message, bytes):
+            _magic, n_cols, seq0, dropped, n, k = header.unpack_from(message)
+            block = np.frombuffer(message, "<f8", offset=header.size).reshape(n_cols, n)
+            frame: dict[str, Any] = dict(zip(layout["columns"], block, strict=True))
+            frame.update(type="samples", seq0=seq0, dropped=dropped, n=n, decimate=k)
+            return frame
+        frame = json.loads(message)
+        if frame.get("type") == "layout":
+            layout["columns"] = frame["columns"]
+        return frame if isinstance(frame, dict) else None
+
+    return decode
+
+
+async def _clients(
+    n: int, port: int, viser_port: int, seconds: float, fmt: str = "json"
+) -> dict[str, Any]:
     import viser
     from websockets.asyncio.client import connect
     from websockets.typing import Subprotocol
 
     url = f"ws://127.0.0.1:{port}/ws/telemetry"
+    if fmt == "binary":
+        url += "?format=binary"
     samples = [0] * n
     stats = {"gaps": 0, "dropped": 0, "viser": 0}
     latency_ms: list[float] = []
     pending: dict[str, Any] = {"target": None, "sent": 0.0}
     stop_at = time.monotonic() + seconds
 
+    def now_ms() -> float:
+        return time.perf_counter() * 1e3
+
     async def telemetry(i: int) -> None:
+        decode = _decoder(fmt)
         async with connect(url, max_size=2**24) as ws:
             last_end: int | None = None
+            report: list[list[float]] = []
+            clock: list[float] = []  # [t0, t3] of the newest answer
+            next_report = time.monotonic() + 0.25
+            if i == 0:  # the page's part of the budget: a clock exchange to start with
+                await ws.send(json.dumps({"type": "clock", "t0": now_ms()}))
             while time.monotonic() < stop_at:
                 try:
-                    frame = json.loads(await asyncio.wait_for(ws.recv(), 1.0))
+                    message = await asyncio.wait_for(ws.recv(), 1.0)
                 except TimeoutError:
+                    continue
+                rx = now_ms()
+                frame = decode(message)
+                if frame is None:
+                    continue
+                if frame["type"] == "clock":
+                    clock = [frame["t0"], rx]
                     continue
                 if frame["type"] != "samples":
                     continue
+                if i == 0:
+                    k = frame.get("decimate", 1)
+                    report.append([frame["seq0"] + (frame["n"] - 1) * k, rx, now_ms()])
+                    if time.monotonic() >= next_report:
+                        next_report = time.monotonic() + 0.25
+                        msg = {"type": "latency", "clock": clock or None, "frames": report[-32:]}
+                        await ws.send(json.dumps(msg))
+                        await ws.send(json.dumps({"type": "clock", "t0": now_ms()}))
+                        report, clock = [], []
                 if last_end is not None and frame["seq0"] != last_end + frame["dropped"]:
                     stats["gaps"] += 1
                 last_end = frame["seq0"] + frame["n"]
                 samples[i] += frame["n"]
                 stats["dropped"] += frame["dropped"]
                 target = pending["target"]
-                if i == 0 and target is not None and target in frame["alpha_nmm"]:
+                if (
+                    i == 0
+                    and target is not None
+                    and np.any(np.abs(np.asarray(frame["alpha_nmm"]) - target) < 1e-6)
+                ):
                     latency_ms.append((time.perf_counter() - pending["sent"]) * 1e3)
                     pending["target"] = None
 
@@ -366,8 +501,11 @@ def _client_main() -> int:
     parser.add_argument("--port", type=int, required=True)
     parser.add_argument("--viser-port", type=int, required=True)
     parser.add_argument("--seconds", type=float, required=True)
+    parser.add_argument("--format", choices=("json", "binary"), default="json")
     args = parser.parse_args()
-    result = asyncio.run(_clients(args.clients, args.port, args.viser_port, args.seconds))
+    result = asyncio.run(
+        _clients(args.clients, args.port, args.viser_port, args.seconds, args.format)
+    )
     print(json.dumps(result))
     return 0
 

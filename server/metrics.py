@@ -20,6 +20,9 @@ Metric names (all prefixed ``myohand_``; ``*_total`` are counters):
 - devices: ``hand_link_errors_total{kind}`` (serial counters: CRC, length, timeouts, port
   errors, lost frames, bad payloads, transmit errors, reconnects), ``hand_link_up``,
   ``emg_dropouts_total``, ``emg_errors_total``;
+- latency budget (``server.latency``): ``latency_seconds{stage, quantile="0.5"|"0.95"}``,
+  the stages in pipeline order (``command``, ``source``, ``processing``, ``tick``,
+  ``publish``, ``network``, ``draw``; NaN while a stage has no value yet);
 - events: ``events_published_total``, ``events_dropped_total``;
 - security: ``security_refusals_total{code}``, ``operator_lease_held``,
   ``operator_lease_takeovers_total``.
@@ -183,6 +186,7 @@ class ConsoleCollector(Collector):
         hub = ctx.services.get("telemetry") if getattr(ctx, "services", None) else None
         if hub is not None:
             yield from _ws_metrics(hub.stats())
+            yield from _latency_metrics(hub.latency())
 
 
 def _gauge(name: str, doc: str, value: object) -> GaugeMetricFamily:
@@ -285,6 +289,21 @@ def _ws_metrics(stats: Mapping[str, Any]) -> Iterator[Metric]:
         "samples dropped (drop-oldest) for the connected clients",
         stats.get("dropped_samples"),
     )
+
+
+def _latency_metrics(budget: Mapping[str, Any]) -> Iterator[Metric]:
+    family = GaugeMetricFamily(
+        f"{PREFIX}_latency_seconds",
+        "latency budget per stage over its sliding window (stages in pipeline order)",
+        labels=["stage", "quantile"],
+    )
+    for stage in budget.get("stages") or ():
+        for quantile, key in (("0.5", "p50_ms"), ("0.95", "p95_ms")):
+            value = _number(stage.get(key))
+            family.add_metric(
+                [str(stage.get("stage")), quantile], math.nan if value is None else value / 1e3
+            )
+    yield family
 
 
 def _security_metrics(stats: Mapping[str, Any]) -> Iterator[Metric]:

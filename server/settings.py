@@ -281,6 +281,11 @@ class Settings(BaseSettings):
         default=2.0, gt=0, le=50, description="status frames per second (safety, loop health)"
     )
     ws_queue_frames: int = Field(default=100, ge=2, le=100000, description="per-client queue")
+    ws_push_on_command: bool = Field(
+        default=True,
+        description="publish a frame as soon as a command's tick is in the ring (not at the "
+        "next period)",
+    )
     ws_max_message_bytes: int = Field(
         default=4096,
         ge=64,
@@ -441,6 +446,7 @@ GROUPS: dict[str, tuple[str, ...]] = {
         "ws_frame_hz",
         "ws_status_hz",
         "ws_queue_frames",
+        "ws_push_on_command",
         "ws_max_message_bytes",
         "ring_capacity",
     ),

@@ -126,7 +126,9 @@ class EmgReading:
 
     ``level`` is ``E`` (0 at rest, 1 at the calibrated maximum; values above 1 are allowed),
     ``age_s`` the time since the source last produced a sample, ``rate_hz`` its measured rate,
-    ``dropouts`` the number of gaps counted so far.
+    ``dropouts`` the number of gaps counted so far. ``sample_t_s`` is the time of the newest
+    sample on the loop's clock (a device or LSL timestamp; the slider's set time), NaN when
+    unknown: the latency budget's ``source`` stage (``controller.runtime.latency``).
     """
 
     level: float
@@ -134,6 +136,7 @@ class EmgReading:
     rate_hz: float = math.nan
     dropouts: int = 0
     raw: tuple[float, ...] = field(default=())
+    sample_t_s: float = math.nan
 
 
 @runtime_checkable

@@ -31,6 +31,7 @@ from controller.devices.emg.manager import EmgManager
 from controller.plant.contact import ContactParams
 from controller.plant.true_plant import TruePlantParams
 from controller.runtime.events import EventBus
+from controller.runtime.latency import constant_stage
 from controller.runtime.loop import ActiveController, ControlLoop
 from controller.runtime.mailbox import (
     Command,
@@ -192,6 +193,7 @@ class Console:
         )
         self._lock = threading.Lock()
         self._opened = False
+        self._delay_cache: tuple[object, float] | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -343,12 +345,14 @@ class Console:
     def status(self) -> dict[str, Any]:
         """What the page's ``status`` frame shows, in one call (one RPC for a process console).
 
-        Returns ``loop`` (:meth:`ControlLoop.stats`), ``safety`` (:meth:`safety`),
+        Returns ``loop`` (:meth:`ControlLoop.stats`), ``latency`` (:meth:`latency`),
+        ``safety`` (:meth:`safety`),
         ``released``, ``controller`` (``epsilon``, ``rho``), ``emg_settable``, ``simulated``.
         """
         design = self.loop.active.design
         return {
             "loop": self.loop_stats(),
+            "latency": self.latency(),
             "safety": self.safety(),
             "released": self.released,
             "controller": {"epsilon": design.epsilon, "rho": design.rho},
@@ -363,6 +367,33 @@ class Console:
     def recent_lateness_s(self) -> NDArray[np.float64]:
         """Lateness of the loop's last ticks, oldest first, s (benchmarks)."""
         return self.loop.recent_lateness_s()
+
+    def latency(self) -> dict[str, dict[str, Any]]:
+        """The console's stages of the latency budget (``controller.runtime.latency``):
+        ``source`` (EMG sample -> tick), ``processing`` (the active source's filter group
+        delay, from its design; 0 without processing) and ``tick`` (tick -> torque written),
+        each ``{"n", "p50_ms", "p95_ms", "max_ms"}``."""
+        stages = self.loop.latency_stages()
+        return {
+            "source": stages["source"],
+            "processing": constant_stage(self._processing_delay_ms()),
+            "tick": stages["tick"],
+        }
+
+    def _processing_delay_ms(self) -> float:
+        source: Any = self.emg
+        if isinstance(source, EmgManager):
+            source = source.active
+        processor = getattr(source, "processor", None)
+        if processor is None:
+            return 0.0
+        key = (id(processor), processor.params)
+        cached = self._delay_cache
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        delay = float(processor.delay_ms)  # scipy's group delay: once per design
+        self._delay_cache = (key, delay)
+        return delay
 
     def safety(self) -> dict[str, Any]:
         return {**self.supervisor.state(), "watchdog_trips": self.watchdog.trips}

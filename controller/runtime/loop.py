@@ -74,6 +74,7 @@ from controller.plant.true_plant import (
 )
 from controller.runtime.bumpless import bumpless_state
 from controller.runtime.events import make_event
+from controller.runtime.latency import LoopLatency
 from controller.runtime.mailbox import (
     Command,
     Estop,
@@ -347,6 +348,8 @@ class ControlLoop:
         self._pending_restart: tuple[ActiveController, float] | None = None
         self._first_tick = True
         self._timing = _Timing(stats_window)
+        self.latency = LoopLatency()
+        """The budget's loop stages (``source``, ``tick``; ``controller.runtime.latency``)."""
 
         self.ticks = 0
         self.last_u_nmm = 0.0
@@ -502,6 +505,7 @@ class ControlLoop:
             if self._pending_restart is None:
                 self._pending_restart = (self._active, 0.0)
         emg = self.emg.poll(now)
+        self.latency.on_emg(emg.sample_t_s, now)
         level = sup.filter_emg(emg.level, emg.age_s)
         if sup.emg_release and not self.setpoint.released:
             self.setpoint.release()
@@ -556,6 +560,8 @@ class ControlLoop:
         else:
             self.hand.write(u, step)
             self._disabled = False
+        written = self._clock()
+        self.latency.on_written(now, written)
 
         row, ix = self._row, self._ix
         row[ix[0]] = t_s
@@ -566,7 +572,7 @@ class ControlLoop:
         row[ix[5]] = theta
         row[ix[6]] = u
         row[ix[7]] = level_fb
-        self.ring.append(row)
+        self.ring.append(row, written)
         self.last_u_nmm = u
         self.last_xi_hat_nmm = xi_hat
         self.last_theta_rad = theta
@@ -675,6 +681,10 @@ class ControlLoop:
     def recent_lateness_s(self) -> NDArray[np.float64]:
         """Lateness of the last ``stats_window`` ticks, oldest first, s (benchmarks)."""
         return self._timing.recent_lateness_s()
+
+    def latency_stages(self) -> dict[str, dict[str, Any]]:
+        """The budget's ``source`` and ``tick`` stages over their windows (any thread)."""
+        return self.latency.summary()
 
     def stats(self) -> dict[str, Any]:
         """Loop health for ``/api/health`` (any thread)."""

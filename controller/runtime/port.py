@@ -133,7 +133,7 @@ class ConsolePort(Protocol):
         ...
 
     def status(self) -> dict[str, Any]:
-        """The page's ``status`` frame in one call: ``loop``, ``safety``, ``released``,
+        """The page's ``status`` frame in one call: ``loop``, ``latency``, ``safety``, ``released``,
         ``controller``, ``emg_settable``, ``simulated``."""
         ...
 
@@ -143,6 +143,13 @@ class ConsolePort(Protocol):
 
     def recent_lateness_s(self) -> NDArray[np.float64]:
         """Lateness of the loop's last ticks, oldest first, s (benchmarks)."""
+        ...
+
+    def latency(self) -> dict[str, dict[str, Any]]:
+        """The console's stages of the latency budget: ``source`` (EMG sample -> the tick
+        that used it), ``processing`` (the filters' group delay, from the design), ``tick``
+        (tick -> torque written); each ``{"n", "p50_ms", "p95_ms", "max_ms"}``
+        (``controller.runtime.latency``)."""
         ...
 
     def safety(self) -> dict[str, Any]:

@@ -25,7 +25,13 @@ stores in program order and loads in program order (TSO), which is what the seql
 (On a weakly ordered CPU, e.g. ARM, the cross-process mode has no memory barriers; run the
 loop as a thread there.)
 
-Shared block layout: eight int64 header words (magic, number of columns, capacity, head),
+Each append may carry the wall time the sample was written (the loop passes the time its
+torque was written, on its clock): two header words hold it with its sequence number, under a
+seqlock of their own, for :meth:`TelemetryRing.latest_stamp` (the latency budget's
+``publish`` stage, ``server.latency``).
+
+Shared block layout: eight int64 header words (magic, number of columns, capacity, head,
+the stamp's sequence number and its time in ns),
 the column names (UTF-8, newline separated, :data:`NAMES_BYTES`), then the float64 columns,
 ``(n_columns, capacity)`` row major.
 """
@@ -46,7 +52,7 @@ MAGIC = 0x316E_6168_6F79_6D  # b"myohan1" little endian: a block made by this mo
 HEADER_WORDS = 8
 NAMES_BYTES = 4096
 """Room for the column names in a shared block, bytes."""
-_H_MAGIC, _H_COLUMNS, _H_CAPACITY, _H_HEAD = 0, 1, 2, 3
+_H_MAGIC, _H_COLUMNS, _H_CAPACITY, _H_HEAD, _H_STAMP_SEQ, _H_STAMP_NS = 0, 1, 2, 3, 4, 5
 _DATA_OFFSET = HEADER_WORDS * 8 + NAMES_BYTES
 
 
@@ -96,6 +102,7 @@ class TelemetryRing:
         # head (sequence number of the next sample) lives in an int64 word, in process memory
         # here and in the shared block once shared; published after the slot is full.
         self._header: memoryview = memoryview(bytearray(8 * HEADER_WORDS)).cast("q")
+        self._header[_H_STAMP_SEQ] = -1
 
     # ------------------------------------------------------------------ shared memory
     @classmethod
@@ -123,6 +130,7 @@ class TelemetryRing:
         header[_H_COLUMNS] = len(names)
         header[_H_CAPACITY] = capacity
         header[_H_HEAD] = 0
+        header[_H_STAMP_SEQ] = -1
         header[_H_MAGIC] = MAGIC  # last: a half-initialised block is refused by attach
         ring._use_block(shm, header)
         ring._data[:] = math.nan
@@ -183,6 +191,7 @@ class TelemetryRing:
         head = self._header[_H_HEAD]
         self._data, self._shm = data, shm
         self._header = header
+        self._header[_H_STAMP_SEQ] = -1
         self._header[_H_HEAD] = head
 
     def _use_block(self, shm: shared_memory.SharedMemory, header: memoryview) -> None:
@@ -212,6 +221,7 @@ class TelemetryRing:
         data = self._data.copy()
         header = memoryview(bytearray(8 * HEADER_WORDS)).cast("q")
         header[_H_HEAD] = self._header[_H_HEAD]
+        header[_H_STAMP_SEQ] = -1
         old = self._header
         self._data, self._header, self._shm = data, header, None
         old.release()
@@ -236,13 +246,16 @@ class TelemetryRing:
         """Sequence number the next appended sample will get (= samples appended so far)."""
         return int(self._header[_H_HEAD])
 
-    def append(self, row: NDArray[np.float64]) -> int:
+    def append(self, row: NDArray[np.float64], stamp_s: float = math.nan) -> int:
         """Append one sample (hot path: control thread only, allocates no arrays).
 
         Parameters
         ----------
         row : ndarray, shape (n_columns,)
             Values in the order of :attr:`columns`.
+        stamp_s : float, optional
+            When the sample was made, on the writer's clock (``time.perf_counter``), s;
+            :meth:`latest_stamp` returns it. NaN (the default) leaves the last stamp.
 
         Returns
         -------
@@ -252,6 +265,10 @@ class TelemetryRing:
         header = self._header
         seq = header[_H_HEAD]
         self._data[:, seq % self.capacity] = row
+        if stamp_s == stamp_s:  # not NaN
+            header[_H_STAMP_SEQ] = -1  # the stamp's own seqlock: invalid while written
+            header[_H_STAMP_NS] = int(stamp_s * 1e9)
+            header[_H_STAMP_SEQ] = seq
         header[_H_HEAD] = seq + 1  # publish last: readers never see a half-written slot as valid
         return seq
 
@@ -329,6 +346,17 @@ class TelemetryRing:
             values = self._data[:, seq % self.capacity].tolist()
             if header[_H_HEAD] - self.capacity < seq:  # slot not reused during the copy
                 return seq, dict(zip(self.columns, values, strict=True))
+
+    def latest_stamp(self) -> tuple[int, float] | None:
+        """``(seq, stamp_s)`` of the newest sample appended with a stamp, ``None`` before one
+        (or while the writer keeps rewriting it: a few tries, never a wait)."""
+        header = self._header
+        for _ in range(8):
+            seq = header[_H_STAMP_SEQ]
+            ns = header[_H_STAMP_NS]
+            if seq >= 0 and header[_H_STAMP_SEQ] == seq:
+                return int(seq), ns * 1e-9
+        return None
 
     def column_index(self, name: str) -> int:
         """Position of column ``name`` in a row passed to :meth:`append`."""

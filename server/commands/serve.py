@@ -33,6 +33,10 @@ SERVE_OPTIONS = (
 WS_MAX_SIZE_BYTES = 64 * 1024
 """uvicorn closes a websocket with 1009 on a message beyond this (smaller ones are checked
 by the app against ``ws_max_message_bytes``)."""
+WS_PER_MESSAGE_DEFLATE = False
+"""No permessage-deflate on the websockets: compression runs once per client and frame (a
+context each), which would undo the one encode shared by every telemetry client and cost the
+server and each page CPU for data that crosses a LAN (issue 14, the latency budget)."""
 
 
 def add_parser(sub: Any) -> None:
@@ -137,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
         log_level=args.log_level,
         log_config=uvicorn_log_config(settings.log_format),
         ws_max_size=WS_MAX_SIZE_BYTES,
+        ws_per_message_deflate=WS_PER_MESSAGE_DEFLATE,
         lifespan="on",
         # X-Forwarded-For would let any local program choose the address the rate and
         # connection limits key on (docs/SECURITY.md): the peer is the socket's.

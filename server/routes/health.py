@@ -44,7 +44,12 @@ def security_section(ctx: AppContext) -> dict[str, Any]:
 @router.get("/api/health", summary="Loop, device, service and access health")
 def health(ctx: ContextDep, request: Request) -> JSONResponse:
     """``{"status": "ok", "loop", "hand", "emg", "clients", "safety", "security", "trials",
-    "scene", ...}`` (one section per running service, by name).
+    "scene", "latency", ...}`` (one section per running service, by name).
+
+    ``latency`` is the latency budget (``server.latency``): ``stages`` in pipeline order
+    (``command``, ``source``, ``processing``, ``tick``, ``publish``, ``network``, ``draw``),
+    each with ``n``, ``p50_ms``, ``p95_ms``, ``max_ms``; ``total_p50_ms``, ``total_p95_ms``;
+    ``clock`` (the newest page clock offset and round trip).
 
     ``status`` is ``"ok"`` while the control loop runs (HTTP 200), else ``"stopped"`` (503).
     A latched safety trip does not make the server unhealthy; it shows under ``safety``.
@@ -77,4 +82,5 @@ def health(ctx: ContextDep, request: Request) -> JSONResponse:
     hub = ctx.services.get("telemetry")
     if hub is not None:
         body["clients"] = hub.client_count
+        body["latency"] = hub.latency()
     return JSONResponse(jsonable(body), status_code=code)

@@ -17,7 +17,7 @@ from fastapi import FastAPI
 
 from bench._serve import free_port
 from server.app import create_app
-from server.commands.serve import WS_MAX_SIZE_BYTES
+from server.commands.serve import WS_MAX_SIZE_BYTES, WS_PER_MESSAGE_DEFLATE
 from server.settings import Settings
 
 
@@ -53,6 +53,7 @@ def running_server(settings: Settings, **create_kwargs: Any) -> Iterator[LiveSer
         port=settings.port,
         log_level="warning",
         ws_max_size=WS_MAX_SIZE_BYTES,
+        ws_per_message_deflate=WS_PER_MESSAGE_DEFLATE,
         lifespan="on",
         proxy_headers=False,  # as myohand serve
     )

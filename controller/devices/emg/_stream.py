@@ -357,7 +357,14 @@ class StreamEmgSource(ABC):
             raw = self._raw
         ref = t_last if t_last == t_last else self._t_open_s  # NaN check without a call
         age = now_s - ref if ref == ref else math.inf
-        return EmgReading(level=level, age_s=max(age, 0.0), rate_hz=rate, dropouts=drops, raw=raw)
+        return EmgReading(
+            level=level,
+            age_s=max(age, 0.0),
+            rate_hz=rate,
+            dropouts=drops,
+            raw=raw,
+            sample_t_s=t_last,
+        )
 
     # -- calibration ------------------------------------------------------------------
     def record_envelope(self, duration_s: float) -> EnvelopeRecording:

@@ -582,6 +582,11 @@ class ProcessConsole:
         values: NDArray[np.float64] = self.rpc("recent_lateness_s")
         return values
 
+    def latency(self) -> dict[str, dict[str, Any]]:
+        """The child console's stages of the latency budget (the last known once it is gone)."""
+        stages: dict[str, dict[str, Any]] = self._status("latency", {})
+        return stages
+
     def safety(self) -> dict[str, Any]:
         return self._dead_safety(dict(self._status("safety", {})))
 

@@ -205,3 +205,17 @@ def test_simulation_changes_are_not_supported_on_hardware(mode: str) -> None:
         assert "plant" not in console.snapshot()
     finally:
         console.stop()
+
+
+def test_latency_stages_of_the_budget(console: ConsolePort) -> None:
+    console.set_emg_level(0.3)
+    _settle(console)
+    stages = console.latency()
+    assert list(stages) == ["source", "processing", "tick"]
+    # The slider's set time is its sample time: the tick that used it is counted.
+    assert stages["source"]["n"] >= 1 and stages["source"]["p50_ms"] >= 0
+    assert stages["tick"]["n"] > 0 and 0 <= stages["tick"]["p50_ms"] <= stages["tick"]["p95_ms"]
+    assert stages["processing"]["p50_ms"] == 0.0  # the slider has no filters
+    assert console.status()["latency"]["tick"]["n"] > 0
+    stamp = console.ring.latest_stamp()
+    assert stamp is not None and stamp[0] <= console.ring.next_seq

@@ -8,6 +8,7 @@ import { FeedbackGauge, FeedbackTone, StepQuantiser } from "./gauge.js";
 import { ColumnRing } from "./ring.js";
 import { SimHandPanel } from "./simhand.js";
 import { TelemetryClient } from "./telemetry.js";
+import { LatencyPanel } from "./latency.js";
 import { EmgPanel } from "./emg.js";
 import { TrialsPanel } from "./trials.js";
 import { StudiesPanel } from "./studies.js";
@@ -98,6 +99,7 @@ class Console {
       onFrame: (type, frame) => this.onFrame(type, frame),
       onState: (state, retryS) => this.onSocketState(state, retryS),
     });
+    this.latency = new LatencyPanel(this.socket);
     this.bindControls();
   }
 

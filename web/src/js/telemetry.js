@@ -20,6 +20,12 @@ export class TelemetryClient {
     this.retryTimer = null;
     this.stopped = false;
     this.decimate = 1;
+    this.taps = []; // (frame, receivedMs) after the handlers, e.g. the latency budget
+  }
+
+  /** Also give every frame to `tap(frame, receivedMs)` (performance.now() at arrival). */
+  addTap(tap) {
+    this.taps.push(tap);
   }
 
   url() {
@@ -80,13 +86,16 @@ export class TelemetryClient {
       this.handlers.onState("open");
     };
     ws.onmessage = (ev) => {
+      const receivedMs = performance.now();
       let frame;
       try {
         frame = JSON.parse(ev.data);
       } catch {
         return; // the server only sends JSON; anything else is ignored, not fatal
       }
-      if (frame && typeof frame.type === "string") this.handlers.onFrame(frame.type, frame);
+      if (!frame || typeof frame.type !== "string") return;
+      this.handlers.onFrame(frame.type, frame);
+      for (const tap of this.taps) tap(frame, receivedMs);
     };
     ws.onclose = () => {
       if (this.ws === ws) this.ws = null;
