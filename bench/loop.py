@@ -262,27 +262,32 @@ def _loaded_phase(
             "--viser-port",
             str(viser_port),
             "--seconds",
-            str(PHASE_S + 3.0),
+            str(PHASE_S + 2.5),
             "--format",
             fmt,
         ],
         stdout=subprocess.PIPE,
         text=True,
     )
-    time.sleep(2.0)  # clients connected and streaming
+    hub = ctx.services.get("telemetry") if ctx is not None else None
+    # Clients connected and streaming (a loaded machine may take seconds to start them).
+    deadline = time.monotonic() + 30.0
+    while hub is not None and hub.client_count < n_clients and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(1.0 if hub is not None else 2.0)
     cpu0 = time.process_time()
     trips0 = console.safety().get("watchdog_trips", 0)
     late, overruns = _phase(console, PHASE_S)
-    hub = ctx.services.get("telemetry") if ctx is not None else None
-    budget = hub.latency() if hub is not None else {"stages": []}
     watchdog_trips = console.safety().get("watchdog_trips", 0) - trips0
     server_cpu = (time.process_time() - cpu0) / PHASE_S
     children0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     stdout, _ = client.communicate(timeout=60)
+    # The budget's windows hold the phase's last values (read once the clients are done).
+    budget = hub.latency() if hub is not None else {"stages": []}
     children1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     client_cpu = (
         children1.ru_utime + children1.ru_stime - children0.ru_utime - children0.ru_stime
-    ) / (PHASE_S + 3.0)
+    ) / (PHASE_S + 2.5)
     report = json.loads(stdout.strip().splitlines()[-1])
     p99 = _p(late, 99) * 1e3
     latency = np.array(report["latency_ms"])

@@ -32,6 +32,7 @@ class SliderEmg:
         self._level = 0.0
         self._set_at_s = math.nan
         self.set_level(level)
+        self._set_at_s = math.nan  # the initial level is nobody's sample: no source stage
 
     def open(self) -> None:
         """Nothing to open; present for the protocol."""
