@@ -13,20 +13,15 @@ from pathlib import Path
 
 import pytest
 from playwright.sync_api import Browser, expect
-from web_page_tools import ROOT, ConsoleLog, get_json
+from web_page_tools import ROOT, console_page, get_json
+
+from controller.runtime.latency import STAGES
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(120)]
 
-STAGES = ["command", "source", "processing", "tick", "publish", "network", "draw"]
-
 
 def test_the_stacked_bar_shows_live_figures(server: str, browser: Browser) -> None:
-    context = browser.new_context(viewport={"width": 1440, "height": 1000})
-    page = context.new_page()
-    log = ConsoleLog(page)
-    try:
-        page.goto(server + "/")
-        expect(page.locator("#conn-state")).to_have_text("connected", timeout=15_000)
+    with console_page(browser, server) as (page, log):
         # The page operates (it took the free lease): slider moves are commands, whose
         # "command" and "source" stages then have values.
         expect(page.locator("#operator-state")).to_have_text("operator (you)", timeout=15_000)
@@ -46,7 +41,7 @@ def test_the_stacked_bar_shows_live_figures(server: str, browser: Browser) -> No
             timeout=30_000,
         )
         rows = page.locator("#latency-rows tr")
-        assert [rows.nth(i).get_attribute("data-stage") for i in range(7)] == STAGES
+        assert [rows.nth(i).get_attribute("data-stage") for i in range(7)] == list(STAGES)
         segments = page.locator("#latency-bar .latency-seg")
         assert segments.count() >= 5
         for i in range(segments.count()):
@@ -59,7 +54,7 @@ def test_the_stacked_bar_shows_live_figures(server: str, browser: Browser) -> No
 
         budget = get_json(server, "/api/health")["latency"]
         by_stage = {s["stage"]: s for s in budget["stages"]}
-        assert [s["stage"] for s in budget["stages"]] == STAGES
+        assert [s["stage"] for s in budget["stages"]] == list(STAGES)
         for stage in ("network", "draw", "publish", "tick"):
             assert by_stage[stage]["n"] > 0 and math.isfinite(by_stage[stage]["p50_ms"])
         assert budget["clock"]["rtt_ms"] is not None and budget["clock"]["rtt_ms"] >= 0
@@ -69,5 +64,3 @@ def test_the_stacked_bar_shows_live_figures(server: str, browser: Browser) -> No
         page.locator(".latency").screenshot(path=str(shot))
         assert shot.stat().st_size > 1000
         assert log.errors == []
-    finally:
-        context.close()

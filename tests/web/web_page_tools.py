@@ -18,7 +18,7 @@ from typing import Any
 
 import httpx
 import pytest
-from playwright.sync_api import ConsoleMessage, Page
+from playwright.sync_api import Browser, ConsoleMessage, Page, expect
 
 from bench._serve import free_port
 
@@ -139,3 +139,18 @@ def get_json(base: str, path: str) -> Any:
     r = httpx.get(f"{base}{path}", timeout=10.0)
     r.raise_for_status()
     return r.json()
+
+
+@contextmanager
+def console_page(browser: Browser, base: str) -> Iterator[tuple[Page, ConsoleLog]]:
+    """The operator page at ``base`` in a new 1440x1000 context, connected to the telemetry
+    socket; yields the page and its console log; the context is closed afterwards."""
+    context = browser.new_context(viewport={"width": 1440, "height": 1000})
+    try:
+        page = context.new_page()
+        log = ConsoleLog(page)
+        page.goto(base + "/")
+        expect(page.locator("#conn-state")).to_have_text("connected", timeout=15_000)
+        yield page, log
+    finally:
+        context.close()
