@@ -597,12 +597,16 @@ class TelemetryHub:
                 # out and the watch goes on) nor past the push's own time limit.
                 while True:
                     now = time.monotonic()
-                    if ring.next_seq > target and (now >= self._push_until or _settled(ring)):
+                    in_ring = ring.next_seq > target
+                    if in_ring and (now >= self._push_until or _settled(ring)):
                         pushed = True
+                        break
+                    if not in_ring and now >= self._push_until:
+                        self._push_seq = None  # the loop stopped ticking: no push
                         break
                     if now >= deadline:
                         break
-                    await asyncio.sleep(0.0005)
+                    await asyncio.sleep(0.001)  # about a tick (the event loop's timers: ms)
                 if pushed:
                     gap = last_publish + min_gap - time.monotonic()
                     if gap > 0:
