@@ -15,7 +15,8 @@ oldest frame is dropped and its samples are counted in the ``dropped`` of the ne
 it only writes the ring.
 
 Push on command (``ws_push_on_command``, on by default): once a client's command has been
-applied, the publisher does not wait for its next period: it publishes as soon as the tick
+applied (or a REST command: ``server.routes.commands``), the publisher does not wait for its
+next period: it publishes as soon as the tick
 that used the command is in the ring and its effect has settled there (the set point
 ``alpha`` moves at the supervisor's slew limit: the frame is pushed when two successive
 samples have the same ``alpha``, at most :data:`PUSH_WAIT_S` after the command; periodic
@@ -552,6 +553,16 @@ class TelemetryHub:
         self._push_seq = target if self._push_seq is None else max(self._push_seq, target)
         self._push_until = time.monotonic() + PUSH_WAIT_S
         self._wake.set()
+
+    def kick_threadsafe(self) -> None:
+        """:meth:`kick` from any thread (a REST command, applied in the threadpool)."""
+        loop = self._loop
+        if loop is None or loop.is_closed() or not self.push_on_command:
+            return
+        try:
+            loop.call_soon_threadsafe(self.kick)
+        except RuntimeError:  # loop closing
+            pass
 
     def _on_sent(self, client: _Client, frame: _Frame, sent_s: float) -> None:
         """A sender finished a samples frame: the ``publish`` stage, and the send time for

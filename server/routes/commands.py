@@ -16,7 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, Strict
 from controller.devices.emg.slider import MAX_LEVEL
 from controller.plant.contact import ContactKind, ContactParams
 from controller.runtime.port import NotSupported
-from server.deps import ConsoleDep, jsonable, problem_responses, unprocessable
+from server.deps import ConsoleDep, ContextDep, jsonable, problem_responses, unprocessable
 
 router = APIRouter(tags=["commands"], responses=problem_responses(409, 422, 503))
 
@@ -59,8 +59,15 @@ def _conflict(exc: Exception) -> HTTPException:
     return HTTPException(status.HTTP_409_CONFLICT, str(exc))
 
 
+def _push(ctx: Any) -> None:
+    """The command is applied: the telemetry pushes the frame that shows it (``server.ws``)."""
+    hub = ctx.services.get("telemetry")
+    if hub is not None:
+        hub.kick_threadsafe()
+
+
 @router.put("/api/emg", status_code=204, summary="Set the slider's EMG level")
-def put_emg(body: EmgLevel, console: ConsoleDep) -> Response:
+def put_emg(body: EmgLevel, console: ConsoleDep, ctx: ContextDep) -> Response:
     """Set ``E``; with the default set point, level 1.0 gives ``alpha = -150`` N·mm."""
     try:
         console.set_emg_level(body.level)
@@ -68,20 +75,23 @@ def put_emg(body: EmgLevel, console: ConsoleDep) -> Response:
         raise _conflict(exc) from exc
     except ValueError as exc:
         raise unprocessable(str(exc)) from exc
+    _push(ctx)
     return Response(status_code=204)
 
 
 @router.post("/api/release", summary="Open the hand")
-def release(console: ConsoleDep) -> dict[str, Any]:
+def release(console: ConsoleDep, ctx: ContextDep) -> dict[str, Any]:
     """The set point goes to the release level (the hand opens) until a grasp."""
     console.release(wait=True)
+    _push(ctx)
     return {"released": console.released}
 
 
 @router.post("/api/grasp", summary="End a release")
-def grasp(console: ConsoleDep) -> dict[str, Any]:
+def grasp(console: ConsoleDep, ctx: ContextDep) -> dict[str, Any]:
     """The set point follows the EMG level again."""
     console.grasp(wait=True)
+    _push(ctx)
     return {"released": console.released}
 
 

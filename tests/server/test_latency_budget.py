@@ -229,6 +229,13 @@ async def test_a_command_pushes_a_frame_before_the_period(server: Any, settings_
                 frame = await _recv_json(ws, "samples")
             assert hub.frames_pushed > pushed0
             assert hub.stats()["frames_pushed"] >= 1
+            # A REST command pushes too.
+            pushed1 = hub.frames_pushed
+            assert httpx.put(srv.base + "/api/emg", json={"level": 0.5}).status_code == 204
+            frame = await _recv_json(ws, "samples")
+            while -125.0 not in frame["alpha_nmm"]:
+                frame = await _recv_json(ws, "samples")
+            assert hub.frames_pushed > pushed1
 
 
 def test_stages_are_present_and_ordered_in_health_and_metrics(fresh: LiveServer) -> None:
