@@ -29,9 +29,11 @@ from controller.design.types import DesignError
 from controller.devices.base import EmgSource, Hand
 from controller.devices.emg.manager import EmgManager
 from controller.plant.contact import ContactParams
+from controller.plant.hand import HandModel
 from controller.plant.true_plant import TruePlantParams
 from controller.runtime.events import EventBus
 from controller.runtime.loop import ActiveController, ControlLoop
+from controller.runtime.model import ModelService
 from controller.runtime.mailbox import (
     Command,
     Grasp,
@@ -98,11 +100,14 @@ class ConsoleConfig:
         return 1.0 / self.rate_hz
 
 
-def build_controller(epsilon: float, rho: float, dt_s: float) -> tuple[ActiveController, dict]:
+def build_controller(
+    epsilon: float, rho: float, dt_s: float, hand: HandModel | None = None
+) -> tuple[ActiveController, dict]:
     """Design, check and discretise a controller off the control thread.
 
-    Returns the controller and its design report. Raises ``DesignError`` with the reason when
-    the design is refused or not stable.
+    ``hand`` is the model designed for (the paper's by default; an identified one after a
+    calibration is applied). Returns the controller and its design report. Raises
+    ``DesignError`` with the reason when the design is refused or not stable.
     """
     from controller.design.report import design_report
 
@@ -112,7 +117,7 @@ def build_controller(epsilon: float, rho: float, dt_s: float) -> tuple[ActiveCon
         require_positive(name, value, error=DesignError)
     where = f"epsilon {epsilon:g}, rho {rho:g}"
     try:
-        design = hand_design(epsilon=float(epsilon), rho=float(rho))
+        design = hand_design(epsilon=float(epsilon), rho=float(rho), hand=hand)
         report = design_report(design)
     except DesignError:
         raise
@@ -192,6 +197,8 @@ class Console:
         )
         self._lock = threading.Lock()
         self._opened = False
+        self.model_service = ModelService(self)
+        """Calibration (identify, apply) and trust: ``controller.runtime.model``."""
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -323,10 +330,38 @@ class Console:
 
         Raises ``DesignError`` with the reason if it is refused; the loop keeps the old one.
         """
-        active, report = build_controller(epsilon, rho, self.config.dt_s)
+        active, report = build_controller(epsilon, rho, self.config.dt_s, self.model_service.model)
         self._post(SwapController(active=active), wait)
         self._report = report
         return report
+
+    # ------------------------------------------------------------------ hand model
+    def start_identification(
+        self, confirm_free: bool = False, duration_s: float | None = None
+    ) -> dict[str, Any]:
+        """Start a calibration run on the free hand (see :mod:`controller.runtime.model`)."""
+        return self.model_service.start(confirm_free, duration_s)
+
+    def identification(self) -> dict[str, Any]:
+        """The last calibration: state, progress, the fit and its plot."""
+        return self.model_service.status()
+
+    def cancel_identification(self) -> dict[str, Any]:
+        """End the running calibration now."""
+        return self.model_service.cancel()
+
+    def apply_identification(self, wait: bool = True) -> dict[str, Any]:
+        """Re-design for the identified model, checked, and swap it in bumplessly."""
+        result = self.model_service.apply(wait)
+        return result
+
+    def hand_model(self) -> dict[str, Any]:
+        """The model the controller in use was designed for, and its source."""
+        return self.model_service.model_info()
+
+    def trust(self) -> dict[str, Any]:
+        """The estimate's trust verdict and bias band at the newest sample."""
+        return self.model_service.trust()
 
     @property
     def design_report(self) -> dict:
@@ -354,6 +389,10 @@ class Console:
             "controller": {"epsilon": design.epsilon, "rho": design.rho},
             "emg_settable": self.emg_settable,
             "simulated": self.simulated,
+            "trust": self.trust(),
+            "identification": {
+                k: v for k, v in self.identification().items() if k in ("state", "progress")
+            },
         }
 
     def loop_stats(self) -> dict[str, Any]:
@@ -391,6 +430,9 @@ class Console:
             out["plant"] = dataclasses.asdict(self.plant)
             out["object"] = dataclasses.asdict(self.plant.contact)
         out["design"] = dict(self._report)
+        out["hand_model"] = self.hand_model()
+        out["trust"] = self.trust()
+        out["model_belief"] = self.model_service.belief().as_dict()
         out["setpoint"] = dataclasses.asdict(self.loop.setpoint.params)
         out["feedback"] = dataclasses.asdict(self.loop.feedback.params)
         return out

@@ -77,12 +77,14 @@ from controller.runtime.events import make_event
 from controller.runtime.mailbox import (
     Command,
     Estop,
+    Excite,
     Grasp,
     Mailbox,
     Release,
     Reset,
     SetObject,
     SetPlant,
+    StopExcitation,
     SwapController,
 )
 from controller.runtime.supervisor import LoopWatchdog, SafetySupervisor
@@ -345,6 +347,8 @@ class ControlLoop:
             raise ValueError(f"ring has no column {exc}") from exc
         self._install(active, np.zeros(active.controller.n_states))
         self._pending_restart: tuple[ActiveController, float] | None = None
+        self._excitation: Any = None
+        """The calibration run driving the torque (``controller.identify.ExcitationRun``)."""
         self._first_tick = True
         self._timing = _Timing(stats_window)
 
@@ -536,7 +540,11 @@ class ControlLoop:
             u_cmd, xi_hat = imc_step(
                 self._arrays, self._z, theta, alpha, self.supervisor.limits.torque_limit_nmm
             )
-            u = sup.filter_torque(u_cmd, theta, xi_hat)
+            # A calibration run asks for its own torque; the supervisor bounds it all the same
+            # and the observer below sees what was applied (xi_hat stays the model's reading).
+            excitation = self._excitation
+            u_req = u_cmd if excitation is None else excitation.command(theta)
+            u = sup.filter_torque(u_req, theta, xi_hat)
             if u != u_cmd:
                 # The observer model must see the torque the motor really gets (estimate
                 # stays honest): z_next is linear in v_applied with the column Bd[:, 2].
@@ -556,6 +564,9 @@ class ControlLoop:
         else:
             self.hand.write(u, step)
             self._disabled = False
+
+        if self._excitation is not None:
+            self._excitation_tick(theta, u, xi_hat)
 
         row, ix = self._row, self._ix
         row[ix[0]] = t_s
@@ -592,6 +603,12 @@ class ControlLoop:
                 self.setpoint.grasp()
             elif isinstance(command, SwapController):
                 self._restart(command.active, u_nmm=self.last_u_nmm)
+            elif isinstance(command, Excite):
+                self._start_excitation(command.run)
+            elif isinstance(command, StopExcitation):
+                if self._excitation is not None:
+                    self._excitation.abort(command.reason)
+                    self._end_excitation(self.last_u_nmm)
             elif isinstance(command, SetObject):
                 self._simulation_controls().set_object(command.contact)
             elif isinstance(command, SetPlant):
@@ -603,6 +620,46 @@ class ControlLoop:
             logger.warning("command %s refused: %s", type(command).__name__, exc)
         command.applied_tick = self.ticks
         command.done.set()
+
+    def _start_excitation(self, run: Any) -> None:
+        if self._onboard is not None:
+            raise ValueError("the hand runs the controller onboard: calibrate in host mode")
+        if self.supervisor.tripped:
+            raise ValueError(f"tripped ({self.supervisor.trip_cause}): reset first")
+        if self._excitation is not None:
+            raise ValueError("a calibration is already running")
+        run.start(self.last_theta_rad)
+        self._excitation = run
+        self._publish("info", "identification", "calibration excitation started")
+
+    def _excitation_tick(self, theta: float, u: float, xi_hat: float) -> None:
+        run = self._excitation
+        if self.supervisor.tripped:
+            run.abort(f"trip: {self.supervisor.trip_cause}")
+        else:
+            run.record(theta, u, xi_hat)
+        if run.finished:
+            self._end_excitation(u)
+
+    def _end_excitation(self, u_nmm: float) -> None:
+        """The run is over: the controller takes the hand back bumplessly (a tripped loop
+        restarts it on reset instead)."""
+        run, self._excitation = self._excitation, None
+        if not self.supervisor.tripped:
+            self._restart(self._active, u_nmm=u_nmm)
+        level = "info" if run.state == "done" else "warning"
+        text = "calibration excitation " + (
+            "done" if run.state == "done" else f"aborted: {run.reason}"
+        )
+        self._publish(level, "identification", text)
+
+    def _publish(self, level: str, cause: str, text: str) -> None:
+        self.supervisor.events.publish(make_event(level, cause, self.ticks * self.dt_s, text))
+
+    @property
+    def excitation_running(self) -> bool:
+        """Whether a calibration run drives the hand now."""
+        return self._excitation is not None
 
     def _simulation_controls(self) -> SimulationControls:
         # The console refuses these on hardware (NotSupported) before they get here.

@@ -74,6 +74,21 @@ class SetPlant(Command):
     params: Any = None
 
 
+@dataclass(eq=False)
+class Excite(Command):
+    """Start a calibration excitation (a ``controller.identify.ExcitationRun``): the loop
+    drives its torque through the supervisor instead of the controller's until it ends."""
+
+    run: Any = None
+
+
+@dataclass(eq=False)
+class StopExcitation(Command):
+    """End the running excitation now (cancel); the controller restarts bumplessly."""
+
+    reason: str = "cancelled"
+
+
 class Mailbox:
     """A FIFO of commands, bounded so a flood cannot grow memory without limit.
 

@@ -107,6 +107,37 @@ class ConsolePort(Protocol):
         """The design report of the controller in use."""
         ...
 
+    # ------------------------------------------------------------------ hand model
+    def start_identification(
+        self, confirm_free: bool = False, duration_s: float | None = None
+    ) -> dict[str, Any]:
+        """Start a calibration run on the free hand (the operator confirms: ``confirm_free``);
+        ``ValueError`` with the reason if refused. Its state: :meth:`identification`."""
+        ...
+
+    def identification(self) -> dict[str, Any]:
+        """The last calibration: ``state`` (``none`` | ``running`` | ``done`` | ``failed`` |
+        ``aborted``), ``progress``, ``reason``, and once done ``fit`` and ``plot``."""
+        ...
+
+    def cancel_identification(self) -> dict[str, Any]:
+        """End the running calibration now (the controller restarts bumplessly)."""
+        ...
+
+    def apply_identification(self, wait: bool = True) -> dict[str, Any]:
+        """Design for the identified model (stability checked; ``DesignError`` with the
+        reason if refused, ``ValueError`` without one) and swap it in bumplessly."""
+        ...
+
+    def hand_model(self) -> dict[str, Any]:
+        """The model the controller in use was designed for and its source."""
+        ...
+
+    def trust(self) -> dict[str, Any]:
+        """The estimate's trust (``level``, ``reason``, ``reasons``) and the bias band at the
+        newest sample (``band_low_nmm``, ``band_high_nmm``, ...)."""
+        ...
+
     # ------------------------------------------------------------------ simulation
     @property
     def simulated(self) -> bool:
@@ -134,7 +165,7 @@ class ConsolePort(Protocol):
 
     def status(self) -> dict[str, Any]:
         """The page's ``status`` frame in one call: ``loop``, ``safety``, ``released``,
-        ``controller``, ``emg_settable``, ``simulated``."""
+        ``controller``, ``emg_settable``, ``simulated``, ``trust``, ``identification``."""
         ...
 
     def loop_stats(self) -> dict[str, Any]:

@@ -529,6 +529,36 @@ class ProcessConsole:
         report: dict[str, Any] = self._status("design_report", {}, call=False)
         return report
 
+    # ------------------------------------------------------------------ hand model
+    def start_identification(
+        self, confirm_free: bool = False, duration_s: float | None = None
+    ) -> dict[str, Any]:
+        """Start a calibration run in the child (see ``Console.start_identification``)."""
+        result: dict[str, Any] = self.rpc("start_identification", confirm_free, duration_s)
+        return result
+
+    def identification(self) -> dict[str, Any]:
+        result: dict[str, Any] = self.rpc("identification")
+        return result
+
+    def cancel_identification(self) -> dict[str, Any]:
+        result: dict[str, Any] = self.rpc("cancel_identification")
+        return result
+
+    def apply_identification(self, wait: bool = True) -> dict[str, Any]:
+        """Re-design for the identified model in the child (stability checked)."""
+        result: dict[str, Any] = self.rpc("apply_identification", wait)
+        self._status_cache["design_report"] = result.get("design", {})
+        return result
+
+    def hand_model(self) -> dict[str, Any]:
+        result: dict[str, Any] = self._status("hand_model", {})
+        return result
+
+    def trust(self) -> dict[str, Any]:
+        result: dict[str, Any] = self._status("trust", {"level": "unknown", "reasons": []})
+        return result
+
     # ------------------------------------------------------------------ simulation
     @property
     def simulated(self) -> bool:
