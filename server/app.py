@@ -45,7 +45,7 @@ from server import ws
 from server.consoles import ConsoleFactory, select_console_factory
 from server.deps import AppContext, jsonable
 from server.metrics import install_metrics
-from server.routes import commands, design, emg, health, state, studies, trials
+from server.routes import commands, design, emg, health, model, state, studies, trials
 from server.security import LEASE_HEADER, install_security
 from server.settings import Settings
 from server.view import routes as scene_routes
@@ -86,6 +86,7 @@ COMPONENTS: tuple[Component, ...] = (
     Component("commands", commands.router),
     Component("controller", design.router),
     Component("emg", emg.router),
+    Component("model", model.router),
     Component("telemetry", ws.router, service=ws.make_hub),
     Component("trials", trials.router, service=trials.make_service),
     Component("studies", studies.router, service=studies.make_service),

@@ -1,5 +1,5 @@
 """The ``myohand`` command line: ``serve``, ``design``, ``simulate``, ``trial``, ``sweep``,
-``emulate``, ``config``.
+``emulate``, ``config``, ``identify``.
 
 Exit codes: 0 success, 1 a run that failed, 2 bad input (with a message naming the field).
 """
@@ -22,6 +22,7 @@ COMMANDS = {
     "sweep": "sweep",
     "emulate": "emulate",
     "config": "config",
+    "identify": "identify",
 }
 
 

@@ -177,6 +177,7 @@ class ConsoleCollector(Collector):
         yield from _safety_metrics(safety, self.trips.snapshot())
         yield from _hand_metrics(console.hand_info())
         yield from _emg_metrics(console.emg_info())
+        yield from _trust_metrics(console.trust())
         events = console.events
         yield _counter("events_published", "events published on the bus", events.published)
         yield _counter("events_dropped", "events dropped by a full bus", events.dropped)
@@ -250,6 +251,32 @@ def _safety_metrics(safety: Mapping[str, Any], by_cause: Mapping[str, int]) -> I
     )
     yield _counter("safety_watchdog_trips", "loop watchdog trips", safety.get("watchdog_trips"))
     yield _gauge("emg_stale", "1 while the EMG stream is stale", bool(safety.get("emg_stale")) * 1)
+
+
+TRUST_LEVEL_CODES = {"unknown": -1.0, "good": 0.0, "degraded": 1.0, "do-not-trust": 2.0}
+"""``myohand_trust_level``: -1 unknown, 0 good, 1 degraded, 2 do-not-trust."""
+
+
+def _trust_metrics(trust: Mapping[str, Any]) -> Iterator[Metric]:
+    level = TRUST_LEVEL_CODES.get(str(trust.get("level")), -1.0)
+    yield _gauge(
+        "trust_level", "estimate trust: -1 unknown, 0 good, 1 degraded, 2 do-not-trust", level
+    )
+    yield _gauge(
+        "trust_identified", "1 when the belief comes from an identification on the hand",
+        (trust.get("source") == "identified") * 1,
+    )
+    yield _gauge("trust_bias_nmm", "bias of the shown grip at the current angle, N·mm",
+                 trust.get("bias_nmm"))
+    yield _gauge("trust_band_halfwidth_nmm", "half-width of the trust band, N·mm",
+                 trust.get("band_halfwidth_nmm"))
+    yield _gauge("trust_damping_ratio", "believed true damping over the model's",
+                 trust.get("damping_ratio"))
+    yield _gauge("trust_critical_damping_ratio",
+                 "damping ratio below which the free loop is unstable",
+                 trust.get("critical_damping_ratio"))
+    yield _gauge("trust_free_residual_nmm", "RMS of the estimate in free motion, N·mm",
+                 trust.get("free_residual_rms_nmm"))
 
 
 def _hand_metrics(stats: Mapping[str, Any]) -> Iterator[Metric]:

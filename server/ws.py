@@ -343,6 +343,8 @@ class TelemetryHub:
             "clients": len(self.clients),
             "emg_settable": status.get("emg_settable"),
             "simulated": status.get("simulated"),
+            "trust": _trust_brief(status.get("trust")),
+            "identification": status.get("identification"),
         }
         return json.dumps(jsonable(frame), separators=(",", ":"))
 
@@ -502,3 +504,27 @@ def make_hub(ctx: AppContext) -> TelemetryHub:
         queue_frames=s.ws_queue_frames,
         security=ctx.security,
     )
+
+
+TRUST_FRAME_KEYS = (
+    "level",
+    "reason",
+    "reasons",
+    "source",
+    "band_low_nmm",
+    "band_high_nmm",
+    "bias_nmm",
+    "band_halfwidth_nmm",
+    "damping_ratio",
+    "critical_damping_ratio",
+    "free_residual_rms_nmm",
+    "calibrating",
+    "t_s",
+)
+"""What a ``status`` frame says about the estimate's trust (``/api/model`` has it all)."""
+
+
+def _trust_brief(trust: Any) -> dict[str, Any] | None:
+    if not isinstance(trust, dict):
+        return None
+    return {key: trust.get(key) for key in TRUST_FRAME_KEYS}

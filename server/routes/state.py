@@ -16,7 +16,9 @@ def state(console: ConsoleDep) -> dict[str, Any]:
     """``{"sample": {column: value} | null, "seq": int, "safety": {...}, "controller": {...}}``.
 
     ``seq`` is the sample's sequence number (-1 before the first tick); ``xi_true_nmm`` is
-    null on real hardware. ``events`` lists the recent safety events, oldest first.
+    null on real hardware. ``events`` lists the recent safety events, oldest first. ``trust``
+    is the estimate's trust verdict and bias band now, ``hand_model`` the model in use
+    (docs/identification.md).
     """
     latest = console.ring.latest()
     seq, sample = (latest[0], latest[1]) if latest is not None else (-1, None)
@@ -26,6 +28,8 @@ def state(console: ConsoleDep) -> dict[str, Any]:
             "seq": seq,
             "safety": console.safety(),
             "controller": console.controller_info(),
+            "trust": console.trust(),
+            "hand_model": console.hand_model(),
             "events": console.events.recent(),
         }
     )
