@@ -43,6 +43,8 @@ def test_identify_apply_and_trust_over_rest(server: Any, settings_for: Any) -> N
         before = httpx.get(base + "/api/state").json()["trust"]
         assert before["source"] == "assumed" and before["level"] in ("degraded", "do-not-trust")
 
+        # Held open first: with this little damping the free loop is unstable (docs).
+        httpx.post(base + "/api/release")
         assert httpx.put(base + "/api/object", json={"kind": "none"}).status_code == 200
         plant = {"k_scale": K_SCALE, "c_scale": C_SCALE}
         assert httpx.put(base + "/api/plant", json=plant).status_code == 200

@@ -191,6 +191,39 @@ def test_status_and_snapshot_say_the_same_things(console: ConsolePort) -> None:
     assert console.emg_manager is None  # a fixed source (the server's has a manager)
 
 
+def test_calibration_identifies_the_set_mismatch_and_reports_trust(console: ConsolePort) -> None:
+    with pytest.raises(ValueError, match="confirm"):
+        console.start_identification(False)
+    with pytest.raises(ValueError, match="object"):
+        console.start_identification(True)  # the fixture's hand holds a sponge
+    assert console.identification()["state"] in ("none", "done")
+    # Held open at the stop first: with this little damping the free loop is unstable (the
+    # estimate would run away and trip the grip limit before the run starts).
+    console.release(wait=True)
+    _wait(lambda: _latest(console, "theta_rad") < 0.05, "the hand open")
+    console.set_object(ContactParams(kind="none"))
+    console.set_plant(1.3, 0.85)
+    try:
+        assert console.start_identification(True, 5.0)["state"] == "running"
+        assert console.status()["identification"]["state"] == "running"
+        assert console.trust()["calibrating"] is True
+        _wait(lambda: console.identification()["state"] != "running", "the calibration", 40.0)
+        ident = console.identification()
+        assert ident["state"] == "done", ident
+        assert ident["fit"]["spring_ratio"] == pytest.approx(1.3, rel=0.03)
+        assert ident["fit"]["damping_ratio"] == pytest.approx(0.85, rel=0.03)
+        trust = console.status()["trust"]
+        assert trust["source"] == "identified" and trust["level"] == "do-not-trust"
+        assert console.snapshot()["model_belief"]["source"] == "identified"
+        assert console.hand_model()["source"] == "nominal"  # identified, not applied
+        # The controller has the hand back: still released, it opens to the stop.
+        _wait(lambda: _latest(console, "theta_rad") < 0.05, "the hand opening after the run")
+        assert console.safety()["tripped"] is False
+    finally:
+        console.set_plant(1.0, 1.0)
+        console.set_object(ContactParams())
+
+
 @pytest.mark.parametrize("mode", MODES)
 def test_simulation_changes_are_not_supported_on_hardware(mode: str) -> None:
     # A serial hand, built and never opened: the console refuses before the loop is asked.
