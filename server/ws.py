@@ -520,6 +520,13 @@ TRUST_FRAME_KEYS = (
     "free_residual_rms_nmm",
     "calibrating",
     "t_s",
+    "spring_delta_nmm_per_rad",
+    "damping_delta_nmms_per_rad",
+    "coulomb_nmm",
+    "spring_se",
+    "damping_se",
+    "coulomb_se",
+    "still_speed_rad_s",
 )
 """What a ``status`` frame says about the estimate's trust (``/api/model`` has it all)."""
 

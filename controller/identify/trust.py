@@ -211,4 +211,13 @@ def assess(
         "damping_ratio_low": d_low,
         "critical_damping_ratio": critical,
         "free_residual_rms_nmm": residual,
+        # The band's terms, so a client can draw it at every sample (the page does):
+        # bias = spring_delta theta + damping_delta theta' - coulomb sign(theta') (moving).
+        "spring_delta_nmm_per_rad": model.spring_nmm_per_rad - belief.spring_nmm_per_rad,
+        "damping_delta_nmms_per_rad": model.damping_nmms_per_rad - belief.damping_nmms_per_rad,
+        "coulomb_nmm": belief.coulomb_nmm,
+        "spring_se": belief.spring_se,
+        "damping_se": belief.damping_se,
+        "coulomb_se": belief.coulomb_se,
+        "still_speed_rad_s": STILL_SPEED_RAD_S,
     }

@@ -24,7 +24,11 @@ const CHART_SPECS = [
       { column: "target_grip_nmm", label: "target −alpha", color: "--target", width: 2, digits: 1 },
       { column: "est_grip_nmm", label: "estimated −xi_hat", color: "--estimate", width: 2, digits: 1 },
       { column: "true_grip_nmm", label: "true −xi", color: "--true", width: 1.5, digits: 1, dash: [6, 4] },
+      // The trust band (web/src/js/model.js): where the true grip is, given the estimate.
+      { column: "trust_band_high_nmm", label: "trust band high", color: "--band", width: 0.5, digits: 1 },
+      { column: "trust_band_low_nmm", label: "trust band low", color: "--band", width: 0.5, digits: 1 },
     ],
+    bands: [["trust_band_high_nmm", "trust_band_low_nmm", "--band-fill"]],
   },
   { id: "chart-angle", series: [{ column: "theta_rad", label: "theta", color: "--ink", width: 1.5, digits: 4 }] },
   { id: "chart-torque", series: [{ column: "torque_nmm", label: "torque", color: "--bad", width: 1.5, digits: 1 }] },
@@ -96,6 +100,10 @@ export class TelemetryCharts {
       ],
       hooks: { draw: [(u) => self.drawCursor(u)] },
     };
+    const index = (column) => 1 + spec.series.findIndex((s) => s.column === column);
+    if (spec.bands) {
+      opts.bands = spec.bands.map(([hi, lo, fill]) => ({ series: [index(hi), index(lo)], fill: cssVar(fill) }));
+    }
     const data = [[], ...spec.series.map(() => [])];
     const plot = new uPlot(opts, data, el);
     return { spec, plot, el };
@@ -144,7 +152,9 @@ export class TelemetryCharts {
     this.dirty = false;
     const cols = this.source();
     for (const { spec, plot, el } of this.plots) {
-      plot.setData([cols.t_s, ...spec.series.map((s) => cols[s.column])]);
+      // A source without a column (a replayed trial has no trust band) draws it empty.
+      const empty = (s) => cols[s.column] ?? new Array(cols.t_s.length).fill(null);
+      plot.setData([cols.t_s, ...spec.series.map(empty)]);
       el.dataset.points = String(cols.t_s.length);
     }
   }

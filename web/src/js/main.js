@@ -11,6 +11,7 @@ import { TelemetryClient } from "./telemetry.js";
 import { EmgPanel } from "./emg.js";
 import { TrialsPanel } from "./trials.js";
 import { StudiesPanel } from "./studies.js";
+import { ModelPanel } from "./model.js";
 
 const WINDOW_S = 10;
 // Charts keep every 5th sample (200 Hz at a 1 kHz loop): smooth traces, 2000 points per chart.
@@ -71,6 +72,7 @@ class Console {
     this.sim = new SimHandPanel();
     this.trials = new TrialsPanel(this);
     this.studies = new StudiesPanel(this);
+    this.model = new ModelPanel();
     this.emgPanel = new EmgPanel((settable, level) => this.setSliderEnabled(settable, level));
 
     this.paused = false;
@@ -124,6 +126,7 @@ class Console {
     this.trials.start(paths);
     this.studies.start(paths);
     this.emgPanel.start(paths);
+    this.model.start();
   }
 
   // ---- telemetry -------------------------------------------------------------------------
@@ -173,7 +176,10 @@ class Console {
     }
     if (!this.paused) {
       for (let i = 0; i < n; i++) {
-        if ((seq0 + i) % CHART_DECIMATE === 0) this.ring.push(ringRow(sampleAt(frame, i)));
+        if ((seq0 + i) % CHART_DECIMATE !== 0) continue;
+        const sample = sampleAt(frame, i);
+        this.model.annotate(sample);
+        this.ring.push(ringRow(sample));
       }
     }
     let step = null;
@@ -253,6 +259,7 @@ class Console {
       $("loop-overruns").textContent = Number.isFinite(loop.overruns) ? String(loop.overruns) : "–";
     }
     if (s.safety) this.showSafety(s.safety);
+    if (s.trust) this.model.showTrust(s.trust);
     this.configureFrom(s);
   }
 
