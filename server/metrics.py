@@ -263,20 +263,31 @@ def _trust_metrics(trust: Mapping[str, Any]) -> Iterator[Metric]:
         "trust_level", "estimate trust: -1 unknown, 0 good, 1 degraded, 2 do-not-trust", level
     )
     yield _gauge(
-        "trust_identified", "1 when the belief comes from an identification on the hand",
+        "trust_identified",
+        "1 when the belief comes from an identification on the hand",
         (trust.get("source") == "identified") * 1,
     )
-    yield _gauge("trust_bias_nmm", "bias of the shown grip at the current angle, N·mm",
-                 trust.get("bias_nmm"))
-    yield _gauge("trust_band_halfwidth_nmm", "half-width of the trust band, N·mm",
-                 trust.get("band_halfwidth_nmm"))
-    yield _gauge("trust_damping_ratio", "believed true damping over the model's",
-                 trust.get("damping_ratio"))
-    yield _gauge("trust_critical_damping_ratio",
-                 "damping ratio below which the free loop is unstable",
-                 trust.get("critical_damping_ratio"))
-    yield _gauge("trust_free_residual_nmm", "RMS of the estimate in free motion, N·mm",
-                 trust.get("free_residual_rms_nmm"))
+    yield _gauge(
+        "trust_bias_nmm", "bias of the shown grip at the current angle, N·mm", trust.get("bias_nmm")
+    )
+    yield _gauge(
+        "trust_band_halfwidth_nmm",
+        "half-width of the trust band, N·mm",
+        trust.get("band_halfwidth_nmm"),
+    )
+    yield _gauge(
+        "trust_damping_ratio", "believed true damping over the model's", trust.get("damping_ratio")
+    )
+    yield _gauge(
+        "trust_critical_damping_ratio",
+        "damping ratio below which the free loop is unstable",
+        trust.get("critical_damping_ratio"),
+    )
+    yield _gauge(
+        "trust_free_residual_nmm",
+        "RMS of the estimate in free motion, N·mm",
+        trust.get("free_residual_rms_nmm"),
+    )
 
 
 def _hand_metrics(stats: Mapping[str, Any]) -> Iterator[Metric]:

@@ -90,7 +90,9 @@ class ExcitationParams:
         reference does not fit inside them."""
         lo = theta_min_rad + self.window_margin_rad
         hi = theta_max_rad - self.window_margin_rad
-        if not (lo < self.center_rad - self.amplitude_rad and self.center_rad + self.amplitude_rad < hi):
+        if not (
+            lo < self.center_rad - self.amplitude_rad and self.center_rad + self.amplitude_rad < hi
+        ):
             raise ValueError(
                 f"the excitation ({self.center_rad:g} ± {self.amplitude_rad:g} rad) does not fit "
                 f"inside the joint range less its margin [{lo:g}, {hi:g}] rad"
@@ -102,7 +104,7 @@ def reference(
     params: ExcitationParams, dt_s: float, theta0_rad: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The reference angle and its derivative per tick, ``(theta_ref, theta_ref_dot)``."""
-    n = int(round(params.duration_s / dt_s))
+    n = round(params.duration_s / dt_s)
     t = np.arange(n) * dt_s
     move, hold = params.move_s, params.hold_s
     # Smooth move (raised cosine) from the start angle to the centre.
@@ -126,7 +128,11 @@ def reference(
     dfade = np.where(
         (tau > 0) & (tau < fade_s),
         0.5 * math.pi / fade_s * np.sin(math.pi * fade_arg),
-        np.where((tau > span - fade_s) & (tau < span), -0.5 * math.pi / fade_s * np.sin(math.pi * fade_arg), 0.0),
+        np.where(
+            (tau > span - fade_s) & (tau < span),
+            -0.5 * math.pi / fade_s * np.sin(math.pi * fade_arg),
+            0.0,
+        ),
     )
     w = 2.0 * math.pi * freqs
     arg = np.outer(tau, w) + phases
@@ -176,8 +182,8 @@ class ExcitationRun:
         self.params = params
         self.dt_s = float(dt_s)
         self.window_rad = params.window(theta_min_rad, theta_max_rad)
-        self.n = int(round(params.duration_s / dt_s))
-        self.move_ticks = int(round(params.move_s / dt_s))
+        self.n = round(params.duration_s / dt_s)
+        self.move_ticks = round(params.move_s / dt_s)
         self.torque_max_nmm = float(min(params.torque_max_nmm, torque_limit_nmm))
         self._k = float(spring_nmm_per_rad)
         self._d = float(damping_nmms_per_rad)
@@ -208,7 +214,9 @@ class ExcitationRun:
             )
             return 0.0
         ref = self._ref[i]
-        tau = self._k * ref + self._d * self._dref[i] + self.params.kp_nmm_per_rad * (ref - theta_rad)
+        tau = (
+            self._k * ref + self._d * self._dref[i] + self.params.kp_nmm_per_rad * (ref - theta_rad)
+        )
         lim = self.torque_max_nmm
         return min(lim, max(-lim, tau))
 

@@ -143,7 +143,7 @@ def fit_plant(
     """
     if coulomb not in ("auto", "yes", "no"):
         raise ValueError(f"coulomb must be auto, yes or no, got {coulomb!r}")
-    window_ticks = max(5, int(round(window_s / dt_s)) | 1)
+    window_ticks = max(5, round(window_s / dt_s) | 1)
     th, dth, tau = regression_data(
         theta_rad,
         torque_nmm,
@@ -176,9 +176,9 @@ def fit_plant(
         coulomb == "auto" and significant and rms3 < (1.0 - COULOMB_GAIN) * rms2
     )
     if use:
-        beta, rms, se, X = beta3, rms3, se3, X3
+        beta, rms, se = beta3, rms3, se3
     else:
-        beta, rms, X = np.append(beta2, 0.0), rms2, X2
+        beta, rms = np.append(beta2, 0.0), rms2
         se = np.append(errors(X2, rms2), 0.0)
     if not (beta[0] > 0 and beta[1] > 0):
         raise ValueError(

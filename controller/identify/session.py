@@ -12,10 +12,10 @@ from typing import Any
 
 import numpy as np
 
-from controller.jsonsafe import json_safe
 from controller.identify.excitation import ExcitationRun
 from controller.identify.fit import FitResult, fit_plant, simulate_angle, smooth_derivative
 from controller.identify.trust import ModelBelief
+from controller.jsonsafe import json_safe
 from controller.plant.hand import HandModel
 
 PLOT_POINTS = 600
@@ -97,7 +97,7 @@ class IdentificationSession:
         return {
             "t_s": (np.arange(n)[sl] * run.dt_s).round(4).tolist(),
             "theta_rad": theta[sl].round(5).tolist(),
-            "theta_model_rad": sim[:: step][: len(range(start, n, step))].round(5).tolist(),
+            "theta_model_rad": sim[::step][: len(range(start, n, step))].round(5).tolist(),
             "torque_nmm": tau[sl].round(3).tolist(),
             "torque_model_nmm": tau_model[sl].round(3).tolist(),
         }
@@ -188,4 +188,3 @@ class IdentificationSession:
             if plot and self._plot is not None:
                 out["plot"] = self._plot
         return dict(json_safe(out))
-

@@ -4,7 +4,8 @@ With the model's ``K_m = 2kr^2``, ``D_m = 2cr^2`` and the hand's true ``K``, ``D
 in any motion ``xi = D theta' + K theta + f_c sign(theta') - tau`` while the estimate reads the
 model's ``xi_hat = D_m theta' + K_m theta - tau`` (low-passed by ``H_xihat_xi``), so
 
-    true grip - shown grip = (-xi) - (-xi_hat) = (K_m - K) theta + (D_m - D) theta' - f_c sign(theta')
+    true grip - shown grip = (-xi) - (-xi_hat)
+                           = (K_m - K) theta + (D_m - D) theta' - f_c sign(theta')
 
 The *band* is that bias at the current angle and speed, plus twice the standard errors of the
 belief (``2 (se_K |theta| + se_D |theta'|)``, and the whole ``f_c`` when the finger is still:
@@ -51,6 +52,8 @@ STILL_SPEED_RAD_S = 0.02
 """Below this speed the finger counts as still (friction anywhere within ``±f_c``)."""
 
 LEVELS = ("good", "degraded", "do-not-trust")
+NOMINAL = HandModel()
+"""The paper's hand (the model when none is identified)."""
 
 
 @dataclass(frozen=True)
@@ -90,7 +93,7 @@ class ModelBelief:
 
 @functools.lru_cache(maxsize=64)
 def critical_damping_ratio(
-    epsilon: float, rho: float, model: HandModel = HandModel(), spring_ratio: float = 1.0
+    epsilon: float, rho: float, model: HandModel = NOMINAL, spring_ratio: float = 1.0
 ) -> float:
     """The true-over-model damping ratio below which the free Fig. 2 loop is unstable.
 
@@ -179,7 +182,10 @@ def assess(
     residual = belief.free_residual_rms_nmm
     if residual is not None:
         frac = residual / rules.reference_grip_nmm
-        text = f"free-motion residual {residual:.1f} N·mm RMS ({100 * frac:.0f} % of {rules.reference_grip_nmm:g} N·mm)"
+        text = (
+            f"free-motion residual {residual:.1f} N·mm RMS "
+            f"({100 * frac:.0f} % of {rules.reference_grip_nmm:g} N·mm)"
+        )
         if frac > rules.residual_untrusted:
             add("do-not-trust", "residual", text)
         elif frac > rules.residual_degraded:

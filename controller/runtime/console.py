@@ -33,7 +33,6 @@ from controller.plant.hand import HandModel
 from controller.plant.true_plant import TruePlantParams
 from controller.runtime.events import EventBus
 from controller.runtime.loop import ActiveController, ControlLoop
-from controller.runtime.model import ModelService
 from controller.runtime.mailbox import (
     Command,
     Grasp,
@@ -44,6 +43,7 @@ from controller.runtime.mailbox import (
     SetPlant,
     SwapController,
 )
+from controller.runtime.model import ModelService
 from controller.runtime.port import NotSupported
 from controller.runtime.supervisor import LoopWatchdog, SafetyLimits, SafetySupervisor
 from controller.runtime.telemetry import DEFAULT_CAPACITY, TelemetryRing

@@ -74,7 +74,9 @@ class ModelService:
             )
         if self.running:
             raise ValueError("a calibration is already running")
-        params = ExcitationParams() if duration_s is None else ExcitationParams(duration_s=duration_s)
+        params = (
+            ExcitationParams() if duration_s is None else ExcitationParams(duration_s=duration_s)
+        )
         limits = console.supervisor.limits
         run = ExcitationRun(
             params,

@@ -62,10 +62,18 @@ def _table(ident: dict[str, Any]) -> None:
     fit = ident["fit"]
     model = ident["model_at_start"]
     rows = (
-        ("spring 2kr² (N·mm/rad)", model["spring_nmm_per_rad"], fit["spring_nmm_per_rad"],
-         fit["spring_se"]),
-        ("damping 2cr² (N·mm·s/rad)", model["damping_nmms_per_rad"],
-         fit["damping_nmms_per_rad"], fit["damping_se"]),
+        (
+            "spring 2kr² (N·mm/rad)",
+            model["spring_nmm_per_rad"],
+            fit["spring_nmm_per_rad"],
+            fit["spring_se"],
+        ),
+        (
+            "damping 2cr² (N·mm·s/rad)",
+            model["damping_nmms_per_rad"],
+            fit["damping_nmms_per_rad"],
+            fit["damping_se"],
+        ),
         ("Coulomb friction (N·mm)", 0.0, fit["coulomb_nmm"], fit["coulomb_se"]),
     )
     print(f"{'':28} {'model':>10} {'identified':>11} {'± se':>9}")
@@ -113,9 +121,7 @@ def run(args: argparse.Namespace) -> int:
             return 130
         sys.stderr.write("\n")
         if ident.get("state") != "done":
-            print(
-                f"myohand identify: {ident.get('state')}: {ident.get('reason')}", file=sys.stderr
-            )
+            print(f"myohand identify: {ident.get('state')}: {ident.get('reason')}", file=sys.stderr)
             return 1
         if args.json:
             print(json.dumps(ident))

@@ -50,9 +50,7 @@ def get_model(console: ConsoleDep) -> dict[str, Any]:
     )
 
 
-@router.post(
-    "/identify", summary="Start the calibration run", responses=problem_responses(422)
-)
+@router.post("/identify", summary="Start the calibration run", responses=problem_responses(422))
 def identify(body: IdentifyBody, console: ConsoleDep) -> dict[str, Any]:
     """The hand is driven by a bounded excitation (within the torque limit and the joint
     range, through the safety supervisor) for ``duration_s``; poll the identification."""

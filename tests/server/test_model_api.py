@@ -15,7 +15,7 @@ import pytest
 from websockets.sync.client import connect
 
 from server.cli import main
-from tests.server.conftest import LiveServer, wait_for
+from tests.server.conftest import wait_for
 
 K_SCALE, C_SCALE = 1.3, 0.85
 MODEL_SPRING, MODEL_DAMPING = 6.0, 27.5

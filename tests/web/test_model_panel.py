@@ -9,7 +9,8 @@ and damping the page shows are within 3 % of the set ones (and agree with
 grasp, the trust band on the grip chart brackets the true grip, offset from the estimate by
 the bias; after it the estimate is on the true grip. The screenshot goes to
 ``artifacts/identification.png`` (the panel) and ``artifacts/trust-band.png`` (the charts,
-before the apply) and to ``docs/`` with ``MYOHAND_UPDATE_SCREENSHOT=1``. No console or page errors are allowed.
+before the apply) and to ``docs/`` with ``MYOHAND_UPDATE_SCREENSHOT=1``. No console or page
+errors are allowed.
 """
 
 from __future__ import annotations

@@ -73,7 +73,11 @@ def _free(**kw: float) -> TruePlantParams:
 
 def _fit(run: ExcitationRun, **kw: str) -> object:
     return fit_plant(
-        run.theta_rad, run.torque_nmm, DT, window_rad=run.window_rad, skip_ticks=run.move_ticks,
+        run.theta_rad,
+        run.torque_nmm,
+        DT,
+        window_rad=run.window_rad,
+        skip_ticks=run.move_ticks,
         **kw,
     )
 
@@ -122,8 +126,12 @@ def test_same_regressors_numpy_lstsq_agrees() -> None:
     run = _excite(_free(k_scale=1.3, c_scale=0.85, coulomb_nmm=2.0))
     fit = _fit(run, coulomb="yes")
     th, dth, tau = regression_data(
-        run.theta_rad, run.torque_nmm, DT, window_rad=run.window_rad,
-        window_ticks=fit.window_ticks, skip_ticks=run.move_ticks,
+        run.theta_rad,
+        run.torque_nmm,
+        DT,
+        window_rad=run.window_rad,
+        window_ticks=fit.window_ticks,
+        skip_ticks=run.move_ticks,
     )
     beta, *_ = np.linalg.lstsq(np.column_stack([th, dth, np.sign(dth)]), tau, rcond=None)
     assert beta == pytest.approx(
@@ -151,8 +159,9 @@ def test_output_error_fit_with_scipy_least_squares_agrees() -> None:
 
 def test_run_aborts_when_the_angle_leaves_the_window() -> None:
     # A hand far softer than the model with no tracking: the feed-forward overshoots.
-    params = ExcitationParams(duration_s=8.0, kp_nmm_per_rad=0.0, amplitude_rad=0.55,
-                              center_rad=0.8)
+    params = ExcitationParams(
+        duration_s=8.0, kp_nmm_per_rad=0.0, amplitude_rad=0.55, center_rad=0.8
+    )
     run = _excite(_free(k_scale=0.2, c_scale=1.0), params)
     assert run.state == "aborted"
     assert "left the excitation window" in (run.reason or "")
@@ -194,17 +203,24 @@ def test_band_bias_matches_the_simulators_true_reflection() -> None:
     xi_true = float(s[S_XI])
     xi_hat = MODEL.spring_nmm_per_rad * theta - (tau + 40.0)
     belief = ModelBelief(9.6, 27.5, 0.0, 0.01, 0.01, 0.0, "identified")
-    bias, half = band(belief, MODEL, theta, 0.0)
+    bias, _half = band(belief, MODEL, theta, 0.0)
     assert -xi_hat + bias == pytest.approx(-xi_true, abs=1e-6)
-    verdict = assess(belief, MODEL, epsilon=0.00408, rho=0.015, theta_rad=theta,
-                     theta_dot_rad_s=0.0, xi_hat_nmm=xi_hat, alpha_nmm=-100.0)
+    verdict = assess(
+        belief,
+        MODEL,
+        epsilon=0.00408,
+        rho=0.015,
+        theta_rad=theta,
+        theta_dot_rad_s=0.0,
+        xi_hat_nmm=xi_hat,
+        alpha_nmm=-100.0,
+    )
     assert verdict["band_low_nmm"] <= -xi_true <= verdict["band_high_nmm"]
     assert math.isclose(verdict["bias_nmm"], bias)
 
 
 def test_trust_levels_and_reasons() -> None:
-    kw = dict(epsilon=0.00408, rho=0.015, theta_dot_rad_s=0.0, xi_hat_nmm=-100.0,
-              alpha_nmm=-100.0)
+    kw = dict(epsilon=0.00408, rho=0.015, theta_dot_rad_s=0.0, xi_hat_nmm=-100.0, alpha_nmm=-100.0)
     exact = ModelBelief(6.0, 27.5, 0.0, 0.01, 0.01, 0.0, "identified", 0.5)
     assert assess(exact, MODEL, theta_rad=1.0, **kw)["level"] == "good"
     assumed = assess(ModelBelief.assumed(MODEL), MODEL, theta_rad=1.0, **kw)
