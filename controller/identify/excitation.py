@@ -28,6 +28,9 @@ from numpy.typing import NDArray
 from controller.validation import require_in_range
 
 STATES = ("running", "done", "aborted")
+TIMING_TOLERANCE = 0.01
+"""Fraction of a run's ticks that may be off their period by more than half a tick (a real
+hand only: its physics runs on the clock, not on the tick count)."""
 
 
 @dataclass(frozen=True)
@@ -100,22 +103,20 @@ class ExcitationParams:
         return lo, hi
 
 
-def reference(
-    params: ExcitationParams, dt_s: float, theta0_rad: float
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The reference angle and its derivative per tick, ``(theta_ref, theta_ref_dot)``."""
+def profile(
+    params: ExcitationParams, dt_s: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The reference's two parts per tick, independent of where the hand starts:
+    ``(shape, shape_dot, wave, wave_dot)``. ``theta_ref = theta0 + (center - theta0) shape +
+    wave``: ``shape`` a raised cosine from 0 to 1 over ``move_s``, ``wave`` the faded
+    multisine (rad, rad/s)."""
     n = round(params.duration_s / dt_s)
     t = np.arange(n) * dt_s
     move, hold = params.move_s, params.hold_s
-    # Smooth move (raised cosine) from the start angle to the centre.
     s = np.clip(t / move, 0.0, 1.0)
-    ref = theta0_rad + (params.center_rad - theta0_rad) * 0.5 * (1.0 - np.cos(math.pi * s))
-    dref = np.where(
-        t < move,
-        (params.center_rad - theta0_rad) * 0.5 * math.pi / move * np.sin(math.pi * s),
-        0.0,
-    )
-    # Schroeder-phased multisine over [move, duration - hold], faded in and out (1 s each).
+    shape = 0.5 * (1.0 - np.cos(math.pi * s))
+    dshape = np.where(t < move, 0.5 * math.pi / move * np.sin(math.pi * s), 0.0)
+    # Schroeder-phased multisine over [move, duration - hold], faded in and out.
     freqs = np.geomspace(params.f_min_hz, params.f_max_hz, params.n_tones)
     k = np.arange(1, params.n_tones + 1)
     phases = -math.pi * k * (k - 1) / params.n_tones
@@ -125,26 +126,30 @@ def reference(
     fade_s = min(1.0, span / 4.0)
     fade_arg = np.clip(np.minimum(tau, span - tau) / fade_s, 0.0, 1.0)
     fade = 0.5 * (1.0 - np.cos(math.pi * fade_arg))
-    dfade = np.where(
-        (tau > 0) & (tau < fade_s),
-        0.5 * math.pi / fade_s * np.sin(math.pi * fade_arg),
-        np.where(
-            (tau > span - fade_s) & (tau < span),
-            -0.5 * math.pi / fade_s * np.sin(math.pi * fade_arg),
-            0.0,
-        ),
-    )
+    slope = 0.5 * math.pi / fade_s * np.sin(math.pi * fade_arg)
+    rising = (tau > 0) & (tau < fade_s)
+    falling = (tau > span - fade_s) & (tau < span)
+    dfade = np.where(rising, slope, np.where(falling, -slope, 0.0))
     w = 2.0 * math.pi * freqs
     arg = np.outer(tau, w) + phases
     ms = np.sin(arg).sum(axis=1)
     dms = (np.cos(arg) * w).sum(axis=1)
-    # Scale on a fine grid of the periodic signal so the peak is exactly the amplitude.
+    # Scale on a fine grid so the peak is the amplitude.
     grid = np.linspace(0.0, span, 20_001)
     peak = float(np.max(np.abs(np.sin(np.outer(grid, w) + phases).sum(axis=1))))
     gain = params.amplitude_rad / peak
-    ref = ref + np.where(active, gain * fade * ms, 0.0)
-    dref = dref + np.where(active, gain * (fade * dms + dfade * ms), 0.0)
-    return ref, dref
+    wave = np.where(active, gain * fade * ms, 0.0)
+    dwave = np.where(active, gain * (fade * dms + dfade * ms), 0.0)
+    return shape, dshape, wave, dwave
+
+
+def reference(
+    params: ExcitationParams, dt_s: float, theta0_rad: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The reference angle and its derivative per tick, ``(theta_ref, theta_ref_dot)``."""
+    shape, dshape, wave, dwave = profile(params, dt_s)
+    span = params.center_rad - theta0_rad
+    return theta0_rad + span * shape + wave, span * dshape + dwave
 
 
 class ExcitationRun:
@@ -191,21 +196,30 @@ class ExcitationRun:
         self.torque_nmm = np.full(self.n, math.nan)
         self.xi_hat_nmm = np.full(self.n, math.nan)
         self.theta_ref_rad = np.full(self.n, math.nan)
-        self._ref: NDArray[np.float64] | None = None
-        self._dref: NDArray[np.float64] | None = None
+        self.clock_s = np.full(self.n, math.nan)
+        """The loop's clock at each tick (a real hand's physics runs on it)."""
+        # Built here, off the control thread; start() only notes the start angle.
+        self._shape, self._dshape, self._wave, self._dwave = profile(params, dt_s)
+        self._theta0: float | None = None
         self.index = 0
         self.state = "running"
         self.reason: str | None = None
 
     def start(self, theta0_rad: float) -> None:
-        """Build the reference from the angle the hand has now (called once, before the run)."""
-        self._ref, self._dref = reference(self.params, self.dt_s, theta0_rad)
+        """Start the move to the centre from the angle the hand has now (control thread;
+        cheap: the profile is built in the constructor)."""
+        self._theta0 = float(theta0_rad)
+
+    def _reference(self, i: int) -> tuple[float, float]:
+        theta0 = self._theta0 if self._theta0 is not None else self.params.center_rad
+        span = self.params.center_rad - theta0
+        ref = theta0 + span * self._shape[i] + self._wave[i]
+        return ref, span * self._dshape[i] + self._dwave[i]
 
     def command(self, theta_rad: float) -> float:
         """The torque to ask for this tick, N·mm (hot path). Aborts when out of the window."""
-        if self._ref is None:
+        if self._theta0 is None:
             self.start(theta_rad)
-        assert self._ref is not None and self._dref is not None
         i = min(self.index, self.n - 1)
         lo, hi = self.window_rad
         if i >= self.move_ticks and not lo <= theta_rad <= hi:
@@ -213,23 +227,24 @@ class ExcitationRun:
                 f"the angle {theta_rad:.3f} rad left the excitation window [{lo:g}, {hi:g}] rad"
             )
             return 0.0
-        ref = self._ref[i]
-        tau = (
-            self._k * ref + self._d * self._dref[i] + self.params.kp_nmm_per_rad * (ref - theta_rad)
-        )
+        ref, dref = self._reference(i)
+        tau = self._k * ref + self._d * dref + self.params.kp_nmm_per_rad * (ref - theta_rad)
         lim = self.torque_max_nmm
         return min(lim, max(-lim, tau))
 
-    def record(self, theta_rad: float, torque_nmm: float, xi_hat_nmm: float) -> None:
-        """Store this tick's angle and applied torque; ends the run after the last tick."""
+    def record(
+        self, theta_rad: float, torque_nmm: float, xi_hat_nmm: float, clock_s: float = math.nan
+    ) -> None:
+        """Store this tick's angle, applied torque, estimate and clock time; ends the run
+        after the last tick."""
         if self.state != "running":
             return
         i = self.index
         self.theta_rad[i] = theta_rad
         self.torque_nmm[i] = torque_nmm
         self.xi_hat_nmm[i] = xi_hat_nmm
-        if self._ref is not None:
-            self.theta_ref_rad[i] = self._ref[i]
+        self.clock_s[i] = clock_s
+        self.theta_ref_rad[i] = self._reference(i)[0]
         self.index = i + 1
         if self.index >= self.n:
             self.state = "done"
@@ -243,6 +258,25 @@ class ExcitationRun:
     @property
     def finished(self) -> bool:
         return self.state != "running"
+
+    def timing_problem(self) -> str | None:
+        """Why the recorded clock says the ticks were not evenly spaced (the fit assumes
+        ``dt_s``; on a real hand the physics runs on the clock), or ``None``."""
+        t = self.clock_s[: self.index]
+        t = t[np.isfinite(t)]
+        if t.size < 10:
+            return None
+        period = np.diff(t)
+        off = int(np.count_nonzero(np.abs(period - self.dt_s) > 0.5 * self.dt_s))
+        mean = float(period.mean())
+        if off > TIMING_TOLERANCE * period.size or abs(mean - self.dt_s) > 0.01 * self.dt_s:
+            return (
+                f"the loop's timing was irregular during the run ({off} of {period.size} ticks "
+                f"off by more than half a tick, mean period {mean * 1e3:.3f} ms for "
+                f"{self.dt_s * 1e3:g} ms): the fit assumes a steady rate; run it again on a "
+                "less loaded machine"
+            )
+        return None
 
     def progress(self) -> float:
         """Fraction of the run done, 0..1."""

@@ -28,10 +28,13 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
+from scipy.optimize import minimize_scalar
 from scipy.signal import savgol_filter
 
 COULOMB_GAIN = 0.05
 """Relative residual reduction Coulomb friction must bring to be kept in the model."""
+MAX_DELAY_TICKS = 20
+"""Longest command-to-motor delay searched, ticks (20 ms at 1 kHz)."""
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,8 @@ class FitResult:
     n_samples: int
     n_effective: float
     window_ticks: int
+    delay_ticks: float
+    """Estimated delay from the torque command to the motor, ticks (0 on the simulator)."""
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -75,8 +80,11 @@ def regression_data(
     window_ticks: int,
     skip_ticks: int = 0,
     min_speed_rad_s: float = 0.02,
+    delay_ticks: float = 0.0,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """``(theta_mid, theta_dot_mid, tau)`` of the usable ticks (see the module docstring)."""
+    """``(theta_mid, theta_dot_mid, tau)`` of the usable ticks (see the module docstring);
+    ``delay_ticks`` (>= 0, fractional) pairs each tick's motion with the torque commanded that
+    many ticks earlier (a link or driver delay between the command and the motor)."""
     theta = np.asarray(theta_rad, dtype=float)
     tau = np.asarray(torque_nmm, dtype=float)
     n = int(np.count_nonzero(np.isfinite(theta) & np.isfinite(tau)))
@@ -86,12 +94,12 @@ def regression_data(
     theta_s, dtheta = smooth_derivative(theta, dt_s, window_ticks)
     th_mid = 0.5 * (theta_s[:-1] + theta_s[1:])
     dth_mid = 0.5 * (dtheta[:-1] + dtheta[1:])
-    tau_k = tau[:-1]
     idx = np.arange(n - 1)
+    tau_k = np.interp(idx - delay_ticks, np.arange(n), tau) if delay_ticks else tau[:-1]
     lo, hi = window_rad
     half = window_ticks // 2 + 1
     keep = (
-        (idx >= max(skip_ticks, half))
+        (idx >= max(skip_ticks, half) + math.ceil(delay_ticks))
         & (idx < n - 1 - half)
         & (theta[:-1] >= lo)
         & (theta[:-1] <= hi)
@@ -116,6 +124,7 @@ def fit_plant(
     window_s: float = 0.051,
     min_speed_rad_s: float = 0.02,
     coulomb: str = "auto",
+    delay_ticks: float | str = "auto",
 ) -> FitResult:
     """Identify ``K``, ``D`` (and ``f_c``) from a free-motion record.
 
@@ -135,6 +144,11 @@ def fit_plant(
         Slower ticks are left out (stuck friction), rad/s.
     coulomb : {"auto", "yes", "no"}
         Whether to fit Coulomb friction; ``auto`` keeps it when it improves the fit.
+    delay_ticks : float or "auto"
+        Delay from the torque command to the motor, ticks; ``auto`` finds the one with the
+        smallest residual in ``0..MAX_DELAY_TICKS`` (a serial link delays the torque by about
+        a tick, and an ignored delay of one tick biases the spring by about ``D d w^2``:
+        10 % on the serial emulator).
 
     Raises
     ------
@@ -144,15 +158,26 @@ def fit_plant(
     if coulomb not in ("auto", "yes", "no"):
         raise ValueError(f"coulomb must be auto, yes or no, got {coulomb!r}")
     window_ticks = max(5, round(window_s / dt_s) | 1)
-    th, dth, tau = regression_data(
-        theta_rad,
-        torque_nmm,
-        dt_s,
-        window_rad=window_rad,
-        window_ticks=window_ticks,
-        skip_ticks=skip_ticks,
-        min_speed_rad_s=min_speed_rad_s,
-    )
+
+    def data(d: float) -> tuple[NDArray[np.float64], ...]:
+        return regression_data(
+            theta_rad,
+            torque_nmm,
+            dt_s,
+            window_rad=window_rad,
+            window_ticks=window_ticks,
+            skip_ticks=skip_ticks,
+            min_speed_rad_s=min_speed_rad_s,
+            delay_ticks=d,
+        )
+
+    if delay_ticks == "auto":
+        delay = _delay(data)
+    else:
+        delay = float(delay_ticks)
+        if not 0.0 <= delay <= MAX_DELAY_TICKS:
+            raise ValueError(f"delay_ticks must be in 0..{MAX_DELAY_TICKS}, got {delay_ticks!r}")
+    th, dth, tau = data(delay)
     n = tau.size
     if n < 200:
         raise ValueError(
@@ -201,7 +226,45 @@ def fit_plant(
         n_samples=int(n),
         n_effective=float(n_eff),
         window_ticks=window_ticks,
+        delay_ticks=delay,
     )
+
+
+def _delay(data: Any) -> float:
+    """The delay (ticks, fractional) whose fit with friction has the smallest residual: the
+    best integer, then a bounded scalar search within a tick of it."""
+
+    def rms(d: float) -> float:
+        th, dth, tau = data(d)
+        if tau.size < 200:
+            return math.inf
+        return _solve(np.column_stack([th, dth, np.sign(dth)]), tau)[1]
+
+    grid = [rms(float(d)) for d in range(MAX_DELAY_TICKS + 1)]
+    best = int(np.argmin(grid))
+    lo, hi = max(0.0, best - 1.0), min(float(MAX_DELAY_TICKS), best + 1.0)
+    found = minimize_scalar(rms, bounds=(lo, hi), method="bounded", options={"xatol": 0.01})
+    d = float(found.x) if found.success and found.fun <= grid[best] else float(best)
+    return round(d, 3) if d > 0.01 else 0.0
+
+
+def resample_on_clock(
+    clock_s: NDArray[np.float64],
+    theta_rad: NDArray[np.float64],
+    torque_nmm: NDArray[np.float64],
+    dt_s: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """A record of a real hand on an even grid of its clock: ``(t, theta, torque)``.
+
+    A real hand's physics runs on the clock, so ticks that came late (a loaded machine)
+    stretch time under a fit that counts ticks. The angle is interpolated linearly, the
+    torque held from the tick that wrote it (what a motor driver does).
+    """
+    ok = np.isfinite(clock_s) & np.isfinite(theta_rad) & np.isfinite(torque_nmm)
+    t, th, tau = clock_s[ok], theta_rad[ok], torque_nmm[ok]
+    grid = t[0] + np.arange(int((t[-1] - t[0]) / dt_s) + 1) * dt_s
+    held = np.clip(np.searchsorted(t, grid, side="right") - 1, 0, t.size - 1)
+    return grid, np.interp(grid, t, th), tau[held]
 
 
 def simulate_angle(

@@ -13,13 +13,21 @@ from typing import Any
 import numpy as np
 
 from controller.identify.excitation import ExcitationRun
-from controller.identify.fit import FitResult, fit_plant, simulate_angle, smooth_derivative
+from controller.identify.fit import (
+    FitResult,
+    fit_plant,
+    resample_on_clock,
+    simulate_angle,
+    smooth_derivative,
+)
 from controller.identify.trust import ModelBelief
 from controller.jsonsafe import json_safe
 from controller.plant.hand import HandModel
 
 PLOT_POINTS = 600
 """Points of the measured-vs-model plot series."""
+MAX_GAP_S = 0.05
+"""Longest pause between two ticks a real hand's record may have and still be fitted, s."""
 
 
 class IdentificationSession:
@@ -32,11 +40,17 @@ class IdentificationSession:
     model : HandModel
         The model in use when the run started (the feed-forward, and what the free-motion
         residual of the live estimate refers to).
+    real_time : bool
+        The hand's physics runs on the clock (a real hand): the fit is refused when the
+        loop's timing was irregular during the run.
     """
 
-    def __init__(self, run: ExcitationRun, model: HandModel) -> None:
+    def __init__(self, run: ExcitationRun, model: HandModel, *, real_time: bool = False) -> None:
         self.run = run
         self.model = model
+        self.real_time = real_time
+        """Whether the hand's physics runs on the clock (hardware): then the run's timing
+        must be steady for the fit to mean anything."""
         self.started_wall_s = time.time()
         self.fit: FitResult | None = None
         self.error: str | None = None
@@ -44,6 +58,8 @@ class IdentificationSession:
         self._plot: dict[str, list[float]] | None = None
         self._measured_residual: float | None = None
         self._fitted = False
+        self.timing: str | None = None
+        """Why the run's ticks were uneven (then the fit used the clock), ``None`` if not."""
 
     @property
     def state(self) -> str:
@@ -57,13 +73,20 @@ class IdentificationSession:
             return
         self._fitted = True
         run = self.run
+        theta, torque, skip = run.theta_rad, run.torque_nmm, run.move_ticks
+        self.timing = run.timing_problem() if self.real_time else None
+        if self.timing is not None:
+            # The hand's physics ran on the clock: fit on an even grid of it instead.
+            clock = run.clock_s
+            grid, theta, torque = resample_on_clock(clock, theta, torque, run.dt_s)
+            skip = int(np.searchsorted(grid, clock[run.move_ticks]))
+            gaps = np.diff(clock[np.isfinite(clock)])
+            if gaps.size and float(gaps.max()) > MAX_GAP_S:
+                self.error = f"{self.timing}; a gap of {gaps.max() * 1e3:.0f} ms is too long"
+                return
         try:
             self.fit = fit_plant(
-                run.theta_rad,
-                run.torque_nmm,
-                run.dt_s,
-                window_rad=run.window_rad,
-                skip_ticks=run.move_ticks,
+                theta, torque, run.dt_s, window_rad=run.window_rad, skip_ticks=skip
             )
         except ValueError as exc:
             self.error = str(exc)
@@ -161,6 +184,7 @@ class IdentificationSession:
             "elapsed_s": run.index * run.dt_s,
             "duration_s": run.n * run.dt_s,
             "reason": run.reason if run.state == "aborted" else self.error,
+            "timing": self.timing,
             "applied": self.applied,
             "started_wall_s": self.started_wall_s,
             "excitation": {

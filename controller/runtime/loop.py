@@ -566,7 +566,7 @@ class ControlLoop:
             self._disabled = False
 
         if self._excitation is not None:
-            self._excitation_tick(theta, u, xi_hat)
+            self._excitation_tick(theta, u, xi_hat, now)
 
         row, ix = self._row, self._ix
         row[ix[0]] = t_s
@@ -632,12 +632,12 @@ class ControlLoop:
         self._excitation = run
         self._publish("info", "identification", "calibration excitation started")
 
-    def _excitation_tick(self, theta: float, u: float, xi_hat: float) -> None:
+    def _excitation_tick(self, theta: float, u: float, xi_hat: float, now_s: float) -> None:
         run = self._excitation
         if self.supervisor.tripped:
             run.abort(f"trip: {self.supervisor.trip_cause}")
         else:
-            run.record(theta, u, xi_hat)
+            run.record(theta, u, xi_hat, now_s)
         if run.finished:
             self._end_excitation(u)
 

@@ -87,7 +87,7 @@ class ModelService:
             limits.theta_max_rad,
             limits.torque_limit_nmm,
         )
-        session = IdentificationSession(run, self.model)
+        session = IdentificationSession(run, self.model, real_time=not console.simulated)
         console._post(Excite(run=run), wait=True)
         if self.session is not None and self.session.state == "done":
             self._identified = self.session

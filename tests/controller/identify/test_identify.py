@@ -239,3 +239,32 @@ def test_trust_levels_and_reasons() -> None:
     residual = ModelBelief(6.0, 27.5, 0.0, 0.01, 0.01, 0.0, "identified", 20.0)
     v = assess(residual, MODEL, theta_rad=1.0, **kw)
     assert v["level"] == "do-not-trust" and v["reasons"][0]["code"] == "residual"
+
+
+def test_a_real_hand_with_uneven_ticks_is_fitted_on_its_clock() -> None:
+    """Ticks 0.5-3 ms apart (a loaded host) while the hand's physics runs on the clock: the
+    fit on the tick count is wrong, on the clock (``resample_on_clock``) right."""
+    from controller.identify.fit import resample_on_clock
+
+    K, D = 7.8, 33.0
+    gen = np.random.default_rng(5)
+    run = ExcitationRun(ExcitationParams(duration_s=8.0), DT, 6.0, 27.5, 0.0, 1.6, 400.0)
+    run.start(0.0)
+    theta, clock = 0.0, 0.0
+    while not run.finished:
+        u = run.command(theta)
+        run.record(theta, u, 0.0, clock)
+        step = float(gen.choice([0.5e-3, 1e-3, 1e-3, 3e-3]))
+        target = u / K
+        theta = target + (theta - target) * math.exp(-K / D * step)
+        clock += step
+    assert run.timing_problem() is not None
+    naive = _fit(run)
+    assert (
+        abs(naive.spring_nmm_per_rad / K - 1) > 0.1 or abs(naive.damping_nmms_per_rad / D - 1) > 0.1
+    )
+    grid, th, tau = resample_on_clock(run.clock_s, run.theta_rad, run.torque_nmm, DT)
+    skip = int(np.searchsorted(grid, run.clock_s[run.move_ticks]))
+    fit = fit_plant(th, tau, DT, window_rad=run.window_rad, skip_ticks=skip)
+    assert fit.spring_nmm_per_rad == pytest.approx(K, rel=0.02)
+    assert fit.damping_nmms_per_rad == pytest.approx(D, rel=0.02)
