@@ -527,6 +527,7 @@ TRUST_FRAME_KEYS = (
     "damping_se",
     "coulomb_se",
     "still_speed_rad_s",
+    "lag_s",
 )
 """What a ``status`` frame says about the estimate's trust (``/api/model`` has it all)."""
 

@@ -9,7 +9,8 @@ model's ``xi_hat = D_m theta' + K_m theta - tau`` (low-passed by ``H_xihat_xi``)
 
 The *band* is that bias at the current angle and speed, plus twice the standard errors of the
 belief (``2 (se_K |theta| + se_D |theta'|)``, and the whole ``f_c`` when the finger is still:
-a stuck finger's friction is anything within ``±f_c``).
+a stuck finger's friction is anything within ``±f_c``), plus the estimator's lag
+``rho |xi_hat'|`` while the grip changes (:func:`band`).
 
 The belief (:class:`ModelBelief`) comes from an identification, or when there is none it is
 the model itself with the assumed uncertainty :data:`ASSUMED_SPRING_SD` and
@@ -120,9 +121,19 @@ def critical_damping_ratio(
 
 
 def band(
-    belief: ModelBelief, model: HandModel, theta_rad: float, theta_dot_rad_s: float
+    belief: ModelBelief,
+    model: HandModel,
+    theta_rad: float,
+    theta_dot_rad_s: float,
+    xi_hat_rate_nmm_s: float = 0.0,
+    lag_s: float = 0.0,
 ) -> tuple[float, float]:
-    """``(bias, half_width)`` of the true grip relative to the shown grip ``-xi_hat``, N·mm."""
+    """``(bias, half_width)`` of the true grip relative to the shown grip ``-xi_hat``, N·mm.
+
+    ``lag_s`` (the design's ``rho``) and the estimate's rate add the estimator's lag to the
+    half-width: with ``H_xihat_xi = 1/(rho s + 1)``, ``xi - xi_hat = rho xi_hat'`` exactly
+    for an exact model, so while the grip changes the band widens by ``rho |xi_hat'|``.
+    """
     still = abs(theta_dot_rad_s) < STILL_SPEED_RAD_S
     bias = (model.spring_nmm_per_rad - belief.spring_nmm_per_rad) * theta_rad + (
         model.damping_nmms_per_rad - belief.damping_nmms_per_rad
@@ -131,6 +142,7 @@ def band(
         bias -= math.copysign(belief.coulomb_nmm, theta_dot_rad_s)
     half = 2.0 * (belief.spring_se * abs(theta_rad) + belief.damping_se * abs(theta_dot_rad_s))
     half += belief.coulomb_nmm if still else 2.0 * belief.coulomb_se
+    half += lag_s * abs(xi_hat_rate_nmm_s)
     return float(bias), float(half)
 
 
@@ -144,10 +156,12 @@ def assess(
     theta_dot_rad_s: float,
     xi_hat_nmm: float,
     alpha_nmm: float,
-    rules: TrustRules = TrustRules(),
+    xi_hat_rate_nmm_s: float = 0.0,
+    rules: TrustRules | None = None,
 ) -> dict[str, Any]:
     """The trust verdict and the band now (JSON-safe dict; see the module docstring)."""
-    bias, half = band(belief, model, theta_rad, theta_dot_rad_s)
+    rules = TrustRules() if rules is None else rules
+    bias, half = band(belief, model, theta_rad, theta_dot_rad_s, xi_hat_rate_nmm_s, rho)
     grip = -xi_hat_nmm
     target = max(abs(alpha_nmm), rules.reference_grip_nmm)
     worst = abs(bias) + half
@@ -226,4 +240,5 @@ def assess(
         "damping_se": belief.damping_se,
         "coulomb_se": belief.coulomb_se,
         "still_speed_rad_s": STILL_SPEED_RAD_S,
+        "lag_s": rho,
     }

@@ -163,6 +163,7 @@ class ModelService:
         _, cols, _ = ring.read_since(max(0, head - SPEED_WINDOW))
         theta = cols["theta_rad"]
         theta_dot = _slope(cols["t_s"], theta)
+        xi_rate = _slope(cols["t_s"], cols["xi_hat_nmm"])
         design = console.loop.active.design
         out = assess(
             self.belief(),
@@ -173,6 +174,7 @@ class ModelService:
             theta_dot_rad_s=theta_dot,
             xi_hat_nmm=float(cols["xi_hat_nmm"][-1]),
             alpha_nmm=float(cols["alpha_nmm"][-1]),
+            xi_hat_rate_nmm_s=xi_rate,
         )
         out["t_s"] = float(cols["t_s"][-1])
         out["theta_dot_rad_s"] = theta_dot

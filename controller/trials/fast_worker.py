@@ -13,6 +13,7 @@ from collections.abc import Mapping
 from multiprocessing.connection import Connection
 from typing import Any
 
+from controller.identify.trial import trust_metrics
 from controller.trials.metrics import compute_metrics
 from controller.trials.store import STORED_COLUMNS, TrialStore
 
@@ -53,6 +54,7 @@ def execute_fast_trial(data_dir: str, trial_id: str, document: Mapping[str, Any]
         finally:
             conn.close()
         metrics = compute_metrics(document, columns)
+        metrics["trust"] = trust_metrics(columns, None, document)
         if not store.finish_trial(trial_id, "done", metrics=metrics):
             store.recount(trial_id)  # aborted while the last chunk was written
         return n

@@ -20,6 +20,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import controller
+from controller.identify.trial import trust_metrics
 from controller.jsonsafe import json_safe
 from controller.runtime.port import ConsolePort
 from controller.trials.metrics import compute_metrics
@@ -318,6 +319,7 @@ class LiveRun:
             if status in ("done", "aborted") and self.recorded:
                 _, cols = self.store.read_samples(self.trial_id)
                 metrics = compute_metrics(self.protocol, cols)
+                metrics["trust"] = trust_metrics(cols, snapshot, self.protocol)
         except Exception:
             log.exception("metrics of trial %s failed", self.trial_id)
         # A recording's Stop ends it "done" before its maximum duration; a scripted trial must

@@ -268,3 +268,26 @@ def test_a_real_hand_with_uneven_ticks_is_fitted_on_its_clock() -> None:
     fit = fit_plant(th, tau, DT, window_rad=run.window_rad, skip_ticks=skip)
     assert fit.spring_nmm_per_rad == pytest.approx(K, rel=0.02)
     assert fit.damping_nmms_per_rad == pytest.approx(D, rel=0.02)
+
+
+def test_trial_trust_block_checks_the_band_against_the_true_grip() -> None:
+    from controller.identify.trial import trust_metrics
+    from controller.sim import Scenario, simulate
+
+    doc = {
+        "duration_s": 6.0,
+        "hand": {"kind": "sim", "k_scale": 1.6},
+        "emg": {"kind": "steps", "steps": [[0, 0.0], [3, 1.0]]},
+    }
+    cols = simulate(Scenario.model_validate(doc)).columns
+    # No calibration: the assumed ±15 % spring does not cover a 60 % stiffer hand.
+    assumed = trust_metrics(cols, None, doc)
+    assert assumed["source"] == "assumed" and assumed["level"] == "degraded"
+    assert assumed["band_coverage"] < 0.5
+    # The console's belief after an identification of this hand: the band covers the truth.
+    known = ModelBelief(9.6, 27.5, 0.0, 0.01, 0.05, 0.0, "identified", 0.1).as_dict()
+    snap = {"model_belief": known, "design": {"epsilon": 0.00408, "rho": 0.015}}
+    identified = trust_metrics(cols, snap, doc)
+    assert identified["source"] == "identified"
+    assert identified["band_coverage"] > 0.9
+    assert identified["max_bias_nmm"] > 1.0  # the model in use is still the nominal one

@@ -17,10 +17,9 @@ from pathlib import Path
 
 import pytest
 
-from controller.devices.serial import Emulator
-from controller.plant import ContactParams, TruePlantParams
 from controller.devices.emg.slider import SliderEmg
-from controller.devices.serial import SerialHand, SerialHandSettings
+from controller.devices.serial import Emulator, SerialHand, SerialHandSettings
+from controller.plant import ContactParams, TruePlantParams
 from controller.runtime.console import Console, ConsoleConfig
 from controller.runtime.supervisor import SafetyLimits
 

@@ -5,7 +5,7 @@
 //
 // The band at each sample is controller.identify.trust.band with the belief's terms from the
 // status frame's `trust`: bias = ΔK·θ + ΔD·θ' − f_c·sign(θ') (moving), half-width
-// 2 (se_K |θ| + se_D |θ'|) + (f_c when still, else 2 se_f).
+// 2 (se_K |θ| + se_D |θ'|) + (f_c when still, else 2 se_f) + rho |xi_hat'| (the lag).
 
 /* global uPlot */
 
@@ -30,8 +30,9 @@ function num(v, digits = 4) {
 export class ModelPanel {
   constructor() {
     this.trust = null; // the newest status frame's trust
-    this.prev = null; // previous annotated sample {t, theta}
+    this.prev = null; // previous annotated sample {t, theta, xi}
     this.speed = 0;
+    this.xiRate = 0;
     this.polling = null;
     this.plots = null;
     this.lastPlotKey = null;
@@ -214,8 +215,9 @@ export class ModelPanel {
       const raw = (s.theta_rad - this.prev.theta) / dt;
       const a = Math.min(1, dt / SPEED_TAU_S);
       this.speed += a * (raw - this.speed);
+      this.xiRate += a * ((s.xi_hat_nmm - this.prev.xi) / dt - this.xiRate);
     }
-    this.prev = { t: s.t_s, theta: s.theta_rad };
+    this.prev = { t: s.t_s, theta: s.theta_rad, xi: s.xi_hat_nmm };
     if (!t || !Number.isFinite(t.spring_delta_nmm_per_rad)) {
       s.trust_band_low_nmm = NaN;
       s.trust_band_high_nmm = NaN;
@@ -228,6 +230,7 @@ export class ModelPanel {
     if (!still) bias -= Math.sign(v) * (t.coulomb_nmm ?? 0);
     let half = 2 * ((t.spring_se ?? 0) * Math.abs(theta) + (t.damping_se ?? 0) * Math.abs(v));
     half += still ? (t.coulomb_nmm ?? 0) : 2 * (t.coulomb_se ?? 0);
+    half += (t.lag_s ?? 0) * Math.abs(this.xiRate);
     const grip = -s.xi_hat_nmm + bias;
     s.trust_band_low_nmm = grip - half;
     s.trust_band_high_nmm = grip + half;
