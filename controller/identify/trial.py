@@ -133,9 +133,10 @@ def trust_metrics(
     """:func:`trial_trust` with the design and rate of the trial: the console's snapshot
     when there is one (a live trial), else the trial document's (a fast trial)."""
     snap = snapshot if isinstance(snapshot, Mapping) else {}
-    design = snap.get("design") if isinstance(snap.get("design"), Mapping) else None
-    ctl = document.get("controller") if isinstance(document.get("controller"), Mapping) else {}
-    source = design if design is not None else ctl
+    design, ctl = snap.get("design"), document.get("controller")
+    source: Mapping[str, Any] = (
+        design if isinstance(design, Mapping) else ctl if isinstance(ctl, Mapping) else {}
+    )
     epsilon = float(source.get("epsilon", 0.00408))
     rho = float(source.get("rho", 0.015))
     rate = float(snap.get("rate_hz") or document.get("rate_hz") or 1000.0)
