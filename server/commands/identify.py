@@ -20,7 +20,7 @@ import time
 from typing import Any
 
 from server.commands import UsageError
-from server.commands.trial import _client, _http_error
+from server.commands import trial as http  # its HTTP client helpers, looked up at call time
 
 
 def add_parser(sub: Any) -> None:
@@ -42,11 +42,11 @@ def _detail(response: Any) -> str:
     try:
         body = response.json()
     except ValueError:
-        return _http_error(response)
+        return http._http_error(response)
     detail = body.get("detail") if isinstance(body, dict) else None
     if isinstance(detail, list) and detail and isinstance(detail[0], dict):
         return f"HTTP {response.status_code}: {detail[0].get('msg')}"
-    return _http_error(response)
+    return http._http_error(response)
 
 
 def _confirmed(args: argparse.Namespace) -> bool:
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--duration must be in 4..60 s, got {args.duration:g}")
     if not _confirmed(args):
         raise UsageError("not confirmed that the hand is free (answer y, or pass --yes)")
-    with _client(args) as client:
+    with http._client(args) as client:
         try:
             resp = client.post(
                 "/api/model/identify", json={"confirm_free": True, "duration_s": args.duration}
