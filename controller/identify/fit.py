@@ -146,9 +146,8 @@ def fit_plant(
         Whether to fit Coulomb friction; ``auto`` keeps it when it improves the fit.
     delay_ticks : float or "auto"
         Delay from the torque command to the motor, ticks; ``auto`` finds the one with the
-        smallest residual in ``0..MAX_DELAY_TICKS`` (a serial link delays the torque by about
-        a tick, and an ignored delay of one tick biases the spring by about ``D d w^2``:
-        10 % on the serial emulator).
+        smallest residual in ``0..MAX_DELAY_TICKS`` (an ignored delay ``d`` biases the spring
+        by about ``D d w^2`` at the excitation's frequencies ``w``).
 
     Raises
     ------
