@@ -1,5 +1,5 @@
 """The ``myohand`` command line: ``serve``, ``design``, ``simulate``, ``trial``, ``replay``,
-``sweep``, ``emulate``, ``config``.
+``sweep``, ``emulate``, ``config``, ``identify``.
 
 Exit codes: 0 success, 1 a run that failed, 2 bad input (with a message naming the field).
 """
@@ -23,6 +23,7 @@ COMMANDS = {
     "sweep": "sweep",
     "emulate": "emulate",
     "config": "config",
+    "identify": "identify",
 }
 
 

@@ -704,6 +704,8 @@ class TelemetryHub:
             "emg_settable": status.get("emg_settable"),
             "simulated": status.get("simulated"),
             "latency": self.latency(status.get("latency") or {}),
+            "trust": _trust_brief(status.get("trust")),
+            "identification": status.get("identification"),
         }
         return json.dumps(jsonable(frame), separators=(",", ":"))
 
@@ -926,3 +928,35 @@ def make_hub(ctx: AppContext) -> TelemetryHub:
         security=ctx.security,
         push_on_command=s.ws_push_on_command,
     )
+
+
+TRUST_FRAME_KEYS = (
+    "level",
+    "reason",
+    "reasons",
+    "source",
+    "band_low_nmm",
+    "band_high_nmm",
+    "bias_nmm",
+    "band_halfwidth_nmm",
+    "damping_ratio",
+    "critical_damping_ratio",
+    "free_residual_rms_nmm",
+    "calibrating",
+    "t_s",
+    "spring_delta_nmm_per_rad",
+    "damping_delta_nmms_per_rad",
+    "coulomb_nmm",
+    "spring_se",
+    "damping_se",
+    "coulomb_se",
+    "still_speed_rad_s",
+    "lag_s",
+)
+"""What a ``status`` frame says about the estimate's trust (``/api/model`` has it all)."""
+
+
+def _trust_brief(trust: Any) -> dict[str, Any] | None:
+    if not isinstance(trust, dict):
+        return None
+    return {key: trust.get(key) for key in TRUST_FRAME_KEYS}

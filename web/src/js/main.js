@@ -13,6 +13,7 @@ import { EmgPanel } from "./emg.js";
 import { TrialsPanel } from "./trials.js";
 import { StudiesPanel } from "./studies.js";
 import { WhatIfPanel } from "./replay.js";
+import { ModelPanel } from "./model.js";
 
 const WINDOW_S = 10;
 // Charts keep every 5th sample (200 Hz at a 1 kHz loop): smooth traces, 2000 points per chart.
@@ -74,6 +75,7 @@ class Console {
     this.trials = new TrialsPanel(this);
     this.studies = new StudiesPanel(this);
     this.whatIf = new WhatIfPanel(this);
+    this.model = new ModelPanel();
     this.emgPanel = new EmgPanel((settable, level) => this.setSliderEnabled(settable, level));
 
     this.paused = false;
@@ -129,6 +131,7 @@ class Console {
     this.studies.start(paths);
     this.whatIf.start(paths);
     this.emgPanel.start(paths);
+    this.model.start();
   }
 
   // ---- telemetry -------------------------------------------------------------------------
@@ -178,7 +181,10 @@ class Console {
     }
     if (!this.paused) {
       for (let i = 0; i < n; i++) {
-        if ((seq0 + i) % CHART_DECIMATE === 0) this.ring.push(ringRow(sampleAt(frame, i)));
+        if ((seq0 + i) % CHART_DECIMATE !== 0) continue;
+        const sample = sampleAt(frame, i);
+        this.model.annotate(sample);
+        this.ring.push(ringRow(sample));
       }
     }
     let step = null;
@@ -258,6 +264,7 @@ class Console {
       $("loop-overruns").textContent = Number.isFinite(loop.overruns) ? String(loop.overruns) : "–";
     }
     if (s.safety) this.showSafety(s.safety);
+    if (s.trust) this.model.showTrust(s.trust);
     this.configureFrom(s);
   }
 
