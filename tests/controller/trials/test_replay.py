@@ -365,3 +365,44 @@ def test_a_trip_in_the_source_is_named_in_the_replay(store: TrialStore, console:
     note = next(n for n in info["notes"] if "tripped" in n)
     assert trips[0]["cause"]["cause"] in note, note
     time.sleep(1.5)  # the module's console settles again for the next test
+
+
+def test_a_recording_of_a_real_emg_device_replays_within_1_percent(store: TrialStore) -> None:
+    """BrainFlow's synthetic board: the real library's EMG channels through the console's own
+    EMG processing (band-pass, envelope, calibration), a level that moves every tick. The
+    replay runs that recorded level; "the step" is the span of the target it produced."""
+    from controller.runtime.factory import make_emg
+
+    console = Console(SimulatedHand(), make_emg("brainflow:synthetic"))
+    console.start()
+    try:
+        time.sleep(2.5)  # the stream running and the hand settled
+        with TrialService(store, console, fast_mode="thread", flush_interval_s=0.1) as service:
+
+            def record() -> Any:
+                rec = service.create({"kind": "recording", "name": "brainflow synthetic"})
+                time.sleep(3.0)
+                return service.stop_recording(rec.id)
+
+            live = _untripped(store, console, record)
+            replay = service.wait(service.replay(live.id, {}).id, timeout_s=60)
+            assert replay.status == "done", replay.error
+    finally:
+        console.stop()
+    assert live.snapshot["emg_kind"] == "brainflow"
+    seq, a = store.read_samples(live.id)
+    _, b = store.read_samples(replay.id)
+    assert len(np.unique(a["emg"])) > 100, "a device level, not a few steps"
+    np.testing.assert_array_equal(b["emg"][seq], a["emg"])
+    step = float(np.ptp(a["alpha_nmm"]))
+    assert step > 1.0, "the level moved the target"
+    assert np.max(np.abs(b["alpha_nmm"][seq] - a["alpha_nmm"])) <= 0.01 * step
+    # A device's level never rests, so the hand is mid-transient at the recording's first
+    # sample, a state the recording does not hold (the replay starts settled at the first
+    # level, and says so in its notes): the true grip differs at first (measured: 6.8 N·mm of
+    # a 17 N·mm span) and the difference decays with the loop's own settling, ~1 s for the
+    # paper's design. From then on the replay follows the session within 1 % of the step.
+    settled = seq >= 1000
+    grip_diff = np.abs(b["xi_true_nmm"][seq] - a["xi_true_nmm"])
+    assert np.max(grip_diff[settled]) <= 0.01 * step, np.max(grip_diff[settled])
+    assert grip_diff[0] > np.max(grip_diff[settled])  # the start transient is real, and decays
