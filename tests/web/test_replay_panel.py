@@ -116,7 +116,9 @@ def test_replay_a_recording_with_another_epsilon(server: str, browser: Browser) 
         labels = page.evaluate(
             "window.myohand.charts.plots[0].plot.series.slice(1).map(s => s.label)"
         )
-        assert labels[-3:] == OVERLAY_LABELS and len(labels) == 6
+        # The grip chart's own series (grips, and the trust band) come first.
+        own = int(page.evaluate("window.myohand.charts.plots[0].spec.series.length"))
+        assert labels[-3:] == OVERLAY_LABELS and len(labels) == own + 3
         shown = page.evaluate(
             """() => {
                 const c = window.myohand.charts;
@@ -172,7 +174,7 @@ def test_replay_a_recording_with_another_epsilon(server: str, browser: Browser) 
         # Back to live: the overlay goes with the replay.
         page.locator("#replay-exit").click()
         expect(panel).to_be_hidden()
-        assert page.evaluate("window.myohand.charts.plots[0].plot.series.length") == 4
+        assert page.evaluate("window.myohand.charts.plots[0].plot.series.length") == 1 + own
         expect(grip).to_have_attribute("data-overlay", "")
 
         # The replay itself, opened from the list, shows its comparison with its source.

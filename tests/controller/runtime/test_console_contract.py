@@ -202,10 +202,15 @@ def test_calibration_identifies_the_set_mismatch_and_reports_trust(console: Cons
     console.release(wait=True)
     console.set_object(ContactParams(kind="none"))
     console.set_plant(1.3, 1.15)
-    # A trip the previous test's rigid object may have left (a reset re-trips it on a busy
-    # machine) is cleared explicitly: this test is about the calibration.
-    console.reset(wait=True)
-    _wait(lambda: _latest(console, "theta_rad") < 0.05, "the hand open")
+    # A trip the previous tests may have left is cleared explicitly (this test is about the
+    # calibration): the first reset can re-trip at once, the estimate still holding the
+    # object just removed, so the hand is reset until it has opened untripped.
+    for _ in range(5):
+        console.reset(wait=True)
+        _wait(lambda: _latest(console, "theta_rad") < 0.05, "the hand open")
+        time.sleep(0.2)
+        if not console.safety()["tripped"]:
+            break
     try:
         assert not console.safety()["tripped"], console.safety()
         assert console.start_identification(True, 5.0)["state"] == "running"
