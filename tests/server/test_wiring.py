@@ -138,7 +138,15 @@ def test_serve_runs_with_brainflow_emg_an_lsl_outlet_and_json_logs(
             "--data-dir", str(tmp_path / "data"), "--emg", "brainflow:synthetic",
             "--lsl-outlet", "--log-format", "json"]  # fmt: skip
     with log.open("wb") as out:
-        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=env)
+        # Ctrl-C's default disposition even when the tests run in a background job (its shell
+        # ignores SIGINT for what it starts, and an ignored signal is inherited).
+        proc = subprocess.Popen(
+            argv,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env=env,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )
     try:
 
         def healthy() -> bool:

@@ -2,13 +2,15 @@
 
 The page answers the clock exchange and reports when frames arrived and were drawn; the
 stacked bar then shows every stage with live figures, the page's own stages included, and
-``/api/health`` has them too. A screenshot of the panel goes to ``docs/latency.png``.
+``/api/health`` has them too. A screenshot of the panel goes to ``artifacts/latency.png``
+(and ``docs/latency.png`` with ``MYOHAND_UPDATE_SCREENSHOT=1``).
 No timing is asserted: the figures only have to be there (timing targets are ``make bench``).
 """
 
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import pytest
@@ -60,7 +62,14 @@ def test_the_stacked_bar_shows_live_figures(server: str, browser: Browser) -> No
         assert budget["clock"]["rtt_ms"] is not None and budget["clock"]["rtt_ms"] >= 0
 
         page.locator(".latency").scroll_into_view_if_needed()
-        shot = Path(ROOT) / "docs" / "latency.png"
-        page.locator(".latency").screenshot(path=str(shot))
-        assert shot.stat().st_size > 1000
+        # The artifact every run; the docs' copy only on request (a test run leaves the
+        # tracked tree untouched): MYOHAND_UPDATE_SCREENSHOT=1.
+        shot = page.locator(".latency").screenshot()
+        assert len(shot) > 1000
+        paths = [Path(ROOT) / "artifacts" / "latency.png"]
+        if os.environ.get("MYOHAND_UPDATE_SCREENSHOT"):
+            paths.append(Path(ROOT) / "docs" / "latency.png")
+        for path in paths:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(shot)
         assert log.errors == []

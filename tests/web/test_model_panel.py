@@ -84,6 +84,9 @@ def test_calibrate_apply_and_trust_band(server: str, browser: Browser) -> None:
         expect(page.locator("#trust-level")).to_have_text(re.compile("degraded|do-not-trust"))
         assert get_json(server, "/api/model")["trust"]["source"] == "assumed"
 
+        # The page takes the free lease once it has loaded its state: a click before that is
+        # an observer's and changes nothing.
+        page.wait_for_function("() => window.myohand.operator.isOperator", timeout=15_000)
         # Open the hand (with little damping the free loop is unstable), take the object out
         # and set the mismatch, all from the page.
         page.locator("#release").click()

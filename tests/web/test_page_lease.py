@@ -6,12 +6,14 @@ to -150 N·mm (eq. 37, E = 1); page B, opened next, is an observer ("held by ...
 is refused; B asks for control, A's page shows who asks (client id and address), A keeps it —
 B is told it was refused; B asks again, A hands over — B is the operator, A's slider is now
 refused; E-STOP from the observer A still zeroes the torque, and its Reset is refused. A
-screenshot of the hand-over request goes to docs/handover.png. No console or page errors
+screenshot of the hand-over request goes to artifacts/handover.png (docs/ with
+MYOHAND_UPDATE_SCREENSHOT=1). No console or page errors
 are allowed.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -28,7 +30,7 @@ pytestmark = [pytest.mark.browser, pytest.mark.timeout(120)]
 # E = 1 gives alpha = -150 N·mm.
 ALPHA_AT_LEVEL_0_NMM = -100.0
 ALPHA_AT_LEVEL_1_NMM = -150.0
-SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "handover.png"
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +95,14 @@ def test_two_pages_hand_the_lease_over(lease_server: str, browser: Browser) -> N
             f"{b_id} (127.0.0.1) asks to take control of the hand."
         )
         expect(a.locator("#handover-left")).to_contain_text("Refused automatically in")
-        a.screenshot(path=str(SCREENSHOT), clip={"x": 0, "y": 0, "width": 1440, "height": 260})
+        shot = a.screenshot(clip={"x": 0, "y": 0, "width": 1440, "height": 260})
+        # The artifact every run; docs/handover.png only with MYOHAND_UPDATE_SCREENSHOT=1.
+        paths = [ROOT / "artifacts" / "handover.png"]
+        if os.environ.get("MYOHAND_UPDATE_SCREENSHOT"):
+            paths.append(ROOT / "docs" / "handover.png")
+        for path in paths:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(shot)
         # The request takes no focus: Space (with no control focused) is still the e-stop.
         a.evaluate("document.activeElement && document.activeElement.blur()")
         assert a.evaluate("document.activeElement === document.body")
