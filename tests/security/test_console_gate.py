@@ -339,3 +339,29 @@ def test_no_secret_reaches_the_log(console_token: Console) -> None:
     assert "/ws/telemetry" in log and '"GET /api/state' in log
     assert TOKEN not in log
     assert lease_id not in log
+
+
+def test_the_motor_driving_and_replay_routes_meet_the_gate(released: Console) -> None:
+    """Issue 14's state changes: the calibration drives the motor by itself, so a rebound
+    name, a foreign page and a page of the console without the lease must all be refused,
+    and nothing may have started."""
+    c = released
+    routes = (
+        ("POST", "/api/model/identify", {"confirm_free": True, "duration_s": 5}),
+        ("POST", "/api/model/apply", {}),
+        ("DELETE", "/api/model/identification", None),
+        ("POST", "/api/trials/nope/replay", {"epsilon": 0.008}),
+    )
+    own = f"http://127.0.0.1:{c.port}"
+    for method, path, body in routes:
+        rebound = {"Host": f"evil.example:{c.port}", "Origin": f"http://evil.example:{c.port}"}
+        r = httpx.request(method, c.base + path, json=body, headers=rebound)
+        assert r.status_code == 421, (path, r.status_code)
+        r = httpx.request(
+            method, c.base + path, json=body, headers={"Origin": "http://evil.example"}
+        )
+        assert r.status_code == 403 and r.json()["code"] == "origin", (path, r.text)
+        r = httpx.request(method, c.base + path, json=body, headers={"Origin": own})
+        assert r.status_code == 403 and r.json()["code"] == "observer", (path, r.text)
+    assert httpx.get(c.base + "/api/model/identification").json()["state"] == "none"
+    assert httpx.get(c.base + "/api/state").json()["safety"]["tripped"] is False
