@@ -84,7 +84,12 @@ class Bench:
         from controller.core.feedback import FeedbackParams
         from controller.core.imc import discretise_force_controller
         from controller.design.imc import hand_design
-        from controller.devices.serial.onboard import LinkLossParams, block_crc, onboard_block
+        from controller.devices.serial.onboard import (
+            LinkLossParams,
+            block_crc,
+            block_nz,
+            onboard_block,
+        )
 
         ctrl = discretise_force_controller(hand_design(), period_s)
         block = onboard_block(ctrl, FeedbackParams(), LinkLossParams())
@@ -93,7 +98,7 @@ class Bench:
         inc = self.dir / tag
         inc.mkdir(exist_ok=True)
         (inc / "bench_block.h").write_text(
-            f"#define BENCH_NZ {ctrl.n_states}u\n#define BENCH_FLOATS {block.size}u\n"
+            f"#define BENCH_NZ {block_nz(block)}u\n#define BENCH_FLOATS {block.size}u\n"
             f"#define BENCH_CRC 0x{block_crc(block):04X}u\n"
             f"static const float bench_block[{block.size}] = {{{values}}};\n"
         )
@@ -134,8 +139,10 @@ class Bench:
         ``(nz, rows)``, a row per call: ``u, xi_hat, z_0 .. z_nz-1`` after it."""
         from controller.core.imc import discretise_force_controller
         from controller.design.imc import hand_design
+        from controller.devices.serial.onboard import onboard_realisation
 
-        nz = discretise_force_controller(hand_design(), period_s).n_states
+        ctrl = discretise_force_controller(hand_design(), period_s)
+        nz = onboard_realisation(ctrl).n_states
         raw = self._output(PART_STEP_OUT, period_s, 4 * (2 + nz))
         return nz, np.frombuffer(raw, dtype="<i4").reshape(BENCH_TICKS, 2 + nz).copy()
 
@@ -231,6 +238,7 @@ def board_profile(
         LinkLossParams,
         block_crc,
         block_frames,
+        block_nz,
         onboard_block,
     )
     from controller.devices.serial.protocol import (
@@ -283,7 +291,7 @@ def board_profile(
         block = onboard_block(ctrl, FeedbackParams(), LinkLossParams())
         for msg in block_frames(block):
             request(msg)
-        request(CtrlCommit(ctrl.n_states, block_crc(block)))
+        request(CtrlCommit(block_nz(block), block_crc(block)))
         request(ModeMsg(Mode.ONBOARD))
         request(Enable(1))
         host.received.clear()

@@ -26,7 +26,7 @@ from urllib.parse import parse_qs, urlsplit
 from controller.core.imc import DiscreteForceController
 from controller.design.types import ImcDesign
 from controller.devices.base import HandReading, HandStatus
-from controller.devices.serial.onboard import onboard_block
+from controller.devices.serial.onboard import block_nz, onboard_block
 from controller.devices.serial.protocol import HelloReply, Setpoint, Torque, torque_to_wire
 from controller.devices.serial.session import (
     LinkState,
@@ -268,7 +268,7 @@ class SerialHand:
             raise ValueError("set_controller needs onboard mode (serial://...?mode=onboard)")
         settings = self.settings
         block = onboard_block(controller, settings.feedback, settings.link_loss)
-        self._session.set_block(block, controller.n_states)
+        self._session.set_block(block, block_nz(block))
 
     def set_design(self, design: ImcDesign) -> None:
         """Onboard mode: run ``design``'s Fig. 2 controller on the hand, discretised at the

@@ -12,7 +12,10 @@ tick, ``firmware/README.md``). Every number comes from here, computed once per d
 - the rows ``xi_hat``, ``v_cmd``, ``F x`` and the state *increments* ``dz = (Ad - I) z + Bd w``
   (delta form: the poles near 1 keep their precision), each entry quantised to
   ``m 2**-e`` (``m`` int16, ``e`` 0..15) times the row's power-of-two shift;
-- the bumpless restart (``T``, ``P``) in the same arithmetic.
+- the bumpless restart (``T``, ``P``) in the same arithmetic;
+
+all of it for the controller's sparse minimal realisation (:func:`onboard_realisation`: the
+same controller, 18 terms a step instead of the console realisation's 33).
 
 Each row is evaluated Horner-fashion over its terms by falling exponent in a 40-bit sum
 (``docs/serial-protocol.md``, "The controller block"), so the AVR shifts once per row.
@@ -27,6 +30,7 @@ torque is clamped after the sum, so no state, however wrong, drives beyond the l
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -35,6 +39,7 @@ from numpy.typing import NDArray
 
 from controller.core.feedback import FeedbackParams
 from controller.core.imc import DiscreteForceController
+from controller.design.minreal import sparse_realisation
 from controller.design.types import DesignError
 from controller.devices.serial.protocol import CTRL_DATA_MAX_FLOATS, CtrlData, crc16_ccitt_false
 
@@ -243,6 +248,34 @@ class FixedPointController:
         return np.eye(nz) + k * 2.0 ** (q[None, :] - q[:, None])
 
 
+def _input_range(controller: DiscreteForceController) -> NDArray[np.float64]:
+    """The largest ``w = [y, alpha, v_a]`` the hand accepts (rad, N·mm, N·mm)."""
+    fc = float(controller.F_eps[0, 0] * controller.C_inv[0, 0])
+    y_max = V_MAX * 2.0**-Y_Q
+    return np.array([y_max, ALPHA_MAX_MNMM * 1e-3, U_MAX_MNMM * 1e-3 + abs(fc) * y_max])
+
+
+def onboard_realisation(controller: DiscreteForceController) -> DiscreteForceController:
+    """The realisation the hand runs: the same controller (the same transfer from ``[y,
+    alpha, v_a]`` to ``[xi_hat, v_cmd]``) with the fewest terms per step.
+
+    The console's realisation keeps the structure of its derivation (``docs/design.md``);
+    some of its states never reach the outputs (the paper design's 5 states are 3 as a
+    minimal realisation) and its matrices are triangular but full. The hand's cycle budget is
+    its terms (each a 32 x 16 multiply-add, ``firmware/README.md``), so the hand gets
+    :func:`controller.design.minreal.sparse_realisation`: minimal, block diagonal by
+    eigenvalue cluster, checked against this one's impulse responses to ``1e-9`` of the
+    worst-case output for inputs the hand accepts. (The paper design at 1 kHz: 33 terms
+    become 18.) If that check fails the controller goes as given.
+    """
+    w = _input_range(controller)
+    try:
+        r = sparse_realisation(controller.Ad, controller.Bd, controller.Cd, controller.Dd, w)
+    except (ValueError, np.linalg.LinAlgError):
+        return controller
+    return dataclasses.replace(controller, Ad=r.A, Bd=r.B, Cd=r.C, Dd=r.D)
+
+
 def fixed_point(controller: DiscreteForceController) -> FixedPointController:
     """Scales and quantised rows (module docstring).
 
@@ -254,8 +287,7 @@ def fixed_point(controller: DiscreteForceController) -> FixedPointController:
     Ad, Bd, Cd, Dd = controller.Ad, controller.Bd, controller.Cd, controller.Dd
     nz = controller.n_states
     fc = float(controller.F_eps[0, 0] * controller.C_inv[0, 0])
-    y_max = V_MAX * 2.0**-Y_Q
-    w_max = np.array([y_max, ALPHA_MAX_MNMM * 1e-3, U_MAX_MNMM * 1e-3 + abs(fc) * y_max])
+    w_max = _input_range(controller)
     bound, power = np.zeros(nz), np.eye(nz)
     for _ in range(200_000):  # l1 norm of the impulse response, to convergence
         term = np.abs(power @ Bd) @ w_max
@@ -322,7 +354,8 @@ def onboard_block(
     feedback: FeedbackParams,
     link_loss: LinkLossParams,
 ) -> NDArray[np.float32]:
-    """The block (float32 words) for ``controller`` (order ``nz <= 6``, one torque channel).
+    """The block (float32 words) for ``controller`` (one torque channel), in the realisation
+    the hand runs (:func:`onboard_realisation`, order ``nz <= 6``; :func:`block_nz`).
 
     Raises
     ------
@@ -344,11 +377,15 @@ def onboard_block(
             f"the hand steps its controller every 1..{MAX_TICKS_PER_STEP} ticks of "
             f"{TICK_S * 1e3:g} ms; a controller discretised at {controller.dt_s:g} s does not fit"
         )
-    nz = controller.n_states
-    if nz > NZ_MAX:
-        raise ValueError(f"the hand holds controllers of order <= {NZ_MAX}, this one has {nz}")
     check_stable(controller)
-    fp = fixed_point(controller)
+    realised = onboard_realisation(controller)
+    nz = realised.n_states
+    if nz > NZ_MAX:
+        raise ValueError(
+            f"the hand holds controllers of order <= {NZ_MAX}, this one has {nz} "
+            f"(minimal; {controller.n_states} as designed)"
+        )
+    fp = fixed_point(realised)
     check_quantised_stable(fp)
     parts = [
         [2.0**Y_Q],
@@ -374,6 +411,20 @@ def onboard_block(
     ):
         raise ValueError("the controller does not fit the block (entries not exact in float32)")
     return block
+
+
+def block_nz(block: NDArray[np.float32]) -> int:
+    """The controller order of ``block`` (its CTRL_COMMIT ``nz``), from its length.
+
+    Raises
+    ------
+    ValueError
+        No order has that length.
+    """
+    for nz in range(1, NZ_MAX + 1):
+        if block_floats(nz) == len(block):
+            return nz
+    raise ValueError(f"no controller block has {len(block)} words")
 
 
 def block_frames(block: NDArray[np.float32]) -> list[CtrlData]:

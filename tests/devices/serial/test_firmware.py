@@ -23,6 +23,7 @@ from controller.devices.serial.onboard import (
     LinkLossParams,
     block_crc,
     block_frames,
+    block_nz,
     onboard_block,
 )
 from controller.devices.serial.protocol import (
@@ -236,10 +237,10 @@ def test_c_session_onboard_mode_rules(harness: Path) -> None:
     for msg in block_frames(block):
         rx(msg)
     rx(CtrlData(250, (1.0, 2.0)))  # past the largest block: refused
-    rx(CtrlCommit(ctrl.n_states, block_crc(block) ^ 0x8000))  # wrong CRC: refused
+    rx(CtrlCommit(block_nz(block), block_crc(block) ^ 0x8000))  # wrong CRC: refused
     for msg in block_frames(block):  # the bad slice above cancelled nothing committed
         rx(msg)
-    rx(CtrlCommit(ctrl.n_states, block_crc(block)))
+    rx(CtrlCommit(block_nz(block), block_crc(block)))
     rx(ModeMsg(Mode.ONBOARD))
     rx(Enable(1))
     rx(Torque(50_000, 1))  # onboard: refused

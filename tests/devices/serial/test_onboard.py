@@ -29,11 +29,13 @@ from controller.devices.serial.onboard import (
     LinkLossParams,
     block_crc,
     block_floats,
+    block_nz,
     bumpless_maps,
     check_quantised_stable,
     check_stable,
     fixed_point,
     onboard_block,
+    onboard_realisation,
 )
 from controller.devices.serial.protocol import CTRL_DATA_MAX_FLOATS, OnboardPhase
 from controller.plant.true_plant import (
@@ -64,7 +66,11 @@ class Onboard:
         self.now_us = 0
         lib.onboard_init(self.buf, 1000, rad_per_count)
 
-    def load(self, block: NDArray[np.float32], nz: int, *, crc: int | None = None) -> bool:
+    def load(
+        self, block: NDArray[np.float32], nz: int | None = None, *, crc: int | None = None
+    ) -> bool:
+        """Stage and commit ``block`` (order ``nz``, by default its own)."""
+        nz = block_nz(block) if nz is None else nz
         data = np.ascontiguousarray(block, dtype="<f4")
         for off in range(0, data.size, CTRL_DATA_MAX_FLOATS):
             chunk = data[off : off + CTRL_DATA_MAX_FLOATS].tobytes()
@@ -145,38 +151,87 @@ def ctrl() -> DiscreteForceController:
     return discretise_force_controller(hand_design(), DT_S)
 
 
+@pytest.fixture(scope="module")
+def hand(ctrl: DiscreteForceController) -> DiscreteForceController:
+    """The realisation the hand runs (the block's)."""
+    return onboard_realisation(ctrl)
+
+
 FEEDBACK = FeedbackParams()
 LINK = LinkLossParams(hold_s=0.2, ramp_nmm_per_s=400.0, release_nmm=50.0)
 
 
 def _started(lib: ctypes.CDLL, ctrl: DiscreteForceController) -> Onboard:
     board = Onboard(lib)
-    assert board.load(onboard_block(ctrl, FEEDBACK, LINK), ctrl.n_states)
+    assert board.load(onboard_block(ctrl, FEEDBACK, LINK))
     lib.onboard_start(board.buf)
     return board
 
 
-def test_block_layout_and_bumpless_maps(ctrl: DiscreteForceController) -> None:
+def test_block_layout_and_bumpless_maps(
+    ctrl: DiscreteForceController, hand: DiscreteForceController
+) -> None:
     block = onboard_block(ctrl, FEEDBACK, LINK)
-    nz = ctrl.n_states
-    assert nz == 5 and block.size == block_floats(nz) == 110
+    nz = hand.n_states
+    assert nz == block_nz(block) == 3 and block.size == block_floats(nz) == 72
     assert block.dtype == np.float32
-    fp = fixed_point(ctrl)
+    fp = fixed_point(hand)
     np.testing.assert_array_equal(block[1 : 1 + (nz + 3) ** 2], fp.S.ravel().astype(np.float32))
     assert list(block[-7:]) == pytest.approx([200.0, 4.0, 0.03, 50.0, 400.0, 0.2, 1.0], rel=1e-6)
-    # The quantised state matrix is the design's within fixed-point precision, poles included.
-    np.testing.assert_allclose(fp.realised(), ctrl.Ad, rtol=0, atol=2e-4)
+    # The quantised state matrix is the realisation's within fixed-point precision, poles too.
+    np.testing.assert_allclose(fp.realised(), hand.Ad, rtol=0, atol=2e-4)
     poles = np.sort(np.abs(np.linalg.eigvals(fp.realised())))
-    np.testing.assert_allclose(poles, np.sort(np.abs(np.linalg.eigvals(ctrl.Ad))), atol=2e-5)
-    # The two matrices reproduce the console's bumpless start (a least-squares solve there).
-    T, P = bumpless_maps(ctrl)
+    np.testing.assert_allclose(poles, np.sort(np.abs(np.linalg.eigvals(hand.Ad))), atol=2e-5)
+    # The two matrices reproduce the console's bumpless start (a least-squares solve there),
+    # in the hand's realisation: the same outputs from the state they give.
+    T, P = bumpless_maps(hand)
     rng = np.random.default_rng(7)
+    fc = float(ctrl.F_eps[0, 0] * ctrl.C_inv[0, 0])
     for _ in range(5):
         y, xi, u, alpha = rng.normal(size=4) * [0.3, 80.0, 100.0, 120.0]
-        want = bumpless_state(ctrl, np.array([y]), np.array([xi]), np.array([u]), np.array([alpha]))
-        v_t = u - float(ctrl.F_eps[0, 0] * ctrl.C_inv[0, 0]) * y
+        want = bumpless_state(hand, np.array([y]), np.array([xi]), np.array([u]), np.array([alpha]))
+        v_t = u - fc * y
         a_star, v_star = P @ [xi, v_t, y, alpha]
         np.testing.assert_allclose(T @ [y, a_star, v_star], want, rtol=1e-9, atol=1e-12)
+        out = hand.Cd @ want + hand.Dd @ [y, alpha, 0.0]
+        np.testing.assert_allclose(out, [xi, v_t], rtol=1e-9, atol=1e-9)
+
+
+def test_the_hands_realisation_is_the_consoles_controller(
+    ctrl: DiscreteForceController, hand: DiscreteForceController
+) -> None:
+    """Same transfer from [y, alpha, v_a] to [xi_hat, v_cmd], computed independently
+    (python-control's forced response of both realisations on random inputs within the
+    hand's ranges), in fewer terms: 33 multiply-adds a step become 18."""
+    import control
+
+    rng = np.random.default_rng(11)
+    n = 4000
+    w = np.vstack(
+        [rng.uniform(-1.0, 1.0, n), rng.uniform(-200.0, 0.0, n), rng.uniform(-600.0, 600.0, n)]
+    )
+    t = np.arange(n) * DT_S
+    outs = [
+        control.forced_response(control.ss(c.Ad, c.Bd, c.Cd, c.Dd, DT_S), t, w).outputs
+        for c in (ctrl, hand)
+    ]
+    scale = np.max(np.abs(outs[0]), axis=1, keepdims=True)
+    assert np.max(np.abs(outs[1] - outs[0]) / scale) < 1e-9
+
+    def terms(c: DiscreteForceController) -> int:
+        nz = c.n_states
+        return int(
+            np.count_nonzero(c.Ad - np.eye(nz))
+            + np.count_nonzero(c.Bd)
+            + np.count_nonzero(c.Cd)
+            + np.count_nonzero(c.Dd)
+            + 1  # + F x
+        )
+
+    assert (ctrl.n_states, hand.n_states) == (5, 3)
+    assert (terms(ctrl), terms(hand)) == (33, 18)
+    # and the program the hand runs has exactly those terms (fixed point drops none)
+    assert int(np.count_nonzero(fixed_point(hand).S)) == 18
 
 
 def test_unstable_or_oversized_design_is_never_packed(ctrl: DiscreteForceController) -> None:
@@ -193,17 +248,18 @@ def test_unstable_or_oversized_design_is_never_packed(ctrl: DiscreteForceControl
     # The check runs on the quantised realisation: a state increment that rounds to zero is
     # a pole at exactly 1 (the float design is stable), refused.
     check_stable(ctrl)
-    fp = fixed_point(ctrl)
+    fp = fixed_point(onboard_realisation(ctrl))
     check_quantised_stable(fp)
     S = fp.S.copy()
-    S[3, 0] = 0.0  # x_bar's own decay (Ad[0, 0] - 1) quantised away
+    i = int(np.flatnonzero(fp.S[3:, :3].diagonal())[0])
+    S[3 + i, i] = 0.0  # a state's own decay (Ad[i, i] - 1) quantised away
     with pytest.raises(DesignError, match="quantised spectral radius"):
         check_quantised_stable(dataclasses.replace(fp, S=S))
 
 
 def test_commit_refuses_a_bad_block(lib: ctypes.CDLL, ctrl: DiscreteForceController) -> None:
     block = onboard_block(ctrl, FEEDBACK, LINK)
-    nz = ctrl.n_states
+    nz = block_nz(block)
     board = Onboard(lib)
     assert not board.load(block, nz, crc=block_crc(block) ^ 1)  # one bit off
     assert not board.load(block, 7)  # beyond ONBOARD_NZ_MAX
@@ -235,12 +291,12 @@ def _paper_grasp(duration_s: float = 4.0) -> dict[str, NDArray[np.float64]]:
 
 
 def test_c_step_follows_the_python_step_on_the_same_inputs(
-    lib: ctypes.CDLL, ctrl: DiscreteForceController
+    lib: ctypes.CDLL, ctrl: DiscreteForceController, hand: DiscreteForceController
 ) -> None:
     cols = _paper_grasp()
     board = _started(lib, ctrl)
     arrays, z = ctrl.arrays(), ctrl.initial_state()
-    fp, z_fp = fixed_point(ctrl), [0] * ctrl.n_states
+    fp, z_fp = fixed_point(hand), [0] * hand.n_states
     err_u = err_xi = 0.0
     for y_exact, alpha in zip(cols["theta_rad"], cols["alpha_nmm"], strict=True):
         y = round(y_exact / RAD_PER_COUNT) * RAD_PER_COUNT  # the angle the C step is given
@@ -252,7 +308,9 @@ def test_c_step_follows_the_python_step_on_the_same_inputs(
         # The host's emulation of the fixed-point arithmetic is exact (bit for bit).
         u_fp, xi_fp = fp.step(z_fp, fp.y_units(y), round(alpha * 1000), 600_000)
         assert (u_fp, xi_fp) == (round(u_c * 1000), round(board.xi_hat * 1000))
-        assert [lib.onboard_shim_z(board.buf, i) for i in range(ctrl.n_states)] == z_fp
+        assert [
+            lib.onboard_shim_z(board.buf, i) for i in range(lib.onboard_shim_nz(board.buf))
+        ] == z_fp
     # Fixed point: each coefficient keeps a 15-bit mantissa (3e-5 relative) and the step's
     # terms reach ~2000 N·mm (D_Q y), so ~0.07 N·mm of torque and ~0.02 N·mm of xi_hat
     # (measured 0.067 and 0.021) is the arithmetic; 1e-3 of the step is the bar.
@@ -263,7 +321,7 @@ def test_c_step_follows_the_python_step_on_the_same_inputs(
 
 
 def test_y_from_the_hands_encoder_count_in_integers(
-    lib: ctypes.CDLL, ctrl: DiscreteForceController
+    lib: ctypes.CDLL, ctrl: DiscreteForceController, hand: DiscreteForceController
 ) -> None:
     """The hand's own encoder (2 pi / 32768 rad a count, y_per_count = 25 735.9...): y is
     round(counts q / 2^16) with q = y_per_count rounded to 2^-16 (four 16 x 16 products on
@@ -271,13 +329,13 @@ def test_y_from_the_hands_encoder_count_in_integers(
     the host's emulation's, bit for bit, whatever the count's sign or size."""
     rad_per_count = 2.0 * np.pi / 32768
     board = Onboard(lib, rad_per_count)
-    assert board.load(onboard_block(ctrl, FEEDBACK, LINK), ctrl.n_states)
+    assert board.load(onboard_block(ctrl, FEEDBACK, LINK))
     lib.onboard_start(board.buf)
     lib.onboard_setpoint(board.buf, -120.0)
     y_per_count = np.float32(2.0**27) * np.float32(rad_per_count)  # as the hand's float32
     q = round(float(y_per_count) * 65536.0)
     c_max = int(np.float32(2.0**30) / y_per_count)
-    fp, z = fixed_point(ctrl), [0] * ctrl.n_states
+    fp, z = fixed_point(hand), [0] * hand.n_states
     rng = np.random.default_rng(7)
     counts_seq = [0, *rng.integers(-60_000, 60_000, 300), c_max, c_max + 1, -c_max - 1]
     for counts in (int(c) for c in counts_seq):
@@ -290,7 +348,9 @@ def test_y_from_the_hands_encoder_count_in_integers(
             y = 2**30 if counts > 0 else -(2**30)
         u_fp, xi_fp = fp.step(z, y, -120_000, 600_000)
         assert (u, lib.onboard_shim_xi_mnmm(board.buf)) == (u_fp, xi_fp), counts
-        assert [lib.onboard_shim_z(board.buf, i) for i in range(ctrl.n_states)] == z
+        assert [
+            lib.onboard_shim_z(board.buf, i) for i in range(lib.onboard_shim_nz(board.buf))
+        ] == z
     assert lib.onboard_shim_saturated(board.buf) == 1  # the last count was beyond the bound
 
 
@@ -349,7 +409,7 @@ def test_design_swap_is_bumpless(lib: ctypes.CDLL, ctrl: DiscreteForceController
         u_before = board.step(y)
     xi_before = board.xi_hat
     faster = discretise_force_controller(hand_design(rho=0.01), DT_S)
-    assert board.load(onboard_block(faster, FEEDBACK, LINK), faster.n_states)
+    assert board.load(onboard_block(faster, FEEDBACK, LINK))
     u_after = board.step(float(cols["theta_rad"][-1]))
     # The estimate and the torque continue across the swap (the plant has not moved).
     assert abs(board.xi_hat - xi_before) < 0.5
@@ -402,15 +462,18 @@ def test_a_saturated_state_never_drives_beyond_the_limit(
     z_max = 2**29
     for trial in range(300):
         # any state at all: saturated, wrapped by a bug, random int32
-        z = rng.choice([z_max, -z_max, 2**31 - 1, -(2**31)], size=ctrl.n_states)
+        z = rng.choice([z_max, -z_max, 2**31 - 1, -(2**31)], size=lib.onboard_shim_nz(board.buf))
         if trial % 2:
-            z = rng.integers(-(2**31), 2**31, size=ctrl.n_states)
+            z = rng.integers(-(2**31), 2**31, size=lib.onboard_shim_nz(board.buf))
         for i, v in enumerate(z):
             lib.onboard_shim_set_z(board.buf, i, int(v))
         y = float(rng.uniform(-2000.0, 2000.0))  # beyond y's own saturation too
         u = board.step(y, limit=200.0)
         assert abs(u) <= 200.0, (z, y, u)
-        assert all(abs(lib.onboard_shim_z(board.buf, i)) <= z_max for i in range(ctrl.n_states))
+        assert all(
+            abs(lib.onboard_shim_z(board.buf, i)) <= z_max
+            for i in range(lib.onboard_shim_nz(board.buf))
+        )
     assert lib.onboard_shim_saturated(board.buf) in (0, 1)
     # and the hand's own bound holds with the limit at zero (disabled): no torque at all
     assert board.step(0.5, limit=0.0) == 0.0

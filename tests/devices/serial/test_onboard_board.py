@@ -29,6 +29,7 @@ from controller.devices.serial.onboard import (
     LinkLossParams,
     block_crc,
     block_frames,
+    block_nz,
     onboard_block,
 )
 from controller.devices.serial.protocol import (
@@ -132,7 +133,7 @@ class Lockstep:
             block = onboard_block(ctrl, FeedbackParams(), LINK)
             for msg in block_frames(block):
                 assert self.request(msg) == AckResult.OK
-            assert self.request(CtrlCommit(ctrl.n_states, block_crc(block))) == AckResult.OK
+            assert self.request(CtrlCommit(block_nz(block), block_crc(block))) == AckResult.OK
             assert self.request(ModeMsg(Mode.ONBOARD)) == AckResult.OK
         assert self.request(Enable(1)) == AckResult.OK
         return hello.counts_per_rad

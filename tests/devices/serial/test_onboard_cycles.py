@@ -20,7 +20,7 @@ import pytest
 
 from controller.core.imc import discretise_force_controller
 from controller.design.imc import hand_design
-from controller.devices.serial.onboard import fixed_point
+from controller.devices.serial.onboard import fixed_point, onboard_realisation
 from firmware.sim.cycles import (
     PART_EDGE,
     PART_HOST_TICK,
@@ -46,7 +46,7 @@ def test_the_avr_step_is_the_hosts_emulation_bit_for_bit(bench: Bench, period_s:
     """The assembly inner loop and the C around it, on the AVR, against FixedPointController:
     600 steps of pseudo-random operands, every 16th from arbitrary int32 states."""
     nz, rows = bench.step_results(period_s)
-    fp = fixed_point(discretise_force_controller(hand_design(), period_s))
+    fp = fixed_point(onboard_realisation(discretise_force_controller(hand_design(), period_s)))
     z = [0] * nz
     for (y, alpha, z_set), row in zip(step_inputs(nz), rows, strict=True):
         if z_set is not None:
