@@ -193,7 +193,7 @@ size_t hand_tick(hand_state *h, uint32_t now_us, int32_t counts, uint8_t faults,
     h->tick_count = 0;
     if (onboard) {
         return proto_encode_state(next_seq(h), now_us, counts, applied, status, faults, h->cmd_seq,
-                                  h->ob.xi_hat_nmm, h->ob.alpha_nmm, *level, h->ob.phase, out);
+                                  h->ob.xi_mnmm, h->ob.alpha_mnmm, *level, h->ob.phase, out);
     }
     return proto_encode_encoder(next_seq(h), now_us, counts, applied, status, faults, h->cmd_seq, out);
 }

@@ -167,6 +167,7 @@ bool onboard_commit(onboard_state *s, uint8_t nz, uint16_t crc) {
     if (dp->ramp_mnmm_per_step < 1) dp->ramp_mnmm_per_step = 1;
     dp->hold_steps = (uint32_t)ceilf(t[TAIL_HOLD] / period_s - 1e-3f);
     dp->ticks_per_step = (uint8_t)ticks;
+    dp->period_us = s->tick_us * (uint32_t)dp->ticks_per_step;
     dp->fb_k = 0xFFu; /* thresholds not cached yet */
     dp->nz = nz;
     /* Between two ticks of the main loop: the next step restarts from the running estimate
@@ -188,7 +189,6 @@ void onboard_start(onboard_state *s) {
     s->restart_pending = 2;
     s->u_mnmm = 0;
     s->xi_mnmm = 0;
-    s->xi_hat_nmm = 0.0f;
     s->fb_step = 0;
     s->phase = ONBOARD_TRACK;
     s->hold_steps = 0;
@@ -201,7 +201,6 @@ void onboard_setpoint(onboard_state *s, float alpha_nmm) {
     float a = alpha_nmm * 1000.0f;
     const float lim = (float)ONBOARD_ALPHA_MAX;
     s->alpha_host_mnmm = lroundf(a > lim ? lim : a < -lim ? -lim : a);
-    s->alpha_host_nmm = (float)s->alpha_host_mnmm == a ? alpha_nmm : (float)s->alpha_host_mnmm / 1000.0f;
     if (s->phase != ONBOARD_OFF) {
         s->phase = ONBOARD_TRACK;
         s->hold_steps = 0;
@@ -281,28 +280,143 @@ typedef struct {
     uint8_t rows;
 } rows_job;
 
-/* The AVR's inner loop in assembly (avr-gcc's ABI: the job in r24:r25; r2-r17, r28, r29
- * saved; r1 zero on return). Per term: the operand's 4 bytes, the running sum's shift, the
- * exact 32 x 16 product's upper 32 bits from 8 hardware multiplies, a 40-bit add.
+typedef struct {
+    const onboard_op *op; /* the design's first term */
+    const onboard_row *row;
+    int32_t *v;   /* z with y, alpha, v_a after the states */
+    int32_t *out; /* ONBOARD_NZ_MAX + 3 results */
+    uint8_t nz;
+    int32_t u_limit;
+} step_job;
+
+/* The AVR's arithmetic in assembly (avr-gcc's ABI: the job in r24:r25; r2-r17, r28, r29
+ * saved; r1 zero on return). One row loop (.Lrows, a local subroutine) and two entries:
+ *   onboard_rows_avr: rows of a design (the bumpless restart's single rows);
+ *   onboard_step_avr: the whole controller step (below), so the C around it is a few stores:
+ *     the three output rows; u = clamp(fx + v_cmd, +-u_limit) and v_a = sat(u - fx), both
+ *     from exact 40-bit sums; the nz state rows; z_i = clamp(z_i + dz_i, +-2^29), exact.
+ * Per term of a row: the operand's 4 bytes, the running sum's shift, the exact 32 x 16
+ * product's upper 32 bits from 8 hardware multiplies, a 40-bit add.
  *   a0..a4 r2..r6 (the sum), z r8 (zero), c r9 (byte 1 of the product), n r10, rows r11,
- *   out r12:r13, vbase r14:r15, m r16:r17, v r18..r21, t r22..r25, X v, Y rows, Z op. */
+ *   out r12:r13, vbase r14:r15, m r16:r17, v r18..r21, t r22..r25, X v, Y rows, Z op;
+ *   onboard_step_avr keeps nz in r7. */
 void onboard_rows_avr(rows_job *job);
+void onboard_step_avr(step_job *job);
 __asm__(
     ".section .text.onboard_rows_avr,\"ax\",@progbits\n"
     ".global onboard_rows_avr\n"
     ".type onboard_rows_avr, @function\n"
-    "onboard_rows_avr:\n"
-    "  push r2\n  push r3\n  push r4\n  push r5\n  push r6\n  push r8\n  push r9\n"
-    "  push r10\n  push r11\n  push r12\n  push r13\n  push r14\n  push r15\n"
+    ".global onboard_step_avr\n"
+    ".type onboard_step_avr, @function\n"
+    ".Lpush:\n" /* save r2-r17, r28, r29 under the caller's return address */
+    "  pop r0\n  pop r1\n"
+    "  push r2\n  push r3\n  push r4\n  push r5\n  push r6\n  push r7\n  push r8\n"
+    "  push r9\n  push r10\n  push r11\n  push r12\n  push r13\n  push r14\n  push r15\n"
     "  push r16\n  push r17\n  push r28\n  push r29\n"
+    "  push r1\n  push r0\n"
+    "  clr r8\n"
+    "  ret\n"
+    ".Lpop:\n" /* restore them from under the caller's return address; r1 zero */
+    "  pop r27\n  pop r26\n"
+    "  pop r29\n  pop r28\n  pop r17\n  pop r16\n  pop r15\n  pop r14\n  pop r13\n"
+    "  pop r12\n  pop r11\n  pop r10\n  pop r9\n  pop r8\n  pop r7\n  pop r6\n  pop r5\n"
+    "  pop r4\n  pop r3\n  pop r2\n"
+    "  push r26\n  push r27\n"
+    "  clr r1\n"
+    "  ret\n"
+    "onboard_rows_avr:\n"
+    "  rcall .Lpush\n"
     "  movw r26, r24\n"
     "  ld r30, X+\n  ld r31, X+\n" /* Z = op */
     "  ld r28, X+\n  ld r29, X+\n" /* Y = the rows' (n, post) */
     "  ld r14, X+\n  ld r15, X+\n" /* vbase */
     "  ld r12, X+\n  ld r13, X+\n" /* out */
     "  ld r11, X\n"                /* rows */
-    "  clr r8\n"
-    "  tst r11\n  brne .Lrow\n  rjmp .Ldone\n"
+    "  tst r11\n  breq 1f\n"
+    "  rcall .Lrow\n"
+    "1:\n"
+    "  rcall .Lpop\n"
+    "  ret\n"
+    "onboard_step_avr:\n"
+    "  rcall .Lpush\n"
+    "  movw r26, r24\n"
+    "  ld r30, X+\n  ld r31, X+\n" /* Z = op: the output rows', then the state rows' terms */
+    "  ld r28, X+\n  ld r29, X+\n" /* Y = rows */
+    "  ld r14, X+\n  ld r15, X+\n" /* vbase = z: [z_0 .. z_nz-1, y, alpha, v_a (0)] */
+    "  ld r12, X+\n  ld r13, X+\n" /* out: xi_hat, v_cmd, fx, then dz_0 .. */
+    "  ld r7, X+\n"                /* nz */
+    "  ld r18, X+\n  ld r19, X+\n  ld r20, X+\n  ld r21, X\n" /* u_limit (>= 0) */
+    "  push r18\n  push r19\n  push r20\n  push r21\n"
+    "  ldi r16, 3\n  mov r11, r16\n"
+    "  rcall .Lrow\n" /* xi_hat, v_cmd, fx */
+    "  pop r21\n  pop r20\n  pop r19\n  pop r18\n"
+    "  movw r26, r12\n  sbiw r26, 8\n" /* X = &out[1] */
+    "  ld r22, X+\n  ld r23, X+\n  ld r24, X+\n  ld r25, X+\n" /* v_cmd */
+    "  ld r2, X+\n  ld r3, X+\n  ld r4, X+\n  ld r5, X+\n"     /* fx; X = &out[3] */
+    /* s = v_cmd + fx in 40 bits (r22..r25, r9) */
+    "  mov r9, r25\n  lsl r9\n  sbc r9, r9\n"
+    "  mov r0, r5\n  lsl r0\n  sbc r0, r0\n"
+    "  add r22, r2\n  adc r23, r3\n  adc r24, r4\n  adc r25, r5\n  adc r9, r0\n"
+    /* u = s > L ? L : s < -L ? -L : s (L = u_limit in r18..r21) */
+    "  mov r10, r18\n  sub r10, r22\n  mov r11, r19\n  sbc r11, r23\n"
+    "  mov r16, r20\n  sbc r16, r24\n  mov r17, r21\n  sbc r17, r25\n"
+    "  mov r6, r8\n  sbc r6, r9\n"
+    "  brpl 1f\n"
+    "  movw r22, r18\n  movw r24, r20\n  rjmp 2f\n"
+    "1:\n"
+    "  mov r10, r22\n  add r10, r18\n  mov r11, r23\n  adc r11, r19\n"
+    "  mov r16, r24\n  adc r16, r20\n  mov r17, r25\n  adc r17, r21\n"
+    "  mov r6, r9\n  adc r6, r8\n"
+    "  brpl 2f\n"
+    "  clr r22\n  clr r23\n  movw r24, r22\n"
+    "  sub r22, r18\n  sbc r23, r19\n  sbc r24, r20\n  sbc r25, r21\n"
+    "2:\n"
+    "  sbiw r26, 8\n" /* u into out[1] (v_cmd is spent) */
+    "  st X+, r22\n  st X+, r23\n  st X+, r24\n  st X+, r25\n"
+    /* v_a = u - fx in 40 bits (r10, r11, r16, r17, r6), saturated at +-INT32_MAX */
+    "  mov r0, r5\n  lsl r0\n  sbc r0, r0\n"
+    "  movw r10, r22\n  movw r16, r24\n"
+    "  mov r6, r25\n  lsl r6\n  sbc r6, r6\n"
+    "  sub r10, r2\n  sbc r11, r3\n  sbc r16, r4\n  sbc r17, r5\n  sbc r6, r0\n"
+    "  mov r0, r17\n  lsl r0\n  sbc r0, r0\n"
+    "  cp r0, r6\n  breq 3f\n"
+    "  sbrs r6, 7\n  rjmp 4f\n"
+    "  ldi r16, 0x01\n  mov r10, r16\n  clr r11\n  clr r16\n  ldi r17, 0x80\n  rjmp 3f\n"
+    "4:\n"
+    "  ldi r16, 0xFF\n  mov r10, r16\n  mov r11, r16\n  ldi r17, 0x7F\n"
+    "3:\n"
+    /* vbase[nz + 2] = v_a */
+    "  movw r26, r14\n  mov r0, r7\n  lsl r0\n  lsl r0\n  add r26, r0\n  adc r27, r8\n"
+    "  adiw r26, 8\n"
+    "  st X+, r10\n  st X+, r11\n  st X+, r16\n  st X+, r17\n"
+    /* the state rows, into out[3 ..] (r12:r13 is there) */
+    "  mov r11, r7\n"
+    "  rcall .Lrow\n"
+    /* z_i = clamp(z_i + dz_i, +-2^29) */
+    "  movw r26, r14\n"
+    "  movw r30, r12\n  mov r0, r7\n  lsl r0\n  lsl r0\n  sub r30, r0\n  sbc r31, r8\n"
+    "5:\n"
+    "  ld r2, X+\n  ld r3, X+\n  ld r4, X+\n  ld r5, X\n  sbiw r26, 3\n"
+    "  ld r22, Z+\n  ld r23, Z+\n  ld r24, Z+\n  ld r25, Z+\n"
+    "  mov r6, r5\n  lsl r6\n  sbc r6, r6\n"
+    "  mov r0, r25\n  lsl r0\n  sbc r0, r0\n"
+    "  add r2, r22\n  adc r3, r23\n  adc r4, r24\n  adc r5, r25\n  adc r6, r0\n"
+    "  ldi r22, 0\n  ldi r23, 0\n  ldi r24, 0\n  ldi r25, 0x20\n  ldi r16, 0\n"
+    "  sub r22, r2\n  sbc r23, r3\n  sbc r24, r4\n  sbc r25, r5\n  sbc r16, r6\n"
+    "  brpl 6f\n"
+    "  mov r2, r8\n  mov r3, r8\n  mov r4, r8\n  ldi r16, 0x20\n  mov r5, r16\n  rjmp 7f\n"
+    "6:\n"
+    "  ldi r22, 0\n  ldi r23, 0\n  ldi r24, 0\n  ldi r25, 0x20\n  ldi r16, 0\n"
+    "  add r22, r2\n  adc r23, r3\n  adc r24, r4\n  adc r25, r5\n  adc r16, r6\n"
+    "  brpl 7f\n"
+    "  mov r2, r8\n  mov r3, r8\n  mov r4, r8\n  ldi r16, 0xE0\n  mov r5, r16\n"
+    "7:\n"
+    "  st X+, r2\n  st X+, r3\n  st X+, r4\n  st X+, r5\n"
+    "  dec r7\n  brne 5b\n"
+    "  rcall .Lpop\n"
+    "  ret\n"
+    /* .Lrow: r11 (>= 1) rows from Z (terms) and Y (rows), operands at vbase, results to out
+     * (advanced); r8 zero. Clobbers r0, r1 (the multiplier), r2-r6, r9, r10, r16-r27. */
     ".Lrow:\n"
     "  clr r2\n  clr r3\n  clr r4\n  clr r5\n  clr r6\n"
     "  ld r10, Y+\n"
@@ -379,12 +493,8 @@ __asm__(
     "  movw r26, r12\n"
     "  st X+, r2\n  st X+, r3\n  st X+, r4\n  st X+, r5\n"
     "  movw r12, r26\n"
-    "  dec r11\n  breq .Ldone\n  rjmp .Lrow\n"
-    ".Ldone:\n"
-    "  clr r1\n"
-    "  pop r29\n  pop r28\n  pop r17\n  pop r16\n  pop r15\n  pop r14\n  pop r13\n"
-    "  pop r12\n  pop r11\n  pop r10\n  pop r9\n  pop r8\n  pop r6\n  pop r5\n  pop r4\n"
-    "  pop r3\n  pop r2\n"
+    "  dec r11\n  breq .Lret\n  rjmp .Lrow\n"
+    ".Lret:\n"
     "  ret\n"
     ".size onboard_rows_avr, .-onboard_rows_avr\n"
     ".text\n");
@@ -440,7 +550,13 @@ int32_t onboard_imc_step(const onboard_design *d, int32_t *z, int32_t y, int32_t
     z[nz] = y;
     z[nz + 1] = alpha;
     z[nz + 2] = 0; /* v_cmd has no feed-through from v_a (its column is zero) */
-    int32_t out[ONBOARD_NZ_MAX];
+    int32_t out[ONBOARD_NZ_MAX + 3u];
+#if defined(__AVR_HAVE_MUL__)
+    step_job job = {d->op, d->row, z, out, nz, u_limit};
+    onboard_step_avr(&job); /* the same arithmetic as below, in one pass */
+    *xi = out[0];
+    return out[1];
+#else
     rows(d, 0, R_XI, 3, z, out); /* xi_hat, v_cmd, F x */
     int32_t fx = out[2];
     /* Saturating sums, then the clamp: the torque never leaves the limit, whatever the state. */
@@ -450,10 +566,11 @@ int32_t onboard_imc_step(const onboard_design *d, int32_t *z, int32_t y, int32_t
     rows(d, d->dz_at, R_DZ, nz, z, out);
     for (uint8_t i = 0; i < nz; i++) z[i] = clamp32(sat_add(z[i], out[i]), ONBOARD_Z_MAX);
     return u;
+#endif
 }
 
-void onboard_bumpless(const onboard_design *d, int32_t *z, int32_t y, int32_t xi, int32_t u,
-                      int32_t alpha) {
+__attribute__((noinline)) void onboard_bumpless(const onboard_design *d, int32_t *z, int32_t y,
+                                               int32_t xi, int32_t u, int32_t alpha) {
     uint8_t nz = d->nz;
     int32_t v[ONBOARD_NZ_MAX + 3u];
     memset(v, 0, sizeof v);
@@ -470,7 +587,8 @@ void onboard_bumpless(const onboard_design *d, int32_t *z, int32_t y, int32_t xi
 
 /* |xi_hat| thresholds (mN.mm) that move the step up from k and down from k:
  * ((k +- 1/2) / n +- h) full_scale. */
-static void feedback_thresholds(onboard_design *d, uint8_t k) {
+/* Rare (a step changed): out of line, so onboard_feedback's common path stays small. */
+static __attribute__((noinline)) void feedback_thresholds(onboard_design *d, uint8_t k) {
     int32_t h = d->fb_half_step_q8;
     d->fb_up = (int32_t)(((int32_t)(2u * k + 1u) * h) >> 8) + d->fb_hyst;
     d->fb_down = (int32_t)(((int32_t)(2 * (int16_t)k - 1) * h) >> 8) - d->fb_hyst;
@@ -516,58 +634,69 @@ static int32_t onboard_alpha(onboard_state *s) {
     }
 }
 
+/* y from an encoder too coarse for the integer path, in float (out of line: rare). */
+static __attribute__((noinline)) int32_t y_float(onboard_state *s, int32_t counts) {
+    float yf = (float)counts * s->live.y_per_count;
+    const float ylim = (float)ONBOARD_V_MAX;
+    s->saturated = !(yf < ylim && yf > -ylim);
+    return s->saturated ? (yf > 0.0f ? ONBOARD_V_MAX : -ONBOARD_V_MAX) : lroundf(yf);
+}
+
+/* The tick's parts, each out of line: avr-gcc keeps a small function's 32-bit values in
+ * registers, where one function holding them all spilled most of them to the stack (the
+ * step's C took ~880 cycles a tick, now ~400). */
+
+/* Due when the clock reaches the next step (half a tick early counts: ticks jitter). */
+static inline __attribute__((always_inline)) bool step_due(onboard_state *s, uint32_t now_us) {
+    uint32_t half = s->tick_us / 2u;
+    if (s->stepped && (int32_t)(now_us + half - s->next_step_us) < 0) return false;
+    uint32_t period_us = s->live.period_us;
+    uint32_t next = s->stepped ? s->next_step_us + period_us : now_us + period_us;
+    if ((int32_t)(now_us + half - next) >= 0) next = now_us + period_us; /* fell behind */
+    s->next_step_us = next;
+    s->stepped = 1;
+    return true;
+}
+
+/* y from the encoder count (design units); sets s->saturated when it saturates. */
+static inline __attribute__((always_inline)) int32_t y_of(onboard_state *s, int32_t counts) {
+    if (!s->live.y_q16) return y_float(s, counts);
+    /* integers: round(counts y_per_count) to 2^-16 of a count's y */
+    int32_t cmax = s->live.y_counts_max;
+    s->saturated = counts > cmax || counts < -cmax;
+    if (s->saturated) return counts > 0 ? ONBOARD_V_MAX : -ONBOARD_V_MAX;
+    return mul_q16(counts, s->live.y_q16);
+}
+
+/* A restart asked for by onboard_start (the zero state at y == 0) or a new design or
+ * ENABLE (bumpless from the running estimate and torque). */
+static __attribute__((noinline)) void restart(onboard_state *s, int32_t counts, int32_t y,
+                                              int32_t alpha) {
+    if (s->restart_pending == 2 && counts == 0) {
+        memset(s->z, 0, sizeof s->z);
+    } else {
+        onboard_bumpless(&s->live, s->z, y, s->xi_mnmm, s->u_mnmm, alpha);
+    }
+    s->restart_pending = 0;
+}
+
 int32_t onboard_step(onboard_state *s, uint32_t now_us, int32_t counts, int32_t u_limit_mnmm,
                      uint8_t feedback_levels) {
     if (s->live.nz == 0) {
         s->u_mnmm = 0;
         return 0;
     }
-    /* Due when the clock reaches the next step (half a tick early counts: ticks jitter). */
-    uint32_t tick_us = s->tick_us;
-    uint32_t period_us = tick_us * s->live.ticks_per_step;
-    if (s->stepped && (int32_t)(now_us + tick_us / 2u - s->next_step_us) < 0) {
-        return clamp32(s->u_mnmm, u_limit_mnmm); /* between steps: hold the torque */
-    }
-    s->next_step_us = s->stepped ? s->next_step_us + period_us : now_us + period_us;
-    if ((int32_t)(now_us + tick_us / 2u - s->next_step_us) >= 0) {
-        s->next_step_us = now_us + period_us; /* fell a whole period behind: resynchronise */
-    }
-    s->stepped = 1;
-    int32_t y;
-    if (s->live.y_q16) { /* integers: round(counts y_per_count) to 2^-16 of a count's y */
-        int32_t cmax = s->live.y_counts_max;
-        s->saturated = counts > cmax || counts < -cmax;
-        y = s->saturated ? (counts > 0 ? ONBOARD_V_MAX : -ONBOARD_V_MAX)
-                         : mul_q16(counts, s->live.y_q16);
-    } else { /* an encoder too coarse for that: float */
-        float yf = (float)counts * s->live.y_per_count;
-        const float ylim = (float)ONBOARD_V_MAX;
-        s->saturated = !(yf < ylim && yf > -ylim);
-        y = s->saturated ? (yf > 0.0f ? ONBOARD_V_MAX : -ONBOARD_V_MAX) : lroundf(yf);
-    }
+    if (!step_due(s, now_us)) return clamp32(s->u_mnmm, u_limit_mnmm); /* hold the torque */
+    int32_t y = y_of(s, counts);
     int32_t alpha = onboard_alpha(s);
-    if (s->restart_pending == 2 && counts == 0) {
-        s->restart_pending = 0;
-        memset(s->z, 0, sizeof s->z);
-    } else if (s->restart_pending) {
-        s->restart_pending = 0;
-        onboard_bumpless(&s->live, s->z, y, s->xi_mnmm, s->u_mnmm, alpha);
-    }
-    int32_t xi;
-    int32_t u = onboard_imc_step(&s->live, s->z, y, alpha, u_limit_mnmm, &xi);
+    if (s->restart_pending) restart(s, counts, y, alpha);
+    int32_t u = onboard_imc_step(&s->live, s->z, y, alpha, u_limit_mnmm, &s->xi_mnmm);
     for (uint8_t i = 0; i < s->live.nz; i++) {
         if (s->z[i] == ONBOARD_Z_MAX || s->z[i] == -ONBOARD_Z_MAX) s->saturated = 1;
     }
-    if (xi != s->xi_mnmm) s->xi_hat_nmm = (float)xi * 0.001f; /* xi_mnmm, xi_hat_nmm agree */
-    if (alpha == s->alpha_host_mnmm) {
-        s->alpha_nmm = s->alpha_host_nmm; /* the host's own float, as sent */
-    } else if (alpha != s->alpha_mnmm || s->alpha_nmm == 0.0f) {
-        s->alpha_nmm = (float)alpha / 1000.0f; /* hold and ramp: exact at whole N.mm */
-    }
-    s->xi_mnmm = xi;
     s->u_mnmm = u;
     s->alpha_mnmm = alpha;
-    s->fb_step = onboard_feedback(&s->live, s->fb_step, xi,
+    s->fb_step = onboard_feedback(&s->live, s->fb_step, s->xi_mnmm,
                                   (uint8_t)(feedback_levels ? feedback_levels - 1u : 0u));
     return u;
 }

@@ -99,6 +99,7 @@ typedef struct {
     uint32_t hold_steps;
     uint8_t n_steps;
     uint8_t ticks_per_step;
+    uint32_t period_us; /* tick_us * ticks_per_step */
     /* feedback thresholds (|xi_hat|, mN.mm) around the step fb_k, cached */
     uint8_t fb_k;
     int32_t fb_up, fb_down;
@@ -113,9 +114,6 @@ typedef struct {
     int32_t u_mnmm;           /* torque of the last step (applied) */
     int32_t alpha_mnmm;       /* set point used last step (after hold/ramp) */
     int32_t alpha_host_mnmm;  /* the host's last set point */
-    float alpha_host_nmm;     /* ... as it sent it (or as clamped) */
-    float xi_hat_nmm;         /* xi_mnmm and alpha_mnmm as the STATE frame sends them */
-    float alpha_nmm;
     uint8_t fb_step;
     uint8_t phase;
     uint8_t saturated;   /* a state or y hit its bound at the last step (diagnostics) */

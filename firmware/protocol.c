@@ -205,8 +205,8 @@ size_t proto_encode_encoder(uint8_t seq, uint32_t timestamp_us, int32_t counts,
 }
 
 size_t proto_encode_state(uint8_t seq, uint32_t timestamp_us, int32_t counts, int32_t torque_mnmm,
-                          uint8_t status, uint8_t faults, uint8_t cmd_seq, float xi_hat_nmm,
-                          float alpha_nmm, uint8_t level, uint8_t phase, uint8_t *out) {
+                          uint8_t status, uint8_t faults, uint8_t cmd_seq, int32_t xi_hat_mnmm,
+                          int32_t alpha_mnmm, uint8_t level, uint8_t phase, uint8_t *out) {
     /* the payload written in place (no copy): STATE goes out every tick in onboard mode */
     uint8_t *pl = out + 5;
     out[0] = PROTO_SYNC0;
@@ -220,8 +220,8 @@ size_t proto_encode_state(uint8_t seq, uint32_t timestamp_us, int32_t counts, in
     pl[12] = status;
     pl[13] = faults;
     pl[14] = cmd_seq;
-    proto_put_f32(pl + 15, xi_hat_nmm);
-    proto_put_f32(pl + 19, alpha_nmm);
+    proto_put_u32(pl + 15, (uint32_t)xi_hat_mnmm);
+    proto_put_u32(pl + 19, (uint32_t)alpha_mnmm);
     pl[23] = level;
     pl[24] = phase;
     proto_put_u16(out + 30, proto_crc16(out + 2, 28u, 0xFFFFu));

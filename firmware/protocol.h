@@ -12,7 +12,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define PROTO_VERSION 1u
+#define PROTO_VERSION 2u
 #define PROTO_SYNC0 0xA5u
 #define PROTO_SYNC1 0x5Au
 #define PROTO_MAX_PAYLOAD 32u
@@ -118,8 +118,8 @@ size_t proto_encode_encoder(uint8_t seq, uint32_t timestamp_us, int32_t counts,
 size_t proto_encode_ack(uint8_t seq, uint8_t acked_type, uint8_t acked_seq, uint8_t result,
                         uint8_t *out);
 size_t proto_encode_state(uint8_t seq, uint32_t timestamp_us, int32_t counts, int32_t torque_mnmm,
-                          uint8_t status, uint8_t faults, uint8_t cmd_seq, float xi_hat_nmm,
-                          float alpha_nmm, uint8_t level, uint8_t phase, uint8_t *out);
+                          uint8_t status, uint8_t faults, uint8_t cmd_seq, int32_t xi_hat_mnmm,
+                          int32_t alpha_mnmm, uint8_t level, uint8_t phase, uint8_t *out);
 size_t proto_encode_pong(uint8_t seq, uint32_t nonce, uint32_t timestamp_us, uint8_t *out);
 
 #endif

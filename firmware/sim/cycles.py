@@ -284,7 +284,7 @@ def board_profile(
             raise RuntimeError(f"no ACK for {msg!r}")
 
         host.run(0.01)
-        host.send(Hello(1))
+        host.send(Hello())
         host.run(0.002)
         request(Config(1000, 100, 600_000))
         ctrl = discretise_force_controller(hand_design(), ticks_per_step * 1e-3)

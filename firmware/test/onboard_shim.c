@@ -5,8 +5,8 @@
 #include "../onboard.h"
 
 size_t onboard_shim_size(void) { return sizeof(onboard_state); }
-float onboard_shim_xi_hat(const onboard_state *s) { return s->xi_hat_nmm; }
-float onboard_shim_alpha(const onboard_state *s) { return s->alpha_nmm; }
+double onboard_shim_xi_hat(const onboard_state *s) { return s->xi_mnmm / 1000.0; }
+double onboard_shim_alpha(const onboard_state *s) { return s->alpha_mnmm / 1000.0; }
 unsigned onboard_shim_fb_step(const onboard_state *s) { return s->fb_step; }
 unsigned onboard_shim_phase(const onboard_state *s) { return s->phase; }
 unsigned onboard_shim_nz(const onboard_state *s) { return s->live.nz; }

@@ -30,8 +30,9 @@ CRC_SIZE = 2
 MAX_PAYLOAD = 32
 """Largest payload a valid frame carries; a larger LEN is a length error."""
 MAX_FRAME_SIZE = HEADER_SIZE + MAX_PAYLOAD + CRC_SIZE
-PROTOCOL_VERSION = 1
-"""Version the host speaks; a hand answering HELLO with another version is refused."""
+PROTOCOL_VERSION = 2
+"""Version the host speaks; a hand answering HELLO with another version is refused (2: STATE
+carries ``xi_hat`` and ``alpha`` as int32 mN·mm, not float32)."""
 TORQUE_SCALE_MNMM_PER_NMM = 1000
 """Fixed-point scale of torques on the wire: int32 counts of 0.001 N·mm."""
 INT32_MIN = -(2**31)
@@ -422,21 +423,32 @@ class Setpoint(_Message):
 @dataclass(frozen=True, slots=True)
 class State(_Message):
     """Hand -> host, once per tick in onboard mode: ENCODER's fields, then the controller's
-    estimate ``xi_hat`` and the set point it used (N·mm, float32), the vibrotactile level
-    it drives and its :class:`OnboardPhase`."""
+    estimate ``xi_hat`` and the set point it used (int32 mN·mm: the hand's own integers, no
+    float conversion on the hand), the vibrotactile level it drives and its
+    :class:`OnboardPhase`."""
 
     TYPE: ClassVar[MsgType] = MsgType.STATE
-    _STRUCT: ClassVar[struct.Struct] = struct.Struct("<IiiBBBffBB")
+    _STRUCT: ClassVar[struct.Struct] = struct.Struct("<IiiBBBiiBB")
     timestamp_us: int
     counts: int
     torque_mnmm: int
     status: int
     faults: int
     cmd_seq: int
-    xi_hat_nmm: float
-    alpha_nmm: float
+    xi_hat_mnmm: int
+    alpha_mnmm: int
     feedback_level: int
     phase: int
+
+    @property
+    def xi_hat_nmm(self) -> float:
+        """``xi_hat``, N·mm."""
+        return self.xi_hat_mnmm / TORQUE_SCALE_MNMM_PER_NMM
+
+    @property
+    def alpha_nmm(self) -> float:
+        """The set point the hand used, N·mm."""
+        return self.alpha_mnmm / TORQUE_SCALE_MNMM_PER_NMM
 
 
 Message = (

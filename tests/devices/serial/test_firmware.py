@@ -28,6 +28,7 @@ from controller.devices.serial.onboard import (
 )
 from controller.devices.serial.protocol import (
     MESSAGE_TYPES,
+    PROTOCOL_VERSION,
     Ack,
     AckResult,
     Config,
@@ -125,7 +126,7 @@ def _session_script() -> list[tuple[int, bytes, int]]:
         steps.append((t_us, data, faults))
         t_us += dt_us
 
-    at(Hello(1).encode(0))
+    at(Hello().encode(0))
     at(Config(1000, 700, 600_000).encode(1))  # watchdog 700 ms: refused
     at(Config(400, 50, 200_000).encode(2))  # 400 Hz: every 3rd tick (2.5 rounds up)
     at(Config(1000, 100, 250_000).encode(3))
@@ -146,7 +147,7 @@ def _session_script() -> list[tuple[int, bytes, int]]:
     at(Torque(-75_500, 0).encode(12))
     at(encode_frame(0x42, 13, b"") + encode_frame(0x02, 14, b"\x00"))  # unknown, bad length
     at(Encoder(0, 0, 0, 0, 0, 0).encode(15))  # a hand-to-host type: ignored
-    at(Hello(1).encode(16))  # a new session: safe state
+    at(Hello().encode(16))  # a new session: safe state
     at()
     return steps
 
@@ -204,7 +205,7 @@ def test_c_session_matches_the_emulator(
         assert c_bytes == py_bytes, f"tick {i}: C {c_bytes.hex()} != emulator {py_bytes.hex()}"
     # And the session did what the protocol says (checked on the decoded stream).
     messages = [decode_message(f) for f in FrameParser().feed(b"".join(python_out))]
-    assert messages[0] == HelloReply(1, 0, 1, 0, 65536, 1000, 100, 600_000, 4)
+    assert messages[0] == HelloReply(PROTOCOL_VERSION, 0, 1, 0, 65536, 1000, 100, 600_000, 4)
     encoders = [m for m in messages if isinstance(m, Encoder)]
     assert max(e.torque_mnmm for e in encoders) == 250_000
     assert any(e.torque_mnmm == -75_500 for e in encoders)
@@ -231,7 +232,7 @@ def test_c_session_onboard_mode_rules(harness: Path) -> None:
     def rx(msg: Message, t_us: int = 0) -> None:
         lines.append(f"rx {t_us} 0 {msg.encode(next(seq)).hex()}")  # type: ignore[union-attr]
 
-    rx(Hello(1))
+    rx(Hello())
     rx(ModeMsg(Mode.ONBOARD))  # no design yet: refused
     rx(Setpoint(-100.0))  # host mode: refused
     for msg in block_frames(block):
@@ -247,7 +248,7 @@ def test_c_session_onboard_mode_rules(harness: Path) -> None:
     rx(Setpoint(-100.0), 1000)
     lines.append("tick 1000 0 0")
     lines.append("tick 2000 100 0")
-    rx(Hello(1), 3000)  # a new session: host mode again, safe
+    rx(Hello(), 3000)  # a new session: host mode again, safe
     lines.append("tick 3000 100 0")
     frames = _session_lines(harness, lines)
     acks = [

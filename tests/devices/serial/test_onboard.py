@@ -134,7 +134,7 @@ def lib(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ctypes.CDLL]:
     cdll.onboard_step.restype = i32
     for name in ("xi_hat", "alpha"):
         getattr(cdll, f"onboard_shim_{name}").argtypes = [p]
-        getattr(cdll, f"onboard_shim_{name}").restype = f
+        getattr(cdll, f"onboard_shim_{name}").restype = ctypes.c_double
     cdll.onboard_shim_xi_mnmm.argtypes = [p]
     cdll.onboard_shim_xi_mnmm.restype = ctypes.c_long
     cdll.onboard_shim_z.argtypes = [p, ctypes.c_uint]

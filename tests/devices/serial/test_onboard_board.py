@@ -125,7 +125,7 @@ class Lockstep:
     def open(self, *, onboard: bool, ticks_per_step: int = TICKS_PER_STEP) -> float:
         """Handshake (and the onboard block and mode); returns the encoder's counts/rad."""
         self.slices(40)  # the firmware boots
-        self.send(Hello(1))
+        self.send(Hello())
         (hello,) = [m for m in self.slices(8) if isinstance(m, HelloReply)]
         assert self.request(Config(1000, 100, 600_000)) == AckResult.OK
         if onboard:

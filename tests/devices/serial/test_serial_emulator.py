@@ -10,6 +10,7 @@ import pytest
 
 from controller.devices.serial import Emulator, EmulatorSettings
 from controller.devices.serial.protocol import (
+    PROTOCOL_VERSION,
     Ack,
     AckResult,
     Config,
@@ -88,10 +89,10 @@ def host(
 
 
 def test_hello_reply(host: Host) -> None:
-    host.send(Hello(1))
+    host.send(Hello())
     host.tick()
     replies = [m for m in host.receive() if isinstance(m, HelloReply)]
-    assert replies == [HelloReply(1, 0, 1, 0, 65536, 1000, 100, 600_000, 4)]
+    assert replies == [HelloReply(PROTOCOL_VERSION, 0, 1, 0, 65536, 1000, 100, 600_000, 4)]
 
 
 def test_one_encoder_frame_per_tick_with_timestamps(host: Host) -> None:
@@ -176,7 +177,7 @@ def test_hello_puts_the_hand_in_the_safe_state(host: Host) -> None:
     host.send(Enable(1))
     host.send(Torque(100_000, 0))
     host.tick()
-    host.send(Hello(1))
+    host.send(Hello())
     host.tick()
     assert host.encoders()[-1].torque_mnmm == 0
     assert not host.emulator.enabled

@@ -20,7 +20,13 @@ from controller.devices.serial import (
     SerialHandSettings,
     parse_port,
 )
-from controller.devices.serial.protocol import FaultFlags, FrameParser, HelloReply, MsgType
+from controller.devices.serial.protocol import (
+    PROTOCOL_VERSION,
+    FaultFlags,
+    FrameParser,
+    HelloReply,
+    MsgType,
+)
 
 COUNTS_PER_RAD = 65536 / (2 * math.pi)
 
@@ -160,13 +166,16 @@ def test_protocol_version_mismatch_is_refused(hands: Callable[..., SerialHand]) 
                 continue
             for frame in parser.feed(data):
                 if frame.type == MsgType.HELLO:
-                    reply = HelloReply(2, 9, 0, 0, 4096, 1000, 100, 600_000, 2)
+                    reply = HelloReply(PROTOCOL_VERSION + 1, 9, 0, 0, 4096, 1000, 100, 600_000, 2)
                     os.write(master, reply.encode(0))
 
     thread = threading.Thread(target=wrong_firmware)
     thread.start()
     try:
-        with pytest.raises(SerialHandError, match="protocol version 2, this host speaks 1"):
+        with pytest.raises(
+            SerialHandError,
+            match=f"protocol version {PROTOCOL_VERSION + 1}, this host speaks {PROTOCOL_VERSION}",
+        ):
             hands(name, timeout_s=0.5).open()
     finally:
         stop.set()
@@ -183,7 +192,7 @@ def test_handshake(running: tuple[Emulator, SerialHand], wait_until: Callable[..
     assert emulator.enabled  # open() leaves the driver enabled
     stats = hand.stats()
     assert stats["firmware"] == "0.1.0"
-    assert stats["protocol_version"] == 1
+    assert stats["protocol_version"] == PROTOCOL_VERSION == 2
     assert stats["counts_per_rad"] == pytest.approx(COUNTS_PER_RAD)
     assert stats["torque_limit_nmm"] == 600.0
     assert wait_until(lambda: math.isfinite(hand.stats()["rtt_ms"]))  # type: ignore[arg-type]

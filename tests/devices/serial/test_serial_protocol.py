@@ -14,6 +14,7 @@ from controller.devices.serial.protocol import (
     MAX_FRAME_SIZE,
     MAX_PAYLOAD,
     MESSAGE_TYPES,
+    PROTOCOL_VERSION,
     SYNC,
     Ack,
     Config,
@@ -54,14 +55,14 @@ FUZZ = settings(
 
 # One example of every message type, with extreme field values where the type allows.
 MESSAGES = [
-    Hello(1),
+    Hello(),
     Torque(-(2**31), 0),
     Torque(2**31 - 1, 255),
     Enable(0),
     Enable(1),
     Config(1000, 100, 600_000),
     Heartbeat(0xFFFFFFFF),
-    HelloReply(1, 0, 1, 0, 65536, 1000, 100, 600_000, 4),
+    HelloReply(PROTOCOL_VERSION, 0, 1, 0, 65536, 1000, 100, 600_000, 4),
     Encoder(0xFFFFFFFF, -123456, -125_500, 0x07, 0x1F, 255),
     Ack(MsgType.CONFIG, 200, 1),
     Pong(7, 1_000_500),
@@ -70,7 +71,7 @@ MESSAGES = [
     CtrlCommit(5, 0xBEEF),
     ModeMsg(Mode.ONBOARD),
     Setpoint(-150.0),
-    State(0xFFFFFFFF, -123456, -125_500, 0x39, 0x00, 3, -149.5, -150.0, 2, OnboardPhase.RAMP),
+    State(0xFFFFFFFF, -123456, -125_500, 0x39, 0x00, 3, -149_500, -150_000, 2, OnboardPhase.RAMP),
 ]
 
 
@@ -157,7 +158,7 @@ def test_decode_refuses_wrong_length_and_unknown_type() -> None:
 
 
 def test_hello_reply_counts_per_rad() -> None:
-    reply = HelloReply(1, 0, 1, 0, 65536, 1000, 100, 600_000, 4)
+    reply = HelloReply(PROTOCOL_VERSION, 0, 1, 0, 65536, 1000, 100, 600_000, 4)
     assert reply.counts_per_rad == pytest.approx(65536 / (2 * math.pi))
 
 
@@ -180,7 +181,7 @@ def test_partial_frames_byte_by_byte() -> None:
 
 
 def test_garbage_is_dropped_and_counted() -> None:
-    frame = Hello(1).encode(3)
+    frame = Hello().encode(3)
     parser = FrameParser()
     frames = parser.feed(b"\x00\x01\x02" + frame + b"\xff\xfe" + frame)
     assert len(frames) == 2
@@ -222,7 +223,7 @@ def test_frame_inside_a_corrupt_candidate_is_found() -> None:
 
 
 def test_trailing_first_sync_byte_is_kept() -> None:
-    frame = Hello(1).encode(0)
+    frame = Hello().encode(0)
     parser = FrameParser()
     assert parser.feed(b"\x11\x22" + frame[:1]) == []
     assert parser.buffered == 1
