@@ -22,6 +22,7 @@ void hand_init(hand_state *h, uint32_t counts_per_rev, uint16_t tick_rate_hz, in
     h->feedback_levels = feedback_levels ? feedback_levels : 1;
     h->rate_hz = tick_rate_hz;
     h->watchdog_ms = 100;
+    h->watchdog_us = 100000UL;
     h->limit_mnmm = hw_limit_mnmm;
     h->decimation = 1;
     h->status_latch = 0;
@@ -96,6 +97,7 @@ size_t hand_on_frame(hand_state *h, const proto_frame *f, uint32_t now_us, uint8
             h->decimation = dec < 1u ? 1u : dec;
             h->rate_hz = rate;
             h->watchdog_ms = wd;
+            h->watchdog_us = (uint32_t)wd * 1000u;
             h->limit_mnmm = limit;
         }
         return proto_encode_ack(next_seq(h), PROTO_CONFIG, f->seq,
@@ -149,7 +151,7 @@ static int32_t clamp_limit(int32_t command, int32_t limit) {
 size_t hand_tick(hand_state *h, uint32_t now_us, int32_t counts, uint8_t faults,
                  int32_t *applied_mnmm, uint8_t *level, uint8_t *out) {
     /* Unsigned subtraction: correct across the 71-minute wrap of the microsecond clock. */
-    bool silent = (uint32_t)(now_us - h->last_torque_us) > (uint32_t)h->watchdog_ms * 1000u;
+    bool silent = (uint32_t)(now_us - h->last_torque_us) > h->watchdog_us;
     bool onboard = h->mode == PROTO_MODE_ONBOARD;
     if (h->enabled && silent) {
         if (onboard) {
@@ -192,8 +194,9 @@ size_t hand_tick(hand_state *h, uint32_t now_us, int32_t counts, uint8_t faults,
     if (++h->tick_count < h->decimation) return 0;
     h->tick_count = 0;
     if (onboard) {
-        return proto_encode_state(next_seq(h), now_us, counts, applied, status, faults, h->cmd_seq,
-                                  h->ob.xi_mnmm, h->ob.alpha_mnmm, *level, h->ob.phase, out);
+        proto_state st = {now_us,   counts,         applied,          status, faults, h->cmd_seq,
+                          h->ob.xi_mnmm, h->ob.alpha_mnmm, *level, h->ob.phase};
+        return proto_encode_state(next_seq(h), &st, out);
     }
     return proto_encode_encoder(next_seq(h), now_us, counts, applied, status, faults, h->cmd_seq, out);
 }

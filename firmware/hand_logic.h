@@ -23,6 +23,7 @@ typedef struct {
     /* configured by CONFIG */
     uint16_t rate_hz;
     uint16_t watchdog_ms;
+    uint32_t watchdog_us; /* watchdog_ms * 1000 (no multiply a tick) */
     int32_t limit_mnmm;
     uint16_t decimation;
     /* session */

@@ -221,47 +221,103 @@ static inline __attribute__((always_inline)) int32_t sat_add(int32_t a, int32_t 
     return r;
 }
 
+/* round(a q / 2^16) (halves up) for q > 0 when the result fits in int32: the partial products
+ * summed mod 2^32 (the true value fits, so the wrap-arounds cancel). The same as
+ * ((int64_t)a * q + 2^15) >> 16, without the 64-bit multiply and shift (~270 cycles). With a
+ * = ah 2^16 + al and q = qh 2^16 + ql (ah read unsigned, then q 2^16 taken off for a < 0):
+ *   ah qh 2^16 + ah ql + al qh + floor((al ql + 2^15) / 2^16). */
 #if defined(__AVR_HAVE_MUL__)
-/* unsigned 16 x signed 16 -> 32 on the AVR's hardware multiplier (after Atmel AVR201's
- * muls16x16_32): avr-gcc calls the 32 x 32 __mulsi3 for it instead. */
-static inline __attribute__((always_inline)) int32_t mul_us(uint16_t a, int16_t b) {
+/* On the AVR's multiplier: 15 8 x 8 products, ~75 cycles (avr-gcc's C for the same sum
+ * called __umulhisi3 and spilled its temporaries: ~260). */
+static inline __attribute__((always_inline)) int32_t mul_q16(int32_t a, int32_t q) {
     int32_t r;
-    uint8_t zero;
-    __asm__("clr   %[z]\n\t"
-            "mulsu %B[b], %B[a]\n\t"
-            "movw  %C[r], r0\n\t"
-            "mul   %A[a], %A[b]\n\t"
-            "movw  %A[r], r0\n\t"
-            "mul   %B[a], %A[b]\n\t"
-            "add   %B[r], r0\n\t"
-            "adc   %C[r], r1\n\t"
-            "adc   %D[r], %[z]\n\t"
-            "mulsu %B[b], %A[a]\n\t"
-            "sbc   %D[r], %[z]\n\t"
-            "add   %B[r], r0\n\t"
-            "adc   %C[r], r1\n\t"
-            "adc   %D[r], %[z]\n\t"
-            "clr   __zero_reg__"
-            : [r] "=&r"(r), [z] "=&r"(zero)
-            : [a] "a"(a), [b] "a"(b));
+    uint8_t z, t;
+    __asm__("clr  %[z]\n\t"
+            "clr  %C[r]\n\t"
+            "clr  %D[r]\n\t"
+            /* al ql: byte 1 in t, bytes 2, 3 in r.A, r.B (byte 0 never carries) */
+            "mul  %A[a], %A[q]\n\t"
+            "mov  %[t], r1\n\t"
+            "mul  %B[a], %B[q]\n\t"
+            "movw %A[r], r0\n\t"
+            "mul  %A[a], %B[q]\n\t"
+            "add  %[t], r0\n\t"
+            "adc  %A[r], r1\n\t"
+            "adc  %B[r], %[z]\n\t"
+            "mul  %B[a], %A[q]\n\t"
+            "add  %[t], r0\n\t"
+            "adc  %A[r], r1\n\t"
+            "adc  %B[r], %[z]\n\t"
+            /* + 2^15: the carry out of byte 1 is t's bit 7 after the sum */
+            "lsl  %[t]\n\t"
+            "adc  %A[r], %[z]\n\t"
+            "adc  %B[r], %[z]\n\t"
+            "adc  %C[r], %[z]\n\t"
+            /* + ah ql */
+            "mul  %C[a], %A[q]\n\t"
+            "add  %A[r], r0\n\t"
+            "adc  %B[r], r1\n\t"
+            "adc  %C[r], %[z]\n\t"
+            "adc  %D[r], %[z]\n\t"
+            "mul  %C[a], %B[q]\n\t"
+            "add  %B[r], r0\n\t"
+            "adc  %C[r], r1\n\t"
+            "adc  %D[r], %[z]\n\t"
+            "mul  %D[a], %A[q]\n\t"
+            "add  %B[r], r0\n\t"
+            "adc  %C[r], r1\n\t"
+            "adc  %D[r], %[z]\n\t"
+            "mul  %D[a], %B[q]\n\t"
+            "add  %C[r], r0\n\t"
+            "adc  %D[r], r1\n\t"
+            /* + al qh */
+            "mul  %A[a], %C[q]\n\t"
+            "add  %A[r], r0\n\t"
+            "adc  %B[r], r1\n\t"
+            "adc  %C[r], %[z]\n\t"
+            "adc  %D[r], %[z]\n\t"
+            "mul  %A[a], %D[q]\n\t"
+            "add  %B[r], r0\n\t"
+            "adc  %C[r], r1\n\t"
+            "adc  %D[r], %[z]\n\t"
+            "mul  %B[a], %C[q]\n\t"
+            "add  %B[r], r0\n\t"
+            "adc  %C[r], r1\n\t"
+            "adc  %D[r], %[z]\n\t"
+            "mul  %B[a], %D[q]\n\t"
+            "add  %C[r], r0\n\t"
+            "adc  %D[r], r1\n\t"
+            /* + ah qh 2^16, mod 2^32 */
+            "mul  %C[a], %C[q]\n\t"
+            "add  %C[r], r0\n\t"
+            "adc  %D[r], r1\n\t"
+            "mul  %C[a], %D[q]\n\t"
+            "add  %D[r], r0\n\t"
+            "mul  %D[a], %C[q]\n\t"
+            "add  %D[r], r0\n\t"
+            /* a < 0: ah was read as ah + 2^16, take q 2^16 off */
+            "sbrs %D[a], 7\n\t"
+            "rjmp 1f\n\t"
+            "sub  %C[r], %A[q]\n\t"
+            "sbc  %D[r], %B[q]\n"
+            "1:\n\t"
+            "clr  __zero_reg__"
+            : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
+            : [a] "r"(a), [q] "r"(q));
     return r;
 }
 #else
-static inline int32_t mul_us(uint16_t a, int16_t b) { return (int32_t)a * b; }
-#endif
-
-/* round(a q / 2^16) (halves up) for q > 0 when the result fits in int32: the four 16 x 16
- * products, summed mod 2^32 (the true value fits, so the wrap-arounds cancel). The same as
- * ((int64_t)a * q + 2^15) >> 16, without the 64-bit multiply and shift (~270 cycles). */
 static int32_t mul_q16(int32_t a, int32_t q) {
-    int16_t ah = (int16_t)(a >> 16), qh = (int16_t)(q >> 16);
+    uint16_t ah = (uint16_t)((uint32_t)a >> 16), qh = (uint16_t)((uint32_t)q >> 16);
     uint16_t al = (uint16_t)a, ql = (uint16_t)q;
-    uint32_t r = (uint32_t)(uint16_t)((uint32_t)(uint16_t)ah * (uint16_t)qh) << 16;
-    r += (uint32_t)mul_us(ql, ah);
-    r += (uint32_t)mul_us(al, qh);
+    uint32_t r = (uint32_t)(uint16_t)((uint32_t)ah * qh) << 16;
+    r += (uint32_t)ah * ql;
+    r += (uint32_t)al * qh;
     r += ((uint32_t)al * ql + 0x8000UL) >> 16;
+    if (a < 0) r -= (uint32_t)q << 16;
     return (int32_t)r;
 }
+#endif
 
 /* Rows of a design, Horner-fashion over each row's terms by falling exponent e_1 >= e_2 >= ..:
  *   acc = 0; for each term k: acc = floor(acc / 2^(e_(k-1) - e_k)) + floor(v_j m_k / 2^16)
@@ -287,6 +343,7 @@ typedef struct {
     int32_t *out; /* ONBOARD_NZ_MAX + 3 results */
     uint8_t nz;
     int32_t u_limit;
+    uint8_t clamped; /* out: a state was clamped at +-ONBOARD_Z_MAX */
 } step_job;
 
 /* The AVR's arithmetic in assembly (avr-gcc's ABI: the job in r24:r25; r2-r17, r28, r29
@@ -339,6 +396,7 @@ __asm__(
     "  ret\n"
     "onboard_step_avr:\n"
     "  rcall .Lpush\n"
+    "  push r24\n  push r25\n" /* the job, for .clamped */
     "  movw r26, r24\n"
     "  ld r30, X+\n  ld r31, X+\n" /* Z = op: the output rows', then the state rows' terms */
     "  ld r28, X+\n  ld r29, X+\n" /* Y = rows */
@@ -392,7 +450,8 @@ __asm__(
     /* the state rows, into out[3 ..] (r12:r13 is there) */
     "  mov r11, r7\n"
     "  rcall .Lrow\n"
-    /* z_i = clamp(z_i + dz_i, +-2^29) */
+    /* z_i = clamp(z_i + dz_i, +-2^29); r17 = 1 if any was clamped */
+    "  clr r17\n"
     "  movw r26, r14\n"
     "  movw r30, r12\n  mov r0, r7\n  lsl r0\n  lsl r0\n  sub r30, r0\n  sbc r31, r8\n"
     "5:\n"
@@ -404,15 +463,19 @@ __asm__(
     "  ldi r22, 0\n  ldi r23, 0\n  ldi r24, 0\n  ldi r25, 0x20\n  ldi r16, 0\n"
     "  sub r22, r2\n  sbc r23, r3\n  sbc r24, r4\n  sbc r25, r5\n  sbc r16, r6\n"
     "  brpl 6f\n"
-    "  mov r2, r8\n  mov r3, r8\n  mov r4, r8\n  ldi r16, 0x20\n  mov r5, r16\n  rjmp 7f\n"
+    "  mov r2, r8\n  mov r3, r8\n  mov r4, r8\n  ldi r16, 0x20\n  mov r5, r16\n"
+    "  ldi r17, 1\n  rjmp 7f\n"
     "6:\n"
     "  ldi r22, 0\n  ldi r23, 0\n  ldi r24, 0\n  ldi r25, 0x20\n  ldi r16, 0\n"
     "  add r22, r2\n  adc r23, r3\n  adc r24, r4\n  adc r25, r5\n  adc r16, r6\n"
     "  brpl 7f\n"
     "  mov r2, r8\n  mov r3, r8\n  mov r4, r8\n  ldi r16, 0xE0\n  mov r5, r16\n"
+    "  ldi r17, 1\n"
     "7:\n"
     "  st X+, r2\n  st X+, r3\n  st X+, r4\n  st X+, r5\n"
     "  dec r7\n  brne 5b\n"
+    "  pop r27\n  pop r26\n"
+    "  adiw r26, 13\n  st X, r17\n" /* job->clamped */
     "  rcall .Lpop\n"
     "  ret\n"
     /* .Lrow: r11 (>= 1) rows from Z (terms) and Y (rows), operands at vbase, results to out
@@ -539,9 +602,13 @@ static int32_t row(const onboard_design *d, uint8_t r, const int32_t *v) {
     return out;
 }
 
-int32_t onboard_imc_step(const onboard_design *d, int32_t *z, int32_t y, int32_t alpha,
-                         int32_t u_limit, int32_t *xi) {
+/* (inlined into the tick's onboard_step; onboard_imc_step below is its callable face) */
+static inline __attribute__((always_inline)) int32_t imc_step(const onboard_design *d, int32_t *z,
+                                                             int32_t y, int32_t alpha,
+                                                             int32_t u_limit, int32_t *xi,
+                                                             uint8_t *clamped) {
     uint8_t nz = d->nz;
+    *clamped = 0;
     if (nz == 0) {
         *xi = 0;
         return 0;
@@ -552,9 +619,10 @@ int32_t onboard_imc_step(const onboard_design *d, int32_t *z, int32_t y, int32_t
     z[nz + 2] = 0; /* v_cmd has no feed-through from v_a (its column is zero) */
     int32_t out[ONBOARD_NZ_MAX + 3u];
 #if defined(__AVR_HAVE_MUL__)
-    step_job job = {d->op, d->row, z, out, nz, u_limit};
+    step_job job = {d->op, d->row, z, out, nz, u_limit, 0};
     onboard_step_avr(&job); /* the same arithmetic as below, in one pass */
     *xi = out[0];
+    *clamped = job.clamped;
     return out[1];
 #else
     rows(d, 0, R_XI, 3, z, out); /* xi_hat, v_cmd, F x */
@@ -564,9 +632,18 @@ int32_t onboard_imc_step(const onboard_design *d, int32_t *z, int32_t y, int32_t
     *xi = out[0];
     z[nz + 2] = sat_add(u, fx == INT32_MIN ? INT32_MAX : -fx); /* the v the actuator gets */
     rows(d, d->dz_at, R_DZ, nz, z, out);
-    for (uint8_t i = 0; i < nz; i++) z[i] = clamp32(sat_add(z[i], out[i]), ONBOARD_Z_MAX);
+    for (uint8_t i = 0; i < nz; i++) {
+        int32_t v = sat_add(z[i], out[i]);
+        if (v > ONBOARD_Z_MAX || v < -ONBOARD_Z_MAX) *clamped = 1;
+        z[i] = clamp32(v, ONBOARD_Z_MAX);
+    }
     return u;
 #endif
+}
+
+int32_t onboard_imc_step(const onboard_design *d, int32_t *z, int32_t y, int32_t alpha,
+                         int32_t u_limit, int32_t *xi, uint8_t *clamped) {
+    return imc_step(d, z, y, alpha, u_limit, xi, clamped);
 }
 
 __attribute__((noinline)) void onboard_bumpless(const onboard_design *d, int32_t *z, int32_t y,
@@ -586,24 +663,45 @@ __attribute__((noinline)) void onboard_bumpless(const onboard_design *d, int32_t
 }
 
 /* |xi_hat| thresholds (mN.mm) that move the step up from k and down from k:
- * ((k +- 1/2) / n +- h) full_scale. */
-/* Rare (a step changed): out of line, so onboard_feedback's common path stays small. */
-static __attribute__((noinline)) void feedback_thresholds(onboard_design *d, uint8_t k) {
-    int32_t h = d->fb_half_step_q8;
-    d->fb_up = (int32_t)(((int32_t)(2u * k + 1u) * h) >> 8) + d->fb_hyst;
-    d->fb_down = (int32_t)(((int32_t)(2 * (int16_t)k - 1) * h) >> 8) - d->fb_hyst;
+ * ((k +- 1/2) / n +- h) full_scale, from the Q8 numerator of the upper one, (2 k + 1)
+ * half_step (the lower one's is 2 half_step less). */
+static void feedback_cache(onboard_design *d, uint8_t k, int32_t up_q8) {
+    d->fb_up_q8 = up_q8;
+    d->fb_up = (up_q8 >> 8) + d->fb_hyst;
+    d->fb_down = ((up_q8 - 2 * d->fb_half_step_q8) >> 8) - d->fb_hyst;
     d->fb_k = k;
+}
+
+/* Rare (a new design, a restart): out of line, so onboard_feedback's common path stays small. */
+static __attribute__((noinline)) void feedback_thresholds(onboard_design *d, uint8_t k) {
+    feedback_cache(d, k, (int32_t)(2u * k + 1u) * d->fb_half_step_q8);
+}
+
+/* The step moves (out of line: at most a few ticks in a grasp): the numerator by 2 half_step
+ * a step, no multiply; the comparisons as a - hyst > up_q8 >> 8 and a + hyst < down_q8 >> 8. */
+static __attribute__((noinline)) uint8_t feedback_move(onboard_design *d, uint8_t k, int32_t a) {
+    int32_t s = 2 * d->fb_half_step_q8;
+    int32_t up = d->fb_up_q8;
+    int32_t hyst = d->fb_hyst;
+    uint8_t n = d->n_steps;
+    while (k < n && a - hyst > (up >> 8)) {
+        up += s;
+        k++;
+    }
+    while (k > 0 && a + hyst < ((up - s) >> 8)) {
+        up -= s;
+        k--;
+    }
+    feedback_cache(d, k, up);
+    return k;
 }
 
 uint8_t onboard_feedback(onboard_design *d, uint8_t step, int32_t xi_mnmm, uint8_t max_step) {
     int32_t a = xi_mnmm < 0 ? -xi_mnmm : xi_mnmm;
     if (a > d->fb_full_scale || a < 0) a = d->fb_full_scale;
-    uint8_t n = d->n_steps;
-    uint8_t k = step;
-    if (d->fb_k != k) feedback_thresholds(d, k);
-    while (k < n && a > d->fb_up) feedback_thresholds(d, ++k);
-    while (k > 0 && a < d->fb_down) feedback_thresholds(d, --k);
-    return k > max_step ? max_step : k;
+    if (d->fb_k != step) feedback_thresholds(d, step);
+    if (a > d->fb_up || a < d->fb_down) step = feedback_move(d, step, a);
+    return step > max_step ? max_step : step;
 }
 
 /* The set point this step after the link-loss hold and ramp. */
@@ -642,12 +740,14 @@ static __attribute__((noinline)) int32_t y_float(onboard_state *s, int32_t count
     return s->saturated ? (yf > 0.0f ? ONBOARD_V_MAX : -ONBOARD_V_MAX) : lroundf(yf);
 }
 
-/* The tick's parts, each out of line: avr-gcc keeps a small function's 32-bit values in
- * registers, where one function holding them all spilled most of them to the stack (the
- * step's C took ~880 cycles a tick, now ~400). */
+/* The tick's parts. The rare ones (the float y, the restart) are out of line, so the common
+ * path's 32-bit values stay in registers (avr-gcc spilled them to the stack when one function
+ * held them all). */
 
-/* Due when the clock reaches the next step (half a tick early counts: ticks jitter). */
+/* Due when the clock reaches the next step (half a tick early counts: ticks jitter). A step
+ * every tick is always due (the main loop calls once a tick): the clock paces longer periods. */
 static inline __attribute__((always_inline)) bool step_due(onboard_state *s, uint32_t now_us) {
+    if (s->live.ticks_per_step == 1u) return true;
     uint32_t half = s->tick_us / 2u;
     if (s->stepped && (int32_t)(now_us + half - s->next_step_us) < 0) return false;
     uint32_t period_us = s->live.period_us;
@@ -690,10 +790,9 @@ int32_t onboard_step(onboard_state *s, uint32_t now_us, int32_t counts, int32_t 
     int32_t y = y_of(s, counts);
     int32_t alpha = onboard_alpha(s);
     if (s->restart_pending) restart(s, counts, y, alpha);
-    int32_t u = onboard_imc_step(&s->live, s->z, y, alpha, u_limit_mnmm, &s->xi_mnmm);
-    for (uint8_t i = 0; i < s->live.nz; i++) {
-        if (s->z[i] == ONBOARD_Z_MAX || s->z[i] == -ONBOARD_Z_MAX) s->saturated = 1;
-    }
+    uint8_t clamped;
+    int32_t u = imc_step(&s->live, s->z, y, alpha, u_limit_mnmm, &s->xi_mnmm, &clamped);
+    s->saturated |= clamped;
     s->u_mnmm = u;
     s->alpha_mnmm = alpha;
     s->fb_step = onboard_feedback(&s->live, s->fb_step, s->xi_mnmm,

@@ -100,9 +100,11 @@ typedef struct {
     uint8_t n_steps;
     uint8_t ticks_per_step;
     uint32_t period_us; /* tick_us * ticks_per_step */
-    /* feedback thresholds (|xi_hat|, mN.mm) around the step fb_k, cached */
+    /* feedback thresholds (|xi_hat|, mN.mm) around the step fb_k, cached, and the upper one's
+     * Q8 numerator (2 fb_k + 1) fb_half_step_q8 (a step moves it by 2 fb_half_step_q8) */
     uint8_t fb_k;
     int32_t fb_up, fb_down;
+    int32_t fb_up_q8;
 } onboard_design;
 
 typedef struct {
@@ -158,11 +160,12 @@ int32_t onboard_step(onboard_state *s, uint32_t now_us, int32_t counts, int32_t 
                      uint8_t feedback_levels);
 
 /* The pure controller step on a design (exposed for the host-side tests and the bench):
- * y in the design's y units, alpha in mN.mm; returns u (mN.mm), writes *xi (mN.mm); updates z
- * (room for nz + 3 words: the step writes its operands y, alpha, v_a after the states).
+ * y in the design's y units, alpha in mN.mm, u_limit >= 0; returns u (mN.mm), writes *xi
+ * (mN.mm) and *clamped (1: a state was clamped at +-ONBOARD_Z_MAX); updates z (room for
+ * nz + 3 words: the step writes its operands y, alpha, v_a after the states).
  */
 int32_t onboard_imc_step(const onboard_design *d, int32_t *z, int32_t y, int32_t alpha,
-                         int32_t u_limit, int32_t *xi);
+                         int32_t u_limit, int32_t *xi, uint8_t *clamped);
 
 /* z from the design's bumpless map for (y, xi_hat, u, alpha) (design units, mN.mm). */
 void onboard_bumpless(const onboard_design *d, int32_t *z, int32_t y, int32_t xi, int32_t u,

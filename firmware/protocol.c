@@ -5,7 +5,8 @@
 
 #ifdef __AVR__
 #include <avr/pgmspace.h>
-#define CRC_TABLE_ATTR PROGMEM
+/* 512-byte aligned in flash: an entry's address is the table's high byte and 2 i (below) */
+#define CRC_TABLE_ATTR PROGMEM __attribute__((aligned(512)))
 #define CRC_TABLE_READ(i) pgm_read_word(&crc_table[(i)])
 #else
 #define CRC_TABLE_ATTR
@@ -41,19 +42,17 @@ static const uint16_t crc_table[256] CRC_TABLE_ATTR = {
 
 uint16_t proto_crc16(const uint8_t *data, size_t n, uint16_t crc) {
 #ifdef __AVR__
-    /* The same table walk in assembly (a STATE frame's CRC every tick): 15 cycles a byte
-     * where avr-gcc's loop took ~24. crc hi ^ byte indexes the table (2 bytes an entry, in
-     * flash); the new crc is (crc lo ^ entry hi, entry lo). */
+    /* The same table walk in assembly (a STATE frame's CRC every tick): 19 cycles a byte
+     * where avr-gcc's loop took ~24. crc hi ^ byte indexes the table; with the table on a
+     * 512-byte boundary the entry's address is (hi8(table) + bit 7 of the index, 2 index)
+     * (a shift and a carry, no 16-bit add); the new crc is (crc lo ^ entry hi, entry lo). */
     if (!n) return crc;
-    const uint16_t *table = crc_table;
     __asm__ __volatile__(
         "1:\n\t"
-        "ld   __tmp_reg__, %a[d]+\n\t"
-        "eor  __tmp_reg__, %B[c]\n\t"
-        "movw r30, %[t]\n\t"
-        "add  r30, __tmp_reg__\n\t"
-        "adc  r31, __zero_reg__\n\t"
-        "add  r30, __tmp_reg__\n\t"
+        "ld   r30, %a[d]+\n\t"
+        "eor  r30, %B[c]\n\t"
+        "lsl  r30\n\t"
+        "ldi  r31, hi8(crc_table)\n\t"
         "adc  r31, __zero_reg__\n\t"
         "lpm  __tmp_reg__, Z+\n\t"
         "lpm  r30, Z\n\t"
@@ -63,7 +62,7 @@ uint16_t proto_crc16(const uint8_t *data, size_t n, uint16_t crc) {
         "sbiw %[n], 1\n\t"
         "brne 1b\n\t"
         : [c] "+r"(crc), [d] "+e"(data), [n] "+w"(n)
-        : [t] "r"(table)
+        : "m"(crc_table)
         : "r30", "r31");
     return crc;
 #else
@@ -204,27 +203,36 @@ size_t proto_encode_encoder(uint8_t seq, uint32_t timestamp_us, int32_t counts,
     return proto_encode(PROTO_ENCODER, seq, pl, sizeof pl, out);
 }
 
-size_t proto_encode_state(uint8_t seq, uint32_t timestamp_us, int32_t counts, int32_t torque_mnmm,
-                          uint8_t status, uint8_t faults, uint8_t cmd_seq, int32_t xi_hat_mnmm,
-                          int32_t alpha_mnmm, uint8_t level, uint8_t phase, uint8_t *out) {
-    /* the payload written in place (no copy): STATE goes out every tick in onboard mode */
+/* The bytes of v, little-endian (inlined: STATE writes five a tick). */
+static inline __attribute__((always_inline)) void put32(uint8_t *p, uint32_t v) {
+    p[0] = (uint8_t)v;
+    p[1] = (uint8_t)(v >> 8);
+    p[2] = (uint8_t)(v >> 16);
+    p[3] = (uint8_t)(v >> 24);
+}
+
+size_t proto_encode_state(uint8_t seq, const proto_state *st, uint8_t *out) {
+    /* the payload written in place (no copy): STATE goes out every tick in onboard mode. The
+     * CRC's first two bytes (LEN, TYPE) never change: their CRC is computed once. */
+    static uint16_t crc_len_type;
     uint8_t *pl = out + 5;
     out[0] = PROTO_SYNC0;
     out[1] = PROTO_SYNC1;
     out[2] = 25u;
     out[3] = PROTO_STATE;
     out[4] = seq;
-    proto_put_u32(pl, timestamp_us);
-    proto_put_u32(pl + 4, (uint32_t)counts);
-    proto_put_u32(pl + 8, (uint32_t)torque_mnmm);
-    pl[12] = status;
-    pl[13] = faults;
-    pl[14] = cmd_seq;
-    proto_put_u32(pl + 15, (uint32_t)xi_hat_mnmm);
-    proto_put_u32(pl + 19, (uint32_t)alpha_mnmm);
-    pl[23] = level;
-    pl[24] = phase;
-    proto_put_u16(out + 30, proto_crc16(out + 2, 28u, 0xFFFFu));
+    if (!crc_len_type) crc_len_type = proto_crc16(out + 2, 2u, 0xFFFFu); /* (never 0) */
+    put32(pl, st->timestamp_us);
+    put32(pl + 4, (uint32_t)st->counts);
+    put32(pl + 8, (uint32_t)st->torque_mnmm);
+    pl[12] = st->status;
+    pl[13] = st->faults;
+    pl[14] = st->cmd_seq;
+    put32(pl + 15, (uint32_t)st->xi_hat_mnmm);
+    put32(pl + 19, (uint32_t)st->alpha_mnmm);
+    pl[23] = st->level;
+    pl[24] = st->phase;
+    proto_put_u16(out + 30, proto_crc16(out + 4, 26u, crc_len_type));
     return 32u;
 }
 

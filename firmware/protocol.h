@@ -117,9 +117,17 @@ size_t proto_encode_encoder(uint8_t seq, uint32_t timestamp_us, int32_t counts,
                             uint8_t *out);
 size_t proto_encode_ack(uint8_t seq, uint8_t acked_type, uint8_t acked_seq, uint8_t result,
                         uint8_t *out);
-size_t proto_encode_state(uint8_t seq, uint32_t timestamp_us, int32_t counts, int32_t torque_mnmm,
-                          uint8_t status, uint8_t faults, uint8_t cmd_seq, int32_t xi_hat_mnmm,
-                          int32_t alpha_mnmm, uint8_t level, uint8_t phase, uint8_t *out);
+/* STATE's fields (docs/serial-protocol.md), passed by pointer: as twelve arguments most went
+ * on the stack and the encoder saved every register (~250 cycles a tick). */
+typedef struct {
+    uint32_t timestamp_us;
+    int32_t counts;
+    int32_t torque_mnmm;
+    uint8_t status, faults, cmd_seq;
+    int32_t xi_hat_mnmm, alpha_mnmm;
+    uint8_t level, phase;
+} proto_state;
+size_t proto_encode_state(uint8_t seq, const proto_state *st, uint8_t *out);
 size_t proto_encode_pong(uint8_t seq, uint32_t nonce, uint32_t timestamp_us, uint8_t *out);
 
 #endif

@@ -40,9 +40,11 @@ BENCH_TICKS = 600
 """Calls timed per bench run (``BENCH_TICKS`` in bench_avr.c)."""
 
 PART_TICK, PART_STEP, PART_FEEDBACK, PART_EDGE, PART_HOST_TICK, PART_STEP_OUT = 0, 1, 2, 3, 4, 5
+PART_TICK_OUT = 6
 """``BENCH_PART`` of bench_avr.c: the onboard ``hand_tick``, the controller step alone, the
 feedback step, one encoder edge (the firmware's own INT0), the host-mode ``hand_tick``, the
-controller step's results on pseudo-random inputs (:meth:`Bench.step_results`)."""
+controller step's results on pseudo-random inputs (:meth:`Bench.step_results`); 6 the whole
+onboard step's from pseudo-random encoder counts (:meth:`Bench.tick_results`)."""
 
 
 def fastest_closing_rad_s() -> float:
@@ -145,6 +147,26 @@ class Bench:
         nz = onboard_realisation(ctrl).n_states
         raw = self._output(PART_STEP_OUT, period_s, 4 * (2 + nz))
         return nz, np.frombuffer(raw, dtype="<i4").reshape(BENCH_TICKS, 2 + nz).copy()
+
+    def tick_results(self) -> tuple[int, NDArray[np.int32]]:
+        """The AVR's ``onboard_step`` on :func:`tick_counts` (1 kHz controller): ``(nz,
+        rows)``, a row per call: ``u, xi_hat, z_0 .. z_nz-1`` after it."""
+        from controller.core.imc import discretise_force_controller
+        from controller.design.imc import hand_design
+        from controller.devices.serial.onboard import onboard_realisation
+
+        nz = onboard_realisation(discretise_force_controller(hand_design(), 0.001)).n_states
+        raw = self._output(PART_TICK_OUT, 0.001, 4 * (2 + nz))
+        return nz, np.frombuffer(raw, dtype="<i4").reshape(BENCH_TICKS, 2 + nz).copy()
+
+
+def tick_counts() -> list[int]:
+    """bench_avr.c's encoder counts for :meth:`Bench.tick_results`, per call."""
+    x, out = 54321, []
+    for _ in range(BENCH_TICKS):
+        x = (x * 1103515245 + 12345) % 2**32
+        out.append((x >> 15) - 65536)
+    return out
 
 
 def step_inputs(nz: int) -> list[tuple[int, int, list[int] | None]]:

@@ -18,7 +18,9 @@
  * edge through the firmware's own INT0 handler (link with main_avr.c -Dmain=firmware_main),
  * 4 the whole hand_tick in host mode, 5 the controller step on pseudo-random operands and
  * states (saturating ones too), its results out instead of its cycles: u, xi_hat, z (int32
- * little-endian each), for the host to check bit for bit (firmware/sim/cycles.py) */
+ * little-endian each), for the host to check bit for bit (firmware/sim/cycles.py), 6 the
+ * whole onboard_step from pseudo-random encoder counts (y by the AVR's own conversion, the
+ * saturation beyond its bound too), its results out the same way */
 #define BENCH_PART 0
 #endif
 #ifndef BENCH_TICKS
@@ -150,7 +152,8 @@ int main(void) {
                 }
             }
             int32_t xi;
-            int32_t u = onboard_imc_step(&hand.ob.live, z, y, alpha, 600000L, &xi);
+            uint8_t clamped;
+            int32_t u = onboard_imc_step(&hand.ob.live, z, y, alpha, 600000L, &xi, &clamped);
             uint8_t b[4];
             proto_put_u32(b, (uint32_t)u);
             for (uint8_t i = 0; i < 4; i++) put(b[i]);
@@ -162,11 +165,33 @@ int main(void) {
             }
         }
         continue;
-#elif BENCH_PART == 1
-        int32_t xi;
+#elif BENCH_PART == 6
         (void)applied;
         (void)level;
-        (void)onboard_imc_step(&hand.ob.live, hand.ob.z, counts * 25736L, -150000L, 600000L, &xi);
+        (void)t0;
+        {
+            static uint32_t x = 54321u;
+            x = x * 1103515245u + 12345u;
+            int32_t c = (int32_t)(x >> 15) - 65536L; /* +-65536 counts: beyond y's bound too */
+            int32_t u = onboard_step(&hand.ob, 1000UL * (k + 1u), c, 600000L, 4);
+            uint8_t b[4];
+            proto_put_u32(b, (uint32_t)u);
+            for (uint8_t i = 0; i < 4; i++) put(b[i]);
+            proto_put_u32(b, (uint32_t)hand.ob.xi_mnmm);
+            for (uint8_t i = 0; i < 4; i++) put(b[i]);
+            for (uint8_t j = 0; j < hand.ob.live.nz; j++) {
+                proto_put_u32(b, (uint32_t)hand.ob.z[j]);
+                for (uint8_t i = 0; i < 4; i++) put(b[i]);
+            }
+        }
+        continue;
+#elif BENCH_PART == 1
+        int32_t xi;
+        uint8_t clamped;
+        (void)applied;
+        (void)level;
+        (void)onboard_imc_step(&hand.ob.live, hand.ob.z, counts * 25736L, -150000L, 600000L, &xi,
+                               &clamped);
 #elif BENCH_PART == 2
         (void)applied;
         (void)level;

@@ -32,6 +32,7 @@ from firmware.sim.cycles import (
     encoder_isr_cycles_per_ms,
     fastest_edges_per_ms,
     step_inputs,
+    tick_counts,
 )
 
 
@@ -57,6 +58,33 @@ def test_the_avr_step_is_the_hosts_emulation_bit_for_bit(bench: Bench, period_s:
     assert np.max(np.abs(rows[:, 2:])) == 2**29  # and the states' saturation
 
 
+def test_the_avr_tick_from_encoder_counts_is_the_hosts_emulation(bench: Bench) -> None:
+    """The whole onboard step on the AVR from the encoder count (y by the AVR's own 32 x 32
+    conversion, saturated beyond its bound) against the host's emulation: 600 pseudo-random
+    counts in +-65 536 (the bound is +-41 721), after the bench's start (a bumpless restart
+    at y = 0, then one step there)."""
+    nz, rows = bench.tick_results()
+    assert nz == 3
+    fp = fixed_point(onboard_realisation(discretise_force_controller(hand_design(), 0.001)))
+    # the hand's own numbers (float32, as main_avr.c and hand_init compute them)
+    rad_per_count = np.float32(6.28318530718) / np.float32(32768)
+    y_per_count = np.float32(2.0**27) * rad_per_count
+    q = round(float(y_per_count) * 65536.0)
+    c_max = int(np.float32(2.0**30) / y_per_count)
+    alpha, limit = -150_000, 600_000
+    z = fp.bumpless(0, 0, 0, alpha)
+    fp.step(z, 0, alpha, limit)
+    saturated = 0
+    for counts, row in zip(tick_counts(), rows, strict=True):
+        if abs(counts) <= c_max:
+            y = (counts * q + 2**15) >> 16
+        else:
+            y, saturated = (2**30 if counts > 0 else -(2**30)), saturated + 1
+        u, xi = fp.step(z, y, alpha, limit)
+        assert [u, xi, *z] == [int(v) for v in row], counts
+    assert saturated > 50 and min(tick_counts()) < 0 < max(tick_counts())
+
+
 def test_cycle_budget(bench: Bench) -> None:
     edge = int(np.max(bench.run(PART_EDGE)))
     host_tick = int(np.max(bench.run(PART_HOST_TICK)))
@@ -80,10 +108,11 @@ def test_cycle_budget(bench: Bench) -> None:
     assert edge <= 40
     assert encoder == pytest.approx(edges_per_ms * edge, rel=0.1)
     assert host_tick <= 2_000
-    assert np.max(tick_1k) < 0.55 * TICK_CYCLES
-    # The issue's 30 % for the worst tick is not met (firmware/README.md says where the
-    # cycles go); this is where it stands, so that a regression shows.
-    assert step < 0.3 * TICK_CYCLES
+    # The budget (issue 13): the worst onboard tick at 1 kHz within 30 % of the 16 000 cycles
+    # (simavr counts cycles exactly: the same firmware and inputs give the same figure).
+    assert np.max(tick_1k) <= 0.30 * TICK_CYCLES
+    # and with the encoder at its fastest and the UART's measured load, a third stays idle
+    assert np.max(tick_1k) + encoder + 0.13 * TICK_CYCLES < 0.70 * TICK_CYCLES
 
 
 def test_onboard_at_1khz_on_the_board_keeps_every_tick() -> None:
@@ -104,13 +133,12 @@ def test_onboard_at_1khz_on_the_board_keeps_every_tick() -> None:
     assert prof.missed_ticks == 0
     assert 30 <= rx <= 90 and 30 <= tx <= 90
     assert uart_per_ms < 0.25 * TICK_CYCLES
-    # The worst case: a free closing at the full torque (the encoder's fastest edge rate).
-    # The tick, the frame handling and the interrupts then take about the whole millisecond:
-    # ticks are served late, but none may be lost.
+    # The worst case: a free closing at the full torque (the encoder's fastest edge rate):
+    # the tick, the frame handling and the interrupts still fit the millisecond, no tick late.
     free = board_profile(ticks_per_step=1, duration_s=0.3, free_closing=True)
     print(
         f"free closing at 600 N.mm: INT0 up to {fastest_edges_per_ms():.0f} edges/ms, late "
         f"{free.late_ticks}, lost {free.missed_ticks}, spacing {free.tick_dt_us.max()} us max"
     )
-    assert free.missed_ticks == 0
-    assert np.all(free.tick_dt_us < 1600)
+    assert free.missed_ticks == 0 and free.late_ticks == 0
+    assert np.all(free.tick_dt_us < 1100)
