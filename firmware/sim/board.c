@@ -7,8 +7,9 @@
  *                baud rate simavr models) and bytes out (collected from the transmitter);
  *   PB3/PB0/PB1  motor PWM (OC2A), direction, driver enable: measured AT THE PINS, as the
  *                number of cycles the driver was on (PWM high and enable high), signed by the
- *                direction pin, since the last board_take_outputs (one correction for a
- *                simavr artefact at OCR2A = 0xFF, see on_ocr2a);
+ *                direction pin, since the last board_take_outputs (two corrections for
+ *                simavr artefacts: OCR2A = 0xFF, see on_ocr2a; PORT writes on a pin the
+ *                timer owns, see timer_owns_pin);
  *   PD6          vibrotactile PWM (OC0A): high cycles at the pin;
  *   PD2/PD3      quadrature encoder A/B: board_set_encoder spreads the edges to a target count
  *                evenly over a number of cycles (Gray code 00, 01, 11, 10 counting up, A = PD2
@@ -171,11 +172,33 @@ static void on_ocr0a(avr_irq_t *irq, uint32_t value, void *param) {
     b->vib_full = at_top_non_inverting(b->avr, TCCR0A_ADDR, value);
 }
 
+/* While COMnA is nonzero the timer owns OCnA: a real ATmega328P ignores the PORT bit. simavr
+ * 1.6 does not: any write to the PORT register re-raises every output pin's IRQ with its PORT
+ * bit (avr_ioport_update_irqs), so each `PORTB |= _BV(PB1)` in drive_motor drove OC2A's IRQ
+ * low mid-pulse, and the plant got 0.4 % (at 134 N.mm) to 1 % (near full duty) less torque
+ * than the firmware set (PD6 the same way at a write to PORTD; the firmware writes it only at
+ * its init). So a pin's level counts from its timer's compare output (on_*_timer) while the
+ * timer owns it, and from the pin's IRQ only while it does not (COMnA = 0: before the
+ * firmware's init, after a reset). */
+static uint8_t timer_owns_pin(avr_t *avr, uint16_t tccr_addr) {
+    return (uint8_t)((avr->data[tccr_addr] >> 6) != 0U);
+}
+
+static void set_pwm(board *b, uint32_t value) {
+    account_drive(b);
+    b->pwm = (uint8_t)(value & 1U);
+}
+
 static void on_pwm(avr_irq_t *irq, uint32_t value, void *param) {
     (void)irq;
     board *b = param;
-    account_drive(b);
-    b->pwm = (uint8_t)(value & 1U);
+    if (!timer_owns_pin(b->avr, TCCR2A_ADDR)) set_pwm(b, value);
+}
+
+static void on_pwm_timer(avr_irq_t *irq, uint32_t value, void *param) {
+    (void)irq;
+    board *b = param;
+    if (timer_owns_pin(b->avr, TCCR2A_ADDR)) set_pwm(b, value);
 }
 
 static void on_dir(avr_irq_t *irq, uint32_t value, void *param) {
@@ -192,11 +215,21 @@ static void on_enable(avr_irq_t *irq, uint32_t value, void *param) {
     b->enable = (uint8_t)(value & 1U);
 }
 
+static void set_vib(board *b, uint32_t value) {
+    account_vib(b);
+    b->vib = (uint8_t)(value & 1U);
+}
+
 static void on_vib(avr_irq_t *irq, uint32_t value, void *param) {
     (void)irq;
     board *b = param;
-    account_vib(b);
-    b->vib = (uint8_t)(value & 1U);
+    if (!timer_owns_pin(b->avr, TCCR0A_ADDR)) set_vib(b, value);
+}
+
+static void on_vib_timer(avr_irq_t *irq, uint32_t value, void *param) {
+    (void)irq;
+    board *b = param;
+    if (timer_owns_pin(b->avr, TCCR0A_ADDR)) set_vib(b, value);
 }
 
 /* ---- inputs --------------------------------------------------------------------------------- */
@@ -292,6 +325,10 @@ board *board_new(const char *elf_path, uint32_t frequency_hz) {
                             on_ocr2a, b);
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_TIMER_GETIRQ('0'), TIMER_IRQ_OUT_PWM0),
                             on_ocr0a, b);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_TIMER_GETIRQ('2'), TIMER_IRQ_OUT_COMP),
+                            on_pwm_timer, b);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_TIMER_GETIRQ('0'), TIMER_IRQ_OUT_COMP),
+                            on_vib_timer, b);
 
     b->enc_a = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 2);
     b->enc_b = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 3);

@@ -75,6 +75,26 @@ def test_torque_reaches_the_motor_pins_with_its_sign_and_the_level_the_vibrotact
         assert abs(vib - level / 3) <= 2 * PWM_STEP, (level, vib)
 
 
+def test_the_driver_at_the_pins_gives_the_duty_the_firmware_set(host: LockstepHost) -> None:
+    # Held torques whose duty is a whole number of PWM steps d/256 (no carried remainder):
+    # over 20 ms the driver's on-time is d/256 within a tenth of a step. (Before the board
+    # took OC2A's level from Timer2 while the timer owns the pin, every write to PORTB in the
+    # firmware's drive_motor cut the current pulse short: 1.4 steps short at d = 192.)
+    _enable(host)
+    for d in (1, 57, 128, 192, 255):
+        frame = Torque(round(d / 256 * FULL_DUTY_TORQUE_NMM * 1000))
+
+        def command(frame: Torque = frame) -> float:
+            return host.send(frame)
+
+        host.run(0.005, each_tick=command)
+        host.board.record()
+        host.run(0.02, each_tick=command)
+        duty = float(host.board.history()[:, 1].mean())
+        host.board.record(False)
+        assert abs(duty * 256 - d) <= 0.1, (d, duty * 256)
+
+
 def test_disabled_the_driver_is_off_whatever_the_torque_frames_say(host: LockstepHost) -> None:
     host.run(0.002)
     host.send(Hello())
