@@ -15,8 +15,9 @@ between slices.
    ``HW_TORQUE_LIMIT_MNMM``);
 4. the plant (:func:`controller.plant.plant_advance`: eqs 31–35 with the same contact models
    as the simulated hand) advances one slice with that torque;
-5. the encoder moves to the new angle (``EDGES_PER_REV``), its edges spread evenly over the
-   next slice;
+5. the encoder's edges (``EDGES_PER_REV``) are spread evenly over the next slice, up to the
+   angle the plant will have at its end if the torque stays as it was (so the pins follow the
+   plant rather than trail it by a slice);
 6. the bytes the firmware sent go to the pty.
 
 The simulation is locked to the wall clock: after each slice it sleeps until the wall clock has
@@ -507,7 +508,15 @@ class SimulatedBoard:
         pins = b.take()
         torque = pins.drive_duty * FULL_DUTY_TORQUE_NMM
         plant_advance(self._p, self._s, self._rng, torque, pins.slice_s)
-        counts = round(float(self._s[S_MEAS]) * self._edges_per_rad)
+        # The edges run over the next slice to where the plant will be at its end if the
+        # torque stays as it was over this one (a copy of the state and of the noise's random
+        # state, so the prediction draws the noise the plant will), so the pins show the angle
+        # as it moves; aiming at the angle *now* made them trail the plant by a slice, 250 us
+        # of sensor delay a real encoder does not have. A torque change within the next slice
+        # is caught up by the slice after it (the pins stay within 2 edges of the plant).
+        ahead, ahead_rng = self._s.copy(), self._rng.copy()
+        plant_advance(self._p, ahead, ahead_rng, torque, self.slice_s)
+        counts = round(float(ahead[S_MEAS]) * self._edges_per_rad)
         b.set_encoder(counts, self.slice_cycles)
         out = b.uart_read()
         with self._lock:

@@ -95,6 +95,24 @@ def test_the_driver_at_the_pins_gives_the_duty_the_firmware_set(host: LockstepHo
         assert abs(duty * 256 - d) <= 0.1, (d, duty * 256)
 
 
+def test_the_encoder_pins_show_the_plant_s_angle_as_it_moves(host: LockstepHost) -> None:
+    # Closing free at 150 N·mm (~5 rad/s, ~13 edges a slice): at the end of every slice the
+    # pins show the angle the plant has then, within 2 edges (the rounding, the PWM's partial
+    # periods in a slice, the duty's carry; they once showed the angle a slice earlier, ~13
+    # edges behind: 250 us of sensor delay a real encoder does not have).
+    _enable(host)
+    host.run(0.02, each_tick=lambda: host.send(Torque.from_nmm(150.0)))
+    edges_per_rad = EDGES_PER_REV / (2 * math.pi)
+    lag = []
+    for _ in range(200):
+        if round(host.now_s * 1e6) % 1000 == 0:
+            host.send(Torque.from_nmm(150.0))
+        pins = host.board.step()
+        lag.append(host.board.theta_rad * edges_per_rad - pins.encoder_counts)
+    assert 0.2 < host.board.theta_rad < 1.5  # moving all along, off the stops
+    assert float(np.max(np.abs(lag))) <= 2.0, (min(lag), max(lag))
+
+
 def test_disabled_the_driver_is_off_whatever_the_torque_frames_say(host: LockstepHost) -> None:
     host.run(0.002)
     host.send(Hello())
