@@ -9,7 +9,8 @@
  *                number of cycles the driver was on (PWM high and enable high), signed by the
  *                direction pin, since the last board_take_outputs (two corrections for
  *                simavr artefacts: OCR2A = 0xFF, see on_ocr2a; PORT writes on a pin the
- *                timer owns, see timer_owns_pin);
+ *                timer owns, see timer_owns_pin), and the cycle the firmware last changed
+ *                the driver's setting (duty, direction, enable);
  *   PD6          vibrotactile PWM (OC0A): high cycles at the pin;
  *   PD2/PD3      quadrature encoder A/B: board_set_encoder spreads the edges to a target count
  *                evenly over a number of cycles (Gray code 00, 01, 11, 10 counting up, A = PD2
@@ -48,6 +49,7 @@ typedef struct {
     uint64_t pwm_high_cycles;   /* cycles PB3 was high, whatever the enable */
     uint64_t vib_high_cycles;   /* cycles PD6 was high */
     uint64_t last_drive_cycle;  /* last cycle the driver was on (0: never) */
+    uint64_t drive_set_cycle;   /* last cycle the driver's setting changed (0: never) */
     uint64_t now;               /* the core's cycle counter */
     uint32_t resets;            /* watchdog resets so far */
     uint64_t last_reset_cycle;  /* cycle of the last one */
@@ -72,6 +74,7 @@ typedef struct board {
     uint8_t pwm, dir, enable, vib;
     uint8_t pwm_full, vib_full; /* OCR at TOP in non-inverting fast PWM: the pin stays high */
     uint64_t drive_since, vib_since, take_since, last_drive;
+    uint64_t drive_set; /* last change of OCR2A, direction or enable: the firmware's write */
     int64_t drive_acc;
     uint64_t pwm_acc, vib_acc;
     /* encoder */
@@ -162,6 +165,7 @@ static void on_ocr2a(avr_irq_t *irq, uint32_t value, void *param) {
     (void)irq;
     board *b = param;
     account_drive(b);
+    b->drive_set = b->avr->cycle;
     b->pwm_full = at_top_non_inverting(b->avr, TCCR2A_ADDR, value);
 }
 
@@ -205,6 +209,7 @@ static void on_dir(avr_irq_t *irq, uint32_t value, void *param) {
     (void)irq;
     board *b = param;
     account_drive(b);
+    b->drive_set = b->avr->cycle;
     b->dir = (uint8_t)(value & 1U);
 }
 
@@ -212,6 +217,7 @@ static void on_enable(avr_irq_t *irq, uint32_t value, void *param) {
     (void)irq;
     board *b = param;
     account_drive(b);
+    b->drive_set = b->avr->cycle;
     b->enable = (uint8_t)(value & 1U);
 }
 
@@ -474,6 +480,7 @@ void board_take_outputs(board *b, board_outputs *out) {
     out->pwm_high_cycles = b->pwm_acc;
     out->vib_high_cycles = b->vib_acc;
     out->last_drive_cycle = b->last_drive;
+    out->drive_set_cycle = b->drive_set;
     out->now = now;
     out->resets = b->resets;
     out->last_reset_cycle = b->last_reset_cycle;

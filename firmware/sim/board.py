@@ -87,6 +87,7 @@ class _Outputs(ctypes.Structure):
         ("pwm_high_cycles", ctypes.c_uint64),
         ("vib_high_cycles", ctypes.c_uint64),
         ("last_drive_cycle", ctypes.c_uint64),
+        ("drive_set_cycle", ctypes.c_uint64),
         ("now", ctypes.c_uint64),
         ("resets", ctypes.c_uint32),
         ("last_reset_cycle", ctypes.c_uint64),
@@ -107,7 +108,9 @@ class PinReport:
     ``drive_duty`` is the signed fraction of the slice the motor driver was on (PWM high and
     enable high; positive closes); ``pwm_duty`` the fraction PB3 was high whatever the
     enable; ``vib_duty`` the vibrotactile PWM's; ``last_drive_s`` the board time the driver
-    was last on (0 if never); ``resets`` the watchdog resets so far.
+    was last on (0 if never); ``drive_set_s`` the board time the firmware last changed the
+    driver's setting (the duty OCR2A, the direction or the enable; 0 if never): when a
+    torque it computed reached the motor; ``resets`` the watchdog resets so far.
     """
 
     now_s: float
@@ -116,6 +119,7 @@ class PinReport:
     pwm_duty: float
     vib_duty: float
     last_drive_s: float
+    drive_set_s: float
     resets: int
     last_reset_s: float
     enable: bool
@@ -243,6 +247,7 @@ class Board:
             pwm_duty=o.pwm_high_cycles / span,
             vib_duty=o.vib_high_cycles / span,
             last_drive_s=o.last_drive_cycle / F_CPU_HZ,
+            drive_set_s=o.drive_set_cycle / F_CPU_HZ,
             resets=int(o.resets),
             last_reset_s=o.last_reset_cycle / F_CPU_HZ,
             enable=bool(o.enable),

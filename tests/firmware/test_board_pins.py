@@ -16,7 +16,7 @@ from controller.devices.serial.protocol import (
     StatusFlags,
     Torque,
 )
-from firmware.sim.board import EDGES_PER_REV, FULL_DUTY_TORQUE_NMM
+from firmware.sim.board import EDGES_PER_REV, F_CPU_HZ, FULL_DUTY_TORQUE_NMM
 from firmware.sim.lockstep import LockstepHost
 
 PWM_STEP = 1.0 / 256.0
@@ -111,6 +111,21 @@ def test_the_encoder_pins_show_the_plant_s_angle_as_it_moves(host: LockstepHost)
         lag.append(host.board.theta_rad * edges_per_rad - pins.encoder_counts)
     assert 0.2 < host.board.theta_rad < 1.5  # moving all along, off the stops
     assert float(np.max(np.abs(lag))) <= 2.0, (min(lag), max(lag))
+
+
+def test_the_board_times_the_firmware_s_write_to_the_driver(host: LockstepHost) -> None:
+    # From off to full duty (the PWM pin high throughout): the driver's on-time in the slice
+    # it turned on is the time since drive_set_s, to a few cycles.
+    _enable(host)
+    host.run(0.005, each_tick=lambda: host.send(Torque(0)))
+    host.send(Torque(round(FULL_DUTY_TORQUE_NMM * 1000)))
+    for _ in range(12):
+        pins = host.board.step()
+        if pins.drive_duty > 0.0:
+            break
+    assert pins.drive_duty > 0.0 and pins.now_s - pins.slice_s < pins.drive_set_s < pins.now_s
+    on_s = pins.drive_duty * pins.slice_s
+    assert abs(on_s - (pins.now_s - pins.drive_set_s)) < 8 / F_CPU_HZ, (on_s, pins)
 
 
 def test_disabled_the_driver_is_off_whatever_the_torque_frames_say(host: LockstepHost) -> None:
