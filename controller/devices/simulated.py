@@ -178,11 +178,15 @@ class SimulatedHand:
         return self._params
 
     def _apply(self, params: TruePlantParams) -> None:
-        # Keep the true angle; rebuild the delay line (its length may change) at that angle.
+        # Keep the true angle; rebuild the delay line and the torque queue (their lengths may
+        # change) at that angle.
         theta = float(self._s[S_THETA])
         theta_dot = float(self._s[S_THETA_DOT])
         p = pack_plant_params(params, self._hand)
-        if params.delay_ticks != self._params.delay_ticks:
+        if (params.delay_ticks, params.actuation_delay_ticks) != (
+            self._params.delay_ticks,
+            self._params.actuation_delay_ticks,
+        ):
             s = new_plant_state(params)
             plant_reset(p, s, self._rng, theta)
             s[S_THETA_DOT] = theta_dot

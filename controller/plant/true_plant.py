@@ -16,6 +16,13 @@ and stable for any stiffness.
 Measurement: the angle goes through a delay line (``delay_ticks``), seeded Gaussian noise
 (``noise_rad``) and encoder quantisation (``encoder_counts_per_rad``).
 
+Actuation: the torque commanded at a tick reaches the hand ``actuation_delay_ticks`` later
+(fractional; the controller's computation and the link's transport: a firmware's time from
+the encoder's sample to the PWM, a host's round trip), so within each tick the hand is driven
+by the command of ``floor(delay) + 1`` ticks ago for the first ``frac(delay)`` of the tick,
+then by that of ``floor(delay)`` ticks ago, each piece integrated exactly. 0 (the default) is
+the paper's loop: the torque acts from the tick at which it is computed.
+
 The kernels are numba-jitted functions on small float64 arrays (parameters ``p``, state ``s``,
 random state ``rng``) so that the fast simulator's jitted loop and the real-time
 :class:`controller.devices.simulated.SimulatedHand` share one implementation.
@@ -50,13 +57,15 @@ P_K_OBJ = 11
 P_C_OBJ = 12
 P_K_STOP = 13
 P_C_STOP = 14
-N_PLANT_PARAMS = 15
+P_ACT_DELAY = 15
+N_PLANT_PARAMS = 16
 
-# State vector layout (float64): then the delay line of delay_ticks + 1 angles.
+# State vector layout (float64): then the delay line of delay_ticks + 1 angles, then (with an
+# actuation delay) the torque queue: its write position and the last floor(delay) + 2 commands.
 S_THETA = 0  # true angle, rad
 S_THETA_DOT = 1  # true speed at the end of the last tick, rad/s
 S_XI = 2  # total external torque (object + stops) at the end of the last tick, N·mm
-S_TAU = 3  # torque applied during the last tick (after saturation), N·mm
+S_TAU = 3  # torque driving the hand at the end of the last tick (after saturation), N·mm
 S_MEAS = 4  # measured angle (delayed, noisy, quantised), rad
 S_BUF_POS = 5  # write position in the delay line
 S_BUF0 = 6
@@ -106,6 +115,9 @@ class TruePlantParams:
         Standard deviation of the seeded Gaussian encoder noise, rad (0 .. 1).
     delay_ticks : int
         Sensor delay in ticks (0 .. 10000).
+    actuation_delay_ticks : float
+        Delay from the tick a torque is commanded to the moment it drives the hand, in ticks,
+        fractional (0 .. 10000).
     contact : ContactParams
         The object between the fingers (a sponge by default).
     """
@@ -119,6 +131,7 @@ class TruePlantParams:
     coulomb_nmm: float = 0.0
     noise_rad: float = 0.0
     delay_ticks: int = 0
+    actuation_delay_ticks: float = 0.0
     contact: ContactParams = field(default_factory=ContactParams)
 
     def __post_init__(self) -> None:
@@ -141,6 +154,9 @@ class TruePlantParams:
         d = self.delay_ticks
         if isinstance(d, bool) or not isinstance(d, int) or not 0 <= d <= MAX_DELAY_TICKS:
             raise ValueError(f"delay_ticks must be an integer in 0..{MAX_DELAY_TICKS}, got {d!r}")
+        require_in_range(
+            "actuation_delay_ticks", self.actuation_delay_ticks, 0.0, float(MAX_DELAY_TICKS)
+        )
         if not isinstance(self.contact, ContactParams):
             raise ValueError(f"contact must be a ContactParams, got {type(self.contact).__name__}")
 
@@ -170,12 +186,16 @@ def pack_plant_params(
     p[P_C_OBJ] = c.damping_nmms_per_rad if c.kind != "none" else 0.0
     p[P_K_STOP] = STOP_STIFFNESS_NMM_PER_RAD
     p[P_C_STOP] = 0.0  # a massless plant cannot bounce; the stop needs no damping
+    p[P_ACT_DELAY] = params.actuation_delay_ticks
     return p
 
 
 def new_plant_state(params: TruePlantParams) -> NDArray[np.float64]:
-    """A zeroed state vector ``s`` with room for the delay line; call :func:`plant_reset`."""
-    return np.zeros(S_BUF0 + params.delay_ticks + 1)
+    """A zeroed state vector ``s`` with room for the delay line and the torque queue; call
+    :func:`plant_reset`."""
+    d = params.actuation_delay_ticks
+    queue = 1 + int(d) + 2 if d > 0.0 else 0
+    return np.zeros(S_BUF0 + params.delay_ticks + 1 + queue)
 
 
 def new_rng(seed: int) -> NDArray[np.uint64]:
@@ -283,30 +303,19 @@ def plant_reset(
     for i in range(int(p[P_DELAY]) + 1):
         s[S_BUF0 + i] = theta0_rad
     s[S_BUF_POS] = 0.0
+    if p[P_ACT_DELAY] > 0.0:  # no torque commanded before now
+        q = S_BUF0 + int(p[P_DELAY]) + 1
+        for i in range(int(p[P_ACT_DELAY]) + 3):
+            s[q + i] = 0.0
     s[S_XI] = external_torque(p, theta0_rad, 0.0)
     _measure(p, s, rng)
 
 
 @numba.njit(cache=True)
-def plant_advance(
-    p: NDArray[np.float64],
-    s: NDArray[np.float64],
-    rng: NDArray[np.uint64],
-    torque_nmm: float,
-    dt_s: float,
-) -> None:
-    """Advance the true plant by one tick of ``dt_s`` with ``torque_nmm`` held (ZOH).
-
-    Saturates the torque (a non-finite one counts as 0), integrates exactly per regime, then
-    updates the external torque and the measured angle. Hot path: runs on the control
-    thread, allocates nothing.
-    """
-    limit = p[P_TORQUE_LIMIT]
-    tau = min(max(torque_nmm, -limit), limit) if math.isfinite(torque_nmm) else 0.0
-    s[S_TAU] = tau
+def _integrate(p: NDArray[np.float64], s: NDArray[np.float64], tau: float, h: float) -> None:
+    """Move ``s[S_THETA]`` (and ``s[S_THETA_DOT]``) over ``h`` seconds under ``tau`` held."""
     theta = s[S_THETA]
     theta_dot = 0.0
-    h = dt_s
     fc = p[P_COULOMB]
     for segment in range(_MAX_SEGMENTS):
         # Net torque with the boundary springs at their strict sides (zero at a boundary).
@@ -352,5 +361,44 @@ def plant_advance(
         break
     s[S_THETA] = theta
     s[S_THETA_DOT] = theta_dot
-    s[S_XI] = external_torque(p, theta, theta_dot)
+
+
+@numba.njit(cache=True)
+def plant_advance(
+    p: NDArray[np.float64],
+    s: NDArray[np.float64],
+    rng: NDArray[np.uint64],
+    torque_nmm: float,
+    dt_s: float,
+) -> None:
+    """Advance the true plant by one tick of ``dt_s`` with ``torque_nmm`` held (ZOH).
+
+    Saturates the torque (a non-finite one counts as 0), integrates exactly per regime, then
+    updates the external torque and the measured angle. With an actuation delay the torque
+    joins the queue and the tick is driven by the commands the delay brings due (module
+    docstring; the calls are taken as one tick apart). Hot path: runs on the control
+    thread, allocates nothing.
+    """
+    limit = p[P_TORQUE_LIMIT]
+    tau = min(max(torque_nmm, -limit), limit) if math.isfinite(torque_nmm) else 0.0
+    delay = p[P_ACT_DELAY]
+    if delay > 0.0:
+        m = int(delay)  # >= 0: the floor
+        frac = delay - m
+        n_q = m + 2
+        q = S_BUF0 + int(p[P_DELAY]) + 1  # the queue's write position, then its commands
+        pos = (int(s[q]) + 1) % n_q
+        s[q] = pos
+        s[q + 1 + pos] = tau
+        early = s[q + 1 + (pos - m - 1) % n_q]  # commanded m + 1 ticks ago
+        tau = s[q + 1 + (pos - m) % n_q]  # m ticks ago: drives the rest of the tick
+        if frac > 0.0:
+            _integrate(p, s, early, frac * dt_s)
+            _integrate(p, s, tau, (1.0 - frac) * dt_s)
+        else:
+            _integrate(p, s, tau, dt_s)
+    else:
+        _integrate(p, s, tau, dt_s)
+    s[S_TAU] = tau
+    s[S_XI] = external_torque(p, s[S_THETA], s[S_THETA_DOT])
     _measure(p, s, rng)

@@ -85,6 +85,7 @@ class HandSpec(_Model):
     coulomb_nmm: FiniteFloat = Field(default=0.0, ge=0, le=COULOMB_MAX_NMM)
     noise_rad: FiniteFloat = Field(default=0.0, ge=0, le=NOISE_MAX_RAD)
     delay_ticks: int = Field(default=0, ge=0, le=MAX_DELAY_TICKS)
+    actuation_delay_ticks: FiniteFloat = Field(default=0.0, ge=0, le=MAX_DELAY_TICKS)
 
     @model_validator(mode="after")
     def _stops_ordered(self) -> HandSpec:

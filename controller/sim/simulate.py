@@ -5,7 +5,9 @@ One numba-jitted loop calls the same step kernels the live loop uses
 :func:`controller.core.setpoint.setpoint_step`, :func:`controller.core.feedback.feedback_step`)
 and writes preallocated columns. Sample ``i`` is at ``t_s = i / rate_hz``: the angle measured at
 that tick, the true reflection torque at that instant, and the set point, estimate, torque and
-feedback level computed there; the torque is then held for one tick.
+feedback level computed there; the torque is then held for one tick, from that tick or, with
+the hand's ``actuation_delay_ticks``, that much later (a firmware's or a link's delay from the
+sample to the motor: :mod:`controller.plant.true_plant`).
 
 ``theta_rad`` is the *measured* angle (what the controller saw); ``feedback_level`` the
 continuous level 0..1.

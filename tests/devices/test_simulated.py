@@ -98,6 +98,26 @@ def test_object_and_params_swap_at_the_next_tick_from_another_thread() -> None:
     assert hand.peek().theta_rad == pytest.approx(hand.theta_true_rad, abs=1e-6)
 
 
+def test_an_actuation_delay_holds_back_what_the_loop_writes() -> None:
+    # A simulated link's latency: what the loop writes drives the motor 2 ticks later; the
+    # physics can change to it (or back) while running, the angle kept.
+    hand = SimulatedHand(TruePlantParams(contact=ContactParams(kind="none")))
+    hand.open()
+    hand.write(30.0, 0)
+    hand.step()
+    assert hand.theta_true_rad > 0.0
+    hand.set_params(TruePlantParams(actuation_delay_ticks=2.0, contact=ContactParams(kind="none")))
+    theta = []
+    for _ in range(4):
+        hand.write(-300.0, 0)  # opening hard from now on
+        hand.step()
+        theta.append(hand.theta_true_rad)
+    assert theta[0] > 0.0 and theta[1] > 0.0  # the commands in flight were dropped: no torque
+    assert theta[1] < theta[0]  # the spring alone, slowly
+    assert theta[2] < 0.0 and theta[3] < 0.0  # then -300 N·mm: pressed on the open stop
+    hand.close()
+
+
 def test_bad_arguments_are_refused() -> None:
     with pytest.raises(ValueError, match="dt_s"):
         SimulatedHand(dt_s=0.0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -149,6 +150,34 @@ def test_sensor_delay_shifts_the_measurement_by_whole_ticks() -> None:
     np.testing.assert_array_equal(meas[:7], 0.0)
 
 
+def test_actuation_delay_in_whole_ticks_shifts_the_torque() -> None:
+    torques = np.random.default_rng(1).uniform(-200.0, 400.0, 300)
+    delayed = replace(FREE, actuation_delay_ticks=3.0)
+    theta, *_ = run(delayed, torques)
+    shifted, *_ = run(FREE, [0.0] * 3 + [*torques[:-3]])
+    np.testing.assert_array_equal(theta, shifted)
+
+
+def test_a_fractional_actuation_delay_splits_the_tick_exactly() -> None:
+    # 1.25 ticks: each tick is driven by the command of 2 ticks ago for its first quarter,
+    # then by that of 1 tick ago; the same as a plant stepped in quarter ticks whose
+    # commands are held four quarters and arrive five quarters late.
+    torques = np.random.default_rng(2).uniform(-200.0, 400.0, 300)
+    sponge = ContactParams(kind="sponge", contact_rad=0.05)
+    theta, meas, _, end = run(TruePlantParams(actuation_delay_ticks=1.25, contact=sponge), torques)
+    assert end[S_TAU] == torques[-2]  # the command driving the end of the last tick
+    p, s, rng = make(TruePlantParams(contact=sponge))
+    quarters = [0.0] * 5 + [*np.repeat(torques, 4)]
+    fine = []
+    for k in range(4 * len(torques)):
+        plant_advance(p, s, rng, quarters[k], DT / 4)
+        if k % 4 == 3:
+            fine.append(s[S_THETA])
+    np.testing.assert_allclose(theta, fine, rtol=0.0, atol=1e-12)
+    assert np.max(theta) > 0.2  # into the sponge and back: regime changes within the ticks
+    np.testing.assert_array_equal(meas, theta)  # the delay is the actuator's, not the sensor's
+
+
 def test_noise_is_seeded_gaussian_with_the_given_deviation() -> None:
     params = TruePlantParams(noise_rad=0.01, contact=ContactParams(kind="none"))
     theta, meas, *_ = run(params, [0.0] * 20000, seed=3)
@@ -192,6 +221,9 @@ def test_defaults_are_the_paper_model() -> None:
         ({"coulomb_nmm": float("inf")}, "coulomb_nmm"),
         ({"delay_ticks": 1.5}, "delay_ticks"),
         ({"delay_ticks": -1}, "delay_ticks"),
+        ({"actuation_delay_ticks": -0.5}, "actuation_delay_ticks"),
+        ({"actuation_delay_ticks": float("nan")}, "actuation_delay_ticks"),
+        ({"actuation_delay_ticks": 1e5}, "actuation_delay_ticks"),
         ({"theta_min_rad": 1.0, "theta_max_rad": 0.5}, "theta_max_rad"),
     ],
 )

@@ -8,9 +8,17 @@ import pytest
 
 from controller.design.imc import hand_design
 from controller.design.structures import fig2_closed_loop, with_contact
-from controller.plant import HandModel
+from controller.plant import (
+    HandModel,
+    new_plant_state,
+    new_rng,
+    pack_plant_params,
+    plant_advance,
+    plant_reset,
+)
+from controller.plant.true_plant import S_MEAS
 from controller.sim import SAMPLE_COLUMNS, preset, simulate
-from controller.sim.scenario import Scenario
+from controller.sim.scenario import Scenario, load_scenario
 
 
 @pytest.fixture(scope="module")
@@ -104,3 +112,29 @@ def test_feedback_level_follows_the_estimate(paper) -> None:
     level = paper.columns["feedback_level"]
     expected = np.clip(np.abs(paper.columns["xi_hat_nmm"]) / 200.0, 0, 1)
     np.testing.assert_allclose(level, expected, atol=1e-12)
+
+
+def test_an_actuation_delay_drives_the_plant_with_the_torques_of_earlier_ticks() -> None:
+    # The hand's actuation_delay_ticks: the torque column computed at tick k drives the plant
+    # from k + 2.5 (a firmware's or a link's delay); the same torques, replayed half a tick
+    # at a time 5 halves late through the paper's plant, give the same measured angles.
+    doc = {"duration_s": 2.0, "emg": {"kind": "steps", "steps": [[0.0, 1.0]]}}
+    res = simulate({**doc, "hand": {"actuation_delay_ticks": 2.5}})
+    plant = Scenario.model_validate(doc).plant_params()
+    p, s, rng = pack_plant_params(plant), new_plant_state(plant), new_rng(0)
+    plant_reset(p, s, rng, 0.0)
+    halves = [0.0] * 5 + [*np.repeat(res.columns["torque_nmm"], 2)]
+    replayed = [s[S_MEAS]]
+    for k in range(2 * res.n_samples - 2):
+        plant_advance(p, s, rng, halves[k], 0.0005)
+        if k % 2 == 1:
+            replayed.append(s[S_MEAS])
+    np.testing.assert_allclose(res.columns["theta_rad"], replayed, rtol=0.0, atol=1e-12)
+    # It is the transient that changes, not where the loop settles.
+    paper = simulate(doc)
+    assert np.max(np.abs(res.columns["xi_true_nmm"] - paper.columns["xi_true_nmm"])) > 5.0
+    np.testing.assert_allclose(
+        res.columns["xi_true_nmm"][-200:], paper.columns["xi_true_nmm"][-200:], atol=0.2
+    )
+    with pytest.raises(ValueError, match=r"hand\.actuation_delay_ticks"):
+        load_scenario({**doc, "hand": {"actuation_delay_ticks": -1.0}})
