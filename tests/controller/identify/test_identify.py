@@ -99,6 +99,14 @@ def test_excitation_is_bounded_and_the_fit_recovers_the_true_plant(
     assert not fit.coulomb_used
 
 
+@pytest.mark.parametrize("delay_ticks", [0.5, 1.091, 2.3])
+def test_the_fit_finds_the_plant_s_actuation_delay(delay_ticks: float) -> None:
+    fit = _fit(_excite(_free(k_scale=1.3, c_scale=0.85, actuation_delay_ticks=delay_ticks)))
+    assert fit.delay_ticks == pytest.approx(delay_ticks, abs=0.01)
+    assert fit.spring_nmm_per_rad == pytest.approx(7.8, rel=0.001)
+    assert fit.damping_nmms_per_rad == pytest.approx(23.375, rel=0.001)
+
+
 def test_coulomb_friction_is_found_when_present_and_left_out_when_not() -> None:
     run = _excite(_free(k_scale=1.3, c_scale=0.85, coulomb_nmm=3.0))
     fit = _fit(run)
