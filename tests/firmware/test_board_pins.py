@@ -16,7 +16,7 @@ from controller.devices.serial.protocol import (
     StatusFlags,
     Torque,
 )
-from firmware.sim.board import EDGES_PER_REV, FULL_DUTY_TORQUE_NMM
+from firmware.sim.board import EDGES_PER_REV, F_CPU_HZ, FULL_DUTY_TORQUE_NMM
 from firmware.sim.lockstep import LockstepHost
 
 PWM_STEP = 1.0 / 256.0
@@ -73,6 +73,59 @@ def test_torque_reaches_the_motor_pins_with_its_sign_and_the_level_the_vibrotact
         assert abs(duty - torque_nmm / FULL_DUTY_TORQUE_NMM) <= 2 * PWM_STEP, (torque_nmm, duty)
         assert host.board.last is not None and host.board.last.direction is (torque_nmm < 0)
         assert abs(vib - level / 3) <= 2 * PWM_STEP, (level, vib)
+
+
+def test_the_driver_at_the_pins_gives_the_duty_the_firmware_set(host: LockstepHost) -> None:
+    # Held torques whose duty is a whole number of PWM steps d/256 (no carried remainder):
+    # over 20 ms the driver's on-time is d/256 within a tenth of a step. (Before the board
+    # took OC2A's level from Timer2 while the timer owns the pin, every write to PORTB in the
+    # firmware's drive_motor cut the current pulse short: 1.4 steps short at d = 192.)
+    _enable(host)
+    for d in (1, 57, 128, 192, 255):
+        frame = Torque(round(d / 256 * FULL_DUTY_TORQUE_NMM * 1000))
+
+        def command(frame: Torque = frame) -> float:
+            return host.send(frame)
+
+        host.run(0.005, each_tick=command)
+        host.board.record()
+        host.run(0.02, each_tick=command)
+        duty = float(host.board.history()[:, 1].mean())
+        host.board.record(False)
+        assert abs(duty * 256 - d) <= 0.1, (d, duty * 256)
+
+
+def test_the_encoder_pins_show_the_plant_s_angle_as_it_moves(host: LockstepHost) -> None:
+    # Closing free at 150 N·mm (~5 rad/s, ~13 edges a slice): at the end of every slice the
+    # pins show the angle the plant has then, within 2 edges (the rounding, the PWM's partial
+    # periods in a slice, the duty's carry; they once showed the angle a slice earlier, ~13
+    # edges behind: 250 us of sensor delay a real encoder does not have).
+    _enable(host)
+    host.run(0.02, each_tick=lambda: host.send(Torque.from_nmm(150.0)))
+    edges_per_rad = EDGES_PER_REV / (2 * math.pi)
+    lag = []
+    for _ in range(200):
+        if round(host.now_s * 1e6) % 1000 == 0:
+            host.send(Torque.from_nmm(150.0))
+        pins = host.board.step()
+        lag.append(host.board.theta_rad * edges_per_rad - pins.encoder_counts)
+    assert 0.2 < host.board.theta_rad < 1.5  # moving all along, off the stops
+    assert float(np.max(np.abs(lag))) <= 2.0, (min(lag), max(lag))
+
+
+def test_the_board_times_the_firmware_s_write_to_the_driver(host: LockstepHost) -> None:
+    # From off to full duty (the PWM pin high throughout): the driver's on-time in the slice
+    # it turned on is the time since drive_set_s, to a few cycles.
+    _enable(host)
+    host.run(0.005, each_tick=lambda: host.send(Torque(0)))
+    host.send(Torque(round(FULL_DUTY_TORQUE_NMM * 1000)))
+    for _ in range(12):
+        pins = host.board.step()
+        if pins.drive_duty > 0.0:
+            break
+    assert pins.drive_duty > 0.0 and pins.now_s - pins.slice_s < pins.drive_set_s < pins.now_s
+    on_s = pins.drive_duty * pins.slice_s
+    assert abs(on_s - (pins.now_s - pins.drive_set_s)) < 8 / F_CPU_HZ, (on_s, pins)
 
 
 def test_disabled_the_driver_is_off_whatever_the_torque_frames_say(host: LockstepHost) -> None:
