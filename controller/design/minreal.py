@@ -10,6 +10,7 @@ orthogonal transformations, so it is well conditioned).
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 from controller.design.types import Matrix, StateSpaceMatrices
 
@@ -91,18 +92,17 @@ def is_observable(A: Matrix, C: Matrix, tol: float = DEFAULT_TOL) -> bool:
     return is_controllable(np.asarray(A, dtype=float).T, np.asarray(C, dtype=float).T, tol)
 
 
-def markov_parameters(A: Matrix, B: Matrix, C: Matrix, D: Matrix, tol: float = 1e-14) -> Matrix:
-    """The impulse response ``D, C B, C A B, ...`` of a stable discrete system, (k, p, m),
-    until ``A^k`` has decayed below ``tol`` (relative to its first norm, at most 100 000)."""
+def frequency_response(
+    A: Matrix, B: Matrix, C: Matrix, D: Matrix, n_points: int = 256
+) -> NDArray[np.complex128]:
+    """``C (zI - A)^-1 B + D`` of a discrete system at ``n_points`` frequencies from 0 to
+    Nyquist on the unit circle (``z = exp(j w)``), (n_points, p, m)."""
     A, B, C, D = (np.asarray(M, dtype=float) for M in (A, B, C, D))
-    out = [D]
-    x = B
-    for _ in range(100_000):
-        out.append(C @ x)
-        x = A @ x
-        if float(np.max(np.abs(x), initial=0.0)) <= tol * max(float(np.max(np.abs(B))), 1e-300):
-            break
-    return np.array(out)
+    z = np.exp(1j * np.linspace(0.0, np.pi, n_points))
+    if A.shape[0] == 0:
+        return np.broadcast_to(D.astype(complex), (n_points, *D.shape)).copy()
+    X = np.linalg.solve(z[:, None, None] * np.eye(A.shape[0]) - A, B.astype(complex))
+    return np.asarray(C @ X + D, dtype=np.complex128)
 
 
 def block_diagonal(A: Matrix, sep: float = 1e-3, condmax: float = 1e4) -> tuple[Matrix, Matrix]:
@@ -149,47 +149,62 @@ def block_diagonal(A: Matrix, sep: float = 1e-3, condmax: float = 1e4) -> tuple[
 
 
 def sparse_realisation(
-    A: Matrix, B: Matrix, C: Matrix, D: Matrix, input_range: Matrix, tol: float = 1e-9
+    A: Matrix,
+    B: Matrix,
+    C: Matrix,
+    D: Matrix,
+    input_range: Matrix,
+    tol: float = 1e-6,
+    noise: float = 1e-7,
 ) -> StateSpaceMatrices:
     """A realisation of the same transfer matrix with few nonzero entries: minimal
     (:func:`minimal_realisation`), block diagonal (:func:`block_diagonal`), entries at the
-    rounding level of the transformations set to exact zeros (a term below ``1e-12`` of its
-    row's largest at the worst-case states and inputs). Checked on the impulse responses
-    (:func:`markov_parameters`): for inputs within ``input_range`` (m,), each output's
-    worst-case deviation from the given system's is below ``tol`` of its worst-case size.
+    rounding level of the transformations set to exact zeros (a term below ``noise`` of its
+    row's largest at the worst-case states and inputs: an entry zero in exact arithmetic comes
+    out near ``sqrt(eps)``, 1e-8, next to a repeated eigenvalue, a Jordan block's). Checked on
+    the frequency responses (:func:`frequency_response`): for inputs within ``input_range``
+    (m,), each output's
+    worst deviation from the given system's is below ``tol`` of its size (the default 1e-6 is
+    30 times below a 15-bit mantissa's rounding, the hand's fixed point).
 
     Raises
     ------
     ValueError
         The check fails (the realisation is not the same system to ``tol``), or ``A`` is not
-        stable (the impulse response must decay).
+        stable.
     """
     A, B, C, D = (np.asarray(M, dtype=float) for M in (A, B, C, D))
     if A.size and not float(np.max(np.abs(np.linalg.eigvals(A)))) < 1.0:
         raise ValueError("sparse_realisation needs a stable discrete system")
-    m = minimal_realisation(A, B, C, D)
-    T, S = block_diagonal(m.A)
-    Bs: Matrix = np.asarray(np.linalg.solve(S, m.B), dtype=float)
-    Cs: Matrix = m.C @ S
     w = np.asarray(input_range, dtype=float)
+    # The rank decisions on the system with its inputs in their ranges and its outputs in
+    # comparable units (B's columns times the ranges, C's rows over their norms): otherwise
+    # a state the outputs see through a large C entry but a small B one (the paper design's
+    # alpha and v_a enter ~1e-5 of y) can fall under the tolerance.
+    c_scale = np.maximum(np.linalg.norm(C, axis=1), 1e-300)
+    m = minimal_realisation(A, B * w[None, :], C / c_scale[:, None], D)
+    T, S = block_diagonal(m.A)
+    Bs: Matrix = np.asarray(np.linalg.solve(S, m.B), dtype=float) / w[None, :]
+    Cs: Matrix = (m.C @ S) * c_scale[:, None]
     # An entry is rounding noise when its term, at the worst-case state and input, is below
-    # 1e-12 of the largest term of its row: states bounded by the l1 norm of their impulse
-    # responses to inputs within input_range.
-    bound = np.sum(np.abs(markov_parameters(T, Bs, np.eye(len(T)), np.zeros_like(Bs))), axis=0) @ w
-    weights = np.concatenate([bound, w])
+    # `noise` of the largest term of its row: each state's size its peak gain (over frequency)
+    # from inputs within input_range.
     n = len(T)
+    gains = np.abs(frequency_response(T, Bs, np.eye(n), np.zeros((n, len(w)))))
+    bound = np.max(gains @ w, axis=0, initial=0.0)
+    weights = np.concatenate([bound, w])
     AB, CD = np.hstack([T, Bs]), np.hstack([Cs, D])
     for M in (AB, CD):
         terms = np.abs(M) * weights[None, :]
-        M[terms < 1e-12 * np.max(terms, axis=1, keepdims=True, initial=0.0)] = 0.0
+        M[terms < noise * np.max(terms, axis=1, keepdims=True, initial=0.0)] = 0.0
     T, Bs, Cs = AB[:, :n], AB[:, n:], CD[:, :n]
     out = StateSpaceMatrices(A=T, B=Bs, C=Cs, D=D.copy())
-    h0, h1 = markov_parameters(A, B, C, D), markov_parameters(T, Bs, Cs, D)
-    k = max(len(h0), len(h1))
-    h0 = np.concatenate([h0, np.zeros((k - len(h0), *h0.shape[1:]))])
-    h1 = np.concatenate([h1, np.zeros((k - len(h1), *h1.shape[1:]))])
-    size = np.sum(np.abs(h0), axis=0) @ w
-    error = np.sum(np.abs(h1 - h0), axis=0) @ w
+    # The same system: each output's worst deviation over frequency (inputs within
+    # input_range) below tol of its size. Two transfer functions of order <= 2 nz that agree
+    # at 256 frequencies to that are the same function to that.
+    h0, h1 = frequency_response(A, B, C, D), frequency_response(T, Bs, Cs, D)
+    size = np.max(np.abs(h0) @ w, axis=0, initial=0.0)
+    error = np.max(np.abs(h1 - h0) @ w, axis=0, initial=0.0)
     if not np.all(error <= tol * np.maximum(size, 1e-300)):
         raise ValueError(
             "the sparse realisation is not the same system (worst-case output error "

@@ -264,7 +264,7 @@ def onboard_realisation(controller: DiscreteForceController) -> DiscreteForceCon
     minimal realisation) and its matrices are triangular but full. The hand's cycle budget is
     its terms (each a 32 x 16 multiply-add, ``firmware/README.md``), so the hand gets
     :func:`controller.design.minreal.sparse_realisation`: minimal, block diagonal by
-    eigenvalue cluster, checked against this one's impulse responses to ``1e-9`` of the
+    eigenvalue cluster, checked against this one's frequency responses to ``1e-6`` of the
     worst-case output for inputs the hand accepts. (The paper design at 1 kHz: 33 terms
     become 18.) If that check fails the controller goes as given.
     """
@@ -273,7 +273,31 @@ def onboard_realisation(controller: DiscreteForceController) -> DiscreteForceCon
         r = sparse_realisation(controller.Ad, controller.Bd, controller.Cd, controller.Dd, w)
     except (ValueError, np.linalg.LinAlgError):
         return controller
+    if r.A.shape[0] == 0:  # no dynamics at all: the hand runs at least one state
+        return controller
     return dataclasses.replace(controller, Ad=r.A, Bd=r.B, Cd=r.C, Dd=r.D)
+
+
+def _l1_bound(
+    A: NDArray[np.float64], B: NDArray[np.float64], w: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Each state's worst case for inputs within ``w``: the l1 norm of its impulse response,
+    summed to convergence (a term below 1e-12 of the sum), 64 steps a batch (a re-tune is
+    computed on the console's loop thread: one step a Python iteration took ~30 ms)."""
+    n, k = A.shape[0], 64
+    powers = np.empty((k, n, n))
+    powers[0] = np.eye(n)
+    for i in range(1, k):
+        powers[i] = powers[i - 1] @ A
+    step = powers[-1] @ A
+    bound, x = np.zeros(n), np.asarray(B, dtype=float)
+    for _ in range(200_000 // k):
+        terms = np.abs(powers @ x) @ w  # (k, n): A^(j) x for j < k
+        bound += terms.sum(axis=0)
+        x = step @ x
+        if float(np.max(terms[-1])) < 1e-12 * max(float(np.max(bound)), 1e-300):
+            break
+    return bound
 
 
 def fixed_point(controller: DiscreteForceController) -> FixedPointController:
@@ -288,13 +312,7 @@ def fixed_point(controller: DiscreteForceController) -> FixedPointController:
     nz = controller.n_states
     fc = float(controller.F_eps[0, 0] * controller.C_inv[0, 0])
     w_max = _input_range(controller)
-    bound, power = np.zeros(nz), np.eye(nz)
-    for _ in range(200_000):  # l1 norm of the impulse response, to convergence
-        term = np.abs(power @ Bd) @ w_max
-        bound += term
-        power = power @ Ad
-        if float(np.max(term)) < 1e-12 * max(float(np.max(bound)), 1e-300):
-            break
+    bound = _l1_bound(Ad, Bd, w_max)
     q = np.floor(np.log2(2.0**27 / np.maximum(bound, 1e-30))).astype(np.int64)
     q = np.minimum(q, 60)
     s_state = 2.0 ** -q.astype(float)

@@ -232,6 +232,16 @@ def test_the_hands_realisation_is_the_consoles_controller(
     assert (terms(ctrl), terms(hand)) == (33, 18)
     # and the program the hand runs has exactly those terms (fixed point drops none)
     assert int(np.count_nonzero(fixed_point(hand).S)) == 18
+    # Re-tuned designs (the page's epsilon and rho) are reduced as well, to the same system.
+    for eps, rho in ((0.02, 0.02), (0.05, 0.01), (0.1, 0.05), (0.05, 0.2)):
+        c = discretise_force_controller(hand_design(epsilon=eps, rho=rho), DT_S)
+        r = onboard_realisation(c)
+        assert r.n_states == 3 and terms(r) <= 19, (eps, rho, terms(r))
+        y = [
+            control.forced_response(control.ss(k.Ad, k.Bd, k.Cd, k.Dd, DT_S), t, w).outputs
+            for k in (c, r)
+        ]
+        assert np.max(np.abs(y[1] - y[0]) / np.max(np.abs(y[0]), axis=1, keepdims=True)) < 1e-6
 
 
 def test_unstable_or_oversized_design_is_never_packed(ctrl: DiscreteForceController) -> None:

@@ -48,10 +48,16 @@ def board(elf: Path, tmp_path: Path) -> Iterator[SimulatedBoard]:
     b.stop()
 
 
-def _for_board_time(board: SimulatedBoard, seconds: float, each: Callable[[], None]) -> None:
+def _for_board_time(
+    board: SimulatedBoard,
+    seconds: float,
+    each: Callable[[], None],
+    until: Callable[[], bool] = lambda: False,
+) -> None:
+    """Call ``each`` for ``seconds`` of board time, or until ``until()`` is true."""
     end = board.board_time_s + seconds
     deadline = time.monotonic() + 60 * seconds + 30  # only bounds a broken board
-    while board.board_time_s < end:
+    while board.board_time_s < end and not until():
         assert time.monotonic() < deadline, "the simulated board stopped advancing"
         each()
         time.sleep(0.0005)
@@ -87,7 +93,10 @@ def test_onboard_serial_hand_squeezes_reports_and_shows_link_loss(
         assert stats["blocks_sent"] == 1
         # A re-tune goes to the board over the link; the grip goes on.
         hand.set_design(hand_design(rho=0.02))
-        _for_board_time(board, 0.5, squeeze)
+        # (the link thread sends it, CTRL_DATA by CTRL_DATA, each acknowledged: a starved
+        # host can take longer than the board, which keeps real time)
+        _for_board_time(board, 3.0, squeeze, until=lambda: hand.stats()["blocks_sent"] == 2)
+        _for_board_time(board, 0.3, squeeze)
         assert hand.stats()["blocks_sent"] == 2
         assert board.grip_nmm == pytest.approx(120.0, rel=0.05)
         # The host's loop stalls (no read, no set point; the link thread keeps the link up):
@@ -125,5 +134,16 @@ def test_console_in_onboard_mode_grasps_on_the_board(board: SimulatedBoard, tmp_
         stats = hand.stats()
         assert stats["bad_commands"] == 0  # the loop never wrote a torque
         assert stats["onboard_phase"] == "track" and not console.supervisor.tripped
+        # A re-tune from the console (the page's and REST's redesign) reaches the board as a
+        # new block, and the grip goes on under it.
+        blocks = stats["blocks_sent"]
+        report = console.redesign(epsilon=0.02, rho=0.02)
+        assert report["rho"] == pytest.approx(0.02)
+        sent = lambda: hand.stats()["blocks_sent"] == blocks + 1  # noqa: E731
+        _for_board_time(board, 3.0, lambda: None, until=sent)
+        _for_board_time(board, 0.5, lambda: None)
+        assert sent()
+        assert board.grip_nmm == pytest.approx(150.0, abs=0.05 * 150.0)
+        assert not console.supervisor.tripped
     finally:
         console.stop()
