@@ -67,6 +67,23 @@ def released(console: Console) -> Iterator[Console]:
     httpx.post(console.base + "/api/reset")
 
 
+@pytest.fixture
+def token_console(console_token: Console) -> Console:
+    """``console_token`` with no lease held: the console is shared with test_view_gate, whose
+    page may have taken the lease; the administrator's override frees it at once."""
+    c = console_token
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    if httpx.get(c.base + "/api/operator", headers=auth).json()["held"]:
+        took = httpx.post(
+            c.base + "/api/operator/takeover", json={"client_id": "cleanup"}, headers=auth
+        )
+        assert took.status_code == 200, took.text
+        mine = {"X-Myohand-Lease": took.json()["lease_id"], **auth}
+        assert httpx.delete(c.base + "/api/operator/lease", headers=mine).status_code in (200, 204)
+    assert not httpx.get(c.base + "/api/operator", headers=auth).json()["held"]
+    return c
+
+
 # ---------------------------------------------------------------------------- DNS rebinding
 @pytest.mark.parametrize("name", REBOUND_NAMES)
 def test_dns_rebinding_reaches_no_route(console: Console, name: str) -> None:
@@ -220,6 +237,7 @@ def test_handover_needs_the_holders_yes(released: Console) -> None:
 # ---------------------------------------------------------------------------- bounds
 def test_deep_json_oversize_and_header_floods(console: Console) -> None:
     b = console.base
+    log_start = len(console.log_text())  # the console is shared: this test's lines only
     deep = "[" * 2000 + "]" * 2000
     r = httpx.post(b + "/api/trials", content=deep, headers={"Content-Type": "application/json"})
     assert r.status_code == 400 and r.json()["code"] == "too_deep"
@@ -237,7 +255,7 @@ def test_deep_json_oversize_and_header_floods(console: Console) -> None:
         # before it was applied may still be on its way).
         frames = [_recv_json(ws, "samples") for _ in range(3)]
         assert frames[-1]["decimate"] == 10, [f["decimate"] for f in frames]
-    assert "Traceback" not in console.log_text()
+    assert "Traceback" not in console.log_text()[log_start:]
 
 
 def test_websocket_connections_are_capped(console: Console) -> None:
@@ -266,22 +284,38 @@ def test_websocket_connections_are_capped(console: Console) -> None:
 def test_rate_limit_cannot_be_escaped_with_new_identities(released: Console) -> None:
     b = released.base
     codes = []
+    granted: list[str] = []
     with httpx.Client() as c:
         for i in range(400):  # burst 60, 20/s (conftest): a flood must meet 429
             # A new lease id and a forged X-Forwarded-For per request: neither is a new peer.
             forged = {"X-Myohand-Lease": f"id-{i}", "X-Forwarded-For": f"10.9.{i // 250}.{i % 250}"}
             r = c.post(b + "/api/operator/lease", json={"client_id": f"c{i}"}, headers=forged)
             codes.append(r.status_code)
+            if r.status_code == 200:
+                granted.append(r.json()["lease_id"])
             if r.status_code == 429:
                 break
     assert codes[-1] == 429
     assert httpx.post(b + "/api/estop").status_code == 200  # stopping is never rate limited
-    httpx.post(b + "/api/reset")
+    # Give back the flood's one lease (else ``released`` waits out its 15 s lifetime); the
+    # bucket refills at 20/s, so the release meets 429 for a moment.
+    assert len(granted) <= 1
+    mine = {"X-Myohand-Lease": granted[0]} if granted else {}
+    deadline = time.monotonic() + 10
+    while (r := httpx.post(b + "/api/reset", headers=mine)).status_code == 429:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    assert r.status_code == 200, r.text
+    if granted:
+        while (r := httpx.delete(b + "/api/operator/lease", headers=mine)).status_code == 429:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        assert r.status_code in (200, 204), r.text
 
 
 # ---------------------------------------------------------------------------- the token
-def test_with_a_token_nothing_is_read_or_moved_without_it(console_token: Console) -> None:
-    c = console_token
+def test_with_a_token_nothing_is_read_or_moved_without_it(token_console: Console) -> None:
+    c = token_console
     auth = {"Authorization": f"Bearer {TOKEN}"}
     # Liveness for monitors, without the live hand (torque, angle, EMG level).
     assert httpx.get(c.base + "/api/health").json() == {"status": "ok"}
@@ -304,8 +338,8 @@ def test_with_a_token_nothing_is_read_or_moved_without_it(console_token: Console
     assert httpx.post(c.base + "/api/reset", headers=auth).status_code == 200
 
 
-def test_administrator_override_with_the_token_is_logged(console_token: Console) -> None:
-    c = console_token
+def test_administrator_override_with_the_token_is_logged(token_console: Console) -> None:
+    c = token_console
     auth = {"Authorization": f"Bearer {TOKEN}"}
     lease = httpx.post(c.base + "/api/operator/lease", json={"client_id": "alice"}, headers=auth)
     took = httpx.post(c.base + "/api/operator/takeover", json={"client_id": "admin"}, headers=auth)
@@ -318,8 +352,8 @@ def test_administrator_override_with_the_token_is_logged(console_token: Console)
     )
 
 
-def test_no_secret_reaches_the_log(console_token: Console) -> None:
-    c = console_token
+def test_no_secret_reaches_the_log(token_console: Console) -> None:
+    c = token_console
     auth = {"Authorization": f"Bearer {TOKEN}"}
     lease = httpx.post(c.base + "/api/operator/lease", json={"client_id": "logcheck"}, headers=auth)
     lease_id = lease.json()["lease_id"]

@@ -18,7 +18,7 @@ import json
 import socket
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +42,8 @@ from web_page_tools import CHROMIUM, CHROMIUM_ARGS
 pytestmark = pytest.mark.timeout(180)
 
 SUBPROTOCOL = f"viser-v{viser.__version__}"
+GRIP = "grip (N·mm)"
+"""The label of the scene's grip readout (a GUI number the feeder rewrites at 40 Hz)."""
 EVIL_VALUE = 12345.0
 
 
@@ -124,6 +126,10 @@ def viewer(
         additional_headers=headers,
         compression=None,
         max_size=None,
+        # Unbounded: a test that does not read the scene's 40 Hz updates for a while would
+        # otherwise stop reading at 16 queued frames, and its ping's pong (and the close
+        # handshake) would wait behind them until their timeouts.
+        max_queue=None,
         open_timeout=10,
     )
     with ws:
@@ -142,6 +148,33 @@ def receive_messages(ws: ClientConnection, seconds: float) -> list[dict[str, Any
         except TimeoutError:
             break
     return out
+
+
+def receive_until(
+    ws: ClientConnection, done: Callable[[list[dict[str, Any]]], bool], timeout_s: float = 10.0
+) -> list[dict[str, Any]]:
+    """Every message received until ``done(messages)`` holds, or ``timeout_s`` has passed
+    (the caller asserts what it needs; this only stops waiting once it is there)."""
+    out: list[dict[str, Any]] = []
+    deadline = time.monotonic() + timeout_s
+    while not done(out) and (left := deadline - time.monotonic()) > 0:
+        try:
+            out += decode_frame(ws.recv(timeout=left))
+        except TimeoutError:
+            break
+    return out
+
+
+def has_readout(label: str, uuid: str | None = None) -> Callable[[list[dict[str, Any]]], bool]:
+    """``done`` for :func:`receive_until`: the scene replay has reached the readout ``label``
+    (or, with ``uuid``, the GUI number of that id)."""
+
+    def done(messages: list[dict[str, Any]]) -> bool:
+        if uuid is not None:
+            return any(m["type"] == "GuiNumberMessage" and m["uuid"] == uuid for m in messages)
+        return label in gui_numbers(messages)
+
+    return done
 
 
 def handshake_status(
@@ -203,15 +236,20 @@ def attack_messages(uuid: str) -> list[bytes]:
     ]
 
 
-def attack(attacker: ClientConnection, bystander: ClientConnection, uuid: str) -> list[Any]:
+def attack(
+    attacker: ClientConnection, bystander: ClientConnection, uuid: str, until_seen: bool = False
+) -> list[Any]:
     """Send :func:`attack_messages` 40 times, 50 ms apart (the feeder rewrites the readout at
     40 Hz and viser coalesces updates, so a single one may never be broadcast); return what
-    the bystander received meanwhile."""
+    the bystander received meanwhile. ``until_seen``: stop once the bystander saw the evil
+    value (a test that expects it to get through needs no more rounds)."""
     seen: list[dict[str, Any]] = []
     for _ in range(40):
         for raw in attack_messages(uuid):
             attacker.send(raw)
         seen += receive_messages(bystander, 0.05)
+        if until_seen and saw_evil(seen, uuid):
+            break
     return seen
 
 
@@ -352,10 +390,17 @@ def test_an_allowed_viewer_gets_the_scene(served: Served) -> None:
     before = served.scene_stats()["gate"]["forwarded"]
     with viewer(served.view_port, origin=served.origin) as ws:
         assert ws.subprotocol == SUBPROTOCOL
-        messages = receive_messages(ws, 3.0)
+        wanted = {"FrameMessage", "BoxMessage", "IcosphereMessage", "GuiNumberMessage"}
+        messages = receive_until(
+            ws,
+            lambda ms: (
+                wanted <= {m["type"] for m in ms}
+                and set(gui_numbers(ms)) >= {"grip (N·mm)", "angle (rad)"}
+            ),
+        )
         types = {m["type"] for m in messages}
         # The scene's replay: the hand's frames, boxes, the object and the readouts.
-        assert {"FrameMessage", "BoxMessage", "IcosphereMessage", "GuiNumberMessage"} <= types
+        assert wanted <= types
         assert set(gui_numbers(messages)) >= {"grip (N·mm)", "angle (rad)"}
         deadline = time.monotonic() + 10
         while served.scene_stats()["clients"] < 1:  # viser counts a client after its camera
@@ -364,12 +409,12 @@ def test_an_allowed_viewer_gets_the_scene(served: Served) -> None:
         assert served.scene_stats()["gate"]["forwarded"] >= before + 1
     # The page's own origin (the viser page opens its socket from the view's port) works too.
     with viewer(served.view_port, origin=served.view) as ws:
-        assert receive_messages(ws, 2.0)
+        assert receive_until(ws, bool)
 
 
 def test_an_oversized_client_message_closes_the_socket_with_1009(served: Served) -> None:
     with viewer(served.view_port, origin=served.origin) as ws:
-        receive_messages(ws, 1.0)
+        receive_until(ws, has_readout(GRIP))  # the replay is through
         ws.send(b"\x81" + b"x" * (64 * 1024 + 1))
         with pytest.raises(ConnectionClosed) as info:
             while True:
@@ -379,7 +424,7 @@ def test_an_oversized_client_message_closes_the_socket_with_1009(served: Served)
     with viewer(served.view_port, origin=served.origin) as ws:
         ws.send(b"\x81" + b"x" * (60 * 1024))
         ws.send(camera_message())
-        ws.ping().wait(5)
+        assert ws.ping().wait(5)
 
 
 def test_gui_updates_and_share_requests_do_not_reach_viser(served: Served) -> None:
@@ -387,19 +432,19 @@ def test_gui_updates_and_share_requests_do_not_reach_viser(served: Served) -> No
         viewer(served.view_port, origin=served.origin) as attacker,
         viewer(served.view_port, origin=served.origin) as bystander,
     ):
-        uuid = gui_numbers(receive_messages(attacker, 3.0))["grip (N·mm)"]
-        receive_messages(bystander, 1.0)  # its replay
+        uuid = gui_numbers(receive_until(attacker, has_readout(GRIP)))[GRIP]
+        receive_until(bystander, has_readout(GRIP, uuid))  # its replay
         seen = attack(attacker, bystander, uuid)
         attacker.send(msgspec.msgpack.encode({"type": "FileTransferStartUpload"}))
         attacker.send(b"\xc1 not msgpack")
-        attacker.ping().wait(5)  # the gate has read everything before the pong
+        assert attacker.ping().wait(5)  # the gate has read everything before the pong
         assert not saw_evil(seen + receive_messages(bystander, 1.0), uuid)
         dropped = served.scene_stats()["gate"]["dropped_types"]
         for kind in ("GuiUpdateMessage", "ShareUrlRequest", "ShareUrlDisconnect", "malformed"):
             assert dropped.get(kind, 0) >= 1, dropped
     # A late viewer's replay has the readout as the server set it (viser's state unchanged).
     with viewer(served.view_port, origin=served.origin) as late:
-        replay = receive_messages(late, 2.0)
+        replay = receive_until(late, has_readout(GRIP, uuid))
         number = next(m for m in replay if m["type"] == "GuiNumberMessage" and m["uuid"] == uuid)
         assert number["value"] != EVIL_VALUE and number["props"]["disabled"] is True
     log = served.log.read_text()
@@ -412,7 +457,7 @@ def test_a_camera_flood_is_thinned_to_the_rate_limit(served: Served) -> None:
         started = time.monotonic()
         for _ in range(2000):
             ws.send(camera_message())
-        ws.ping().wait(10)
+        assert ws.ping().wait(10)
         elapsed = time.monotonic() - started
     after = served.scene_stats()["gate"]
     forwarded = after["forwarded"] - before["forwarded"]
@@ -448,9 +493,9 @@ def test_the_same_messages_straight_to_the_internal_port_show_what_the_gate_stop
         viewer(served.internal_port, origin=None) as local,
         viewer(served.view_port, origin=served.origin) as bystander,
     ):
-        uuid = gui_numbers(receive_messages(local, 3.0))["grip (N·mm)"]
-        receive_messages(bystander, 1.0)
-        assert saw_evil(attack(local, bystander, uuid), uuid)
+        uuid = gui_numbers(receive_until(local, has_readout(GRIP)))[GRIP]
+        receive_until(bystander, has_readout(GRIP, uuid))
+        assert saw_evil(attack(local, bystander, uuid, until_seen=True), uuid)
     deadline = time.monotonic() + 10
     while "refused a request to open a public share URL" not in served.log.read_text():
         assert time.monotonic() < deadline, served.log.read_text()[-2000:]
@@ -510,7 +555,8 @@ def test_a_ticket_becomes_a_cookie_once_and_the_cookie_opens_the_view(
     page = httpx.get(f"{s.view}/", headers={"Cookie": cookie}, timeout=10)
     assert page.status_code == 200 and "<title>Viser</title>" in page.text
     with viewer(s.view_port, origin=s.view, cookie=cookie) as ws:
-        assert "FrameMessage" in {m["type"] for m in receive_messages(ws, 3.0)}
+        frames = receive_until(ws, lambda ms: any(m["type"] == "FrameMessage" for m in ms))
+        assert "FrameMessage" in {m["type"] for m in frames}
     # The ticket was single use; the host and origin checks still apply with a cookie.
     assert httpx.get(f"{s.view}/?ticket={value}", timeout=10).status_code == 401
     assert handshake_status(s.view_port, "evil.example", "http://evil.example", cookie) == 403
