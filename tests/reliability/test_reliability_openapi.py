@@ -30,6 +30,9 @@ EXAMPLES = 20
 # purpose: valid data may meet a state that refuses it with a documented 409 or 422 (a trial
 # id that does not exist, an unstable design, a plant change on a serial hand), which is
 # correct behaviour; ``not_a_server_error`` is asserted directly.
+LEASE_OPERATION = "POST /api/operator/lease"
+LEASE_HEADER = "X-Myohand-Lease"
+
 CHECKS = [
     oa_checks.status_code_conformance,
     oa_checks.content_type_conformance,
@@ -42,6 +45,7 @@ def test_every_answer_is_documented_and_never_5xx(live_server: Any) -> None:
     ticks_before = live_server.ticks()
     statuses: Counter[int] = Counter()
     failures: list[str] = []
+    leases: list[str] = []  # granted to the fuzz: given back at the end for the next tests
     operations = 0
     for result in schema.get_all_operations():
         if isinstance(result, Err):
@@ -63,6 +67,8 @@ def test_every_answer_is_documented_and_never_5xx(live_server: Any) -> None:
                 response = case.call(base_url=live_server.base, timeout=10)
                 statuses[response.status_code] += 1
                 assert response.status_code < 500, response.text[:300]
+                if response.status_code == 200 and case.operation.label == LEASE_OPERATION:
+                    leases.append(response.json()["lease_id"])
                 case.validate_response(response, checks=CHECKS)
 
             try:
@@ -71,6 +77,8 @@ def test_every_answer_is_documented_and_never_5xx(live_server: Any) -> None:
                 continue  # no invalid request exists (an operation without parameters)
             except (Exception, BaseExceptionGroup) as exc:  # report every operation's failure
                 failures.append(f"{operation.label} [{mode.value}]: {exc!s:.600}")
+    for lease in leases:  # the last one granted may still be held
+        httpx.delete(f"{live_server.base}/api/operator/lease", headers={LEASE_HEADER: lease})
     requests = sum(statuses.values())
     logger.info(
         "schemathesis: %d operations, %d requests, statuses %s",
@@ -108,8 +116,8 @@ hit; each must get a documented 2xx/4xx, never a 5xx."""
 
 def test_edge_values_inside_the_documented_ranges(live_server: Any) -> None:
     base = live_server.base
-    # The fuzz may have left a lease behind (POST /api/operator/lease is fuzzed too): it
-    # cannot be taken (no token: no administrator), it expires.
+    # The fuzz gives back the leases it was granted (POST /api/operator/lease is fuzzed
+    # too); one it could not (e.g. handed over) cannot be taken without a token: it expires.
     deadline = time.monotonic() + 60.0
     lease = httpx.post(f"{base}/api/operator/lease", json={"client_id": "edge-test"})
     while lease.status_code == 409 and time.monotonic() < deadline:

@@ -59,7 +59,9 @@ def replies_to(ws: ClientConnection, message: str | bytes, timeout_s: float = 10
 
 @pytest.fixture(scope="module")
 def ws(live_server: Any) -> Iterator[ClientConnection]:
-    conn = _connect(live_server)
+    # Unbounded receive queue: between tests nobody reads this socket's 50 Hz frames, and at
+    # 16 queued ones the client would stop reading, so its close waited out close_timeout.
+    conn = _connect(live_server, max_queue=None)
     try:
         yield conn
     finally:
