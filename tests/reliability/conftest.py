@@ -61,9 +61,9 @@ class LiveServer:
         return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
 
 
-# Session scope: the fuzz (test_reliability_openapi) and the websocket attacks
+# Package scope: the fuzz (test_reliability_openapi) and the websocket attacks
 # (test_reliability_ws) share one console; it must survive them all (checked at the end).
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
     tmp = tmp_path_factory.mktemp("console")
     port = free_port()

@@ -92,16 +92,16 @@ def _start(tmp: Path, *args: str, token: str | None = None) -> Iterator[Console]
             proc.wait(10.0)
 
 
-# Session scope: test_console_gate and test_view_gate attack the same two consoles (a start
+# Package scope: test_console_gate and test_view_gate attack the same two consoles (a start
 # with the 3D view is ~8 s on CI). Each test leaves its console as it found it (no lease
 # held, hand reset: ``test_console_gate.released``) or measures deltas.
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
     """A default console (loopback, no token, simulated hand, 3D view on)."""
     yield from _start(tmp_path_factory.mktemp("console"))
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def console_token(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
     """A console started with ``--token TOKEN``."""
     yield from _start(tmp_path_factory.mktemp("console-token"), token=TOKEN)
