@@ -120,7 +120,10 @@ async def _recv_json(ws: Any, kind: str, timeout_s: float = 5.0) -> dict[str, An
 
 async def test_the_offset_estimate_finds_an_injected_offset(fresh: LiveServer) -> None:
     hub = fresh.app.state.ctx.services["telemetry"]
-    async with connect(fresh.ws_url, max_size=2**24) as ws:
+    # Unbounded receive queue: frames pile up unread while this client sleeps between its
+    # reports, and past 16 the client stops reading, so its close handshake waited out the
+    # full close_timeout (10 s) behind them.
+    async with connect(fresh.ws_url, max_size=2**24, max_queue=None) as ws:
         reported: list[tuple[int, float, float]] = []
         clock: list[float] | None = None
         best_rtt = math.inf
