@@ -25,9 +25,10 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         yield base
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def browser() -> Iterator[Browser]:
-    """Debian's Chromium, headless (``MYOHAND_CHROMIUM`` overrides the path)."""
+    """Debian's Chromium, headless (``MYOHAND_CHROMIUM`` overrides the path); one for all the
+    browser tests, each of which opens a context of its own."""
     if not Path(CHROMIUM).exists():
         pytest.fail(f"Chromium not found at {CHROMIUM} (set MYOHAND_CHROMIUM or `make chromium`)")
     with sync_playwright() as p:

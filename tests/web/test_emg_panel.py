@@ -32,7 +32,14 @@ from typing import Any
 
 import pytest
 from playwright.sync_api import Browser, Page, expect
-from web_page_tools import ConsoleLog, get_json, number, running_server, wait_number
+from web_page_tools import (
+    ConsoleLog,
+    get_json,
+    number,
+    running_server,
+    wait_number,
+    without_3d_view,
+)
 
 from controller.devices.emg.serial_emg import format_line
 
@@ -169,6 +176,7 @@ def test_emg_source_and_calibration(
     server: str, browser: Browser, script_dir: Path, serial_emg: tuple[str, SineFeeder]
 ) -> None:
     context = browser.new_context(viewport={"width": 1440, "height": 1000})
+    without_3d_view(context, server)
     page = context.new_page()
     log = ConsoleLog(page)
     try:

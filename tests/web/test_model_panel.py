@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 from playwright.sync_api import Browser, Page, expect
-from web_page_tools import ConsoleLog, get_json, number, wait_number
+from web_page_tools import ConsoleLog, get_json, number, wait_number, without_3d_view
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(180)]
 
@@ -71,11 +71,7 @@ def test_calibrate_apply_and_trust_band(server: str, browser: Browser) -> None:
     context = browser.new_context(viewport={"width": 1440, "height": 1000})
     # The 3D view is not this test's business: in software WebGL it starves this small
     # machine's page while this test scrolls past it, so its frame gets an empty page.
-    viser_port = get_json(server, "/api/health")["scene"]["port"]
-    context.route(
-        f"http://127.0.0.1:{viser_port}/**",
-        lambda route: route.fulfill(body="<html><body></body></html>", content_type="text/html"),
-    )
+    without_3d_view(context, server)
     page = context.new_page()
     log = ConsoleLog(page)
     try:

@@ -21,7 +21,7 @@ from typing import Any
 import httpx
 import pytest
 from playwright.sync_api import Browser, Page, expect
-from web_page_tools import ConsoleLog, running_server
+from web_page_tools import ConsoleLog, running_server, without_3d_view
 from web_page_tools import wait_number as _wait_number
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(120)]
@@ -49,6 +49,7 @@ def _sample(base: str) -> dict[str, Any]:
 
 def _open(browser: Browser, base: str) -> tuple[Any, Page, ConsoleLog]:
     context = browser.new_context(viewport={"width": 1440, "height": 1000})
+    without_3d_view(context, base)
     page = context.new_page()
     log = ConsoleLog(page)
     page.goto(base + "/")

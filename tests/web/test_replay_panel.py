@@ -20,7 +20,7 @@ from pathlib import Path
 import httpx
 import pytest
 from playwright.sync_api import Browser, expect
-from web_page_tools import ROOT, ConsoleLog, get_json, wait_number
+from web_page_tools import ROOT, ConsoleLog, get_json, wait_number, without_3d_view
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(120)]
 
@@ -42,6 +42,7 @@ def _close(text: str, value: float | None) -> bool:
 
 def test_replay_a_recording_with_another_epsilon(server: str, browser: Browser) -> None:
     context = browser.new_context(viewport={"width": 1440, "height": 1000})
+    without_3d_view(context, server)
     page = context.new_page()
     log = ConsoleLog(page)
     try:

@@ -15,13 +15,14 @@ from pathlib import Path
 
 import pytest
 from playwright.sync_api import Browser, expect
-from web_page_tools import ROOT, ConsoleLog, get_json
+from web_page_tools import ROOT, ConsoleLog, get_json, without_3d_view
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(420)]
 
 
 def test_start_show_heat_map_and_replay_the_worst(server: str, browser: Browser) -> None:
     context = browser.new_context(viewport={"width": 1440, "height": 1000})
+    without_3d_view(context, server)
     page = context.new_page()
     # Generous: the machine these run on is shared, and Chromium's software WebGL (the 3D
     # view) can starve the page's main thread for tens of seconds under load.

@@ -23,7 +23,7 @@ from typing import Any
 import httpx
 import pytest
 from playwright.sync_api import Browser, Page, expect
-from web_page_tools import CSV_HEADER, ConsoleLog, get_json, wait_number
+from web_page_tools import CSV_HEADER, ConsoleLog, get_json, wait_number, without_3d_view
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(90)]
 
@@ -73,6 +73,7 @@ def _set_cursor(page: Page, t_s: float) -> None:
 
 def test_record_replay_download(server: str, browser: Browser, tmp_path: Path) -> None:
     context = browser.new_context(viewport={"width": 1440, "height": 1000}, accept_downloads=True)
+    without_3d_view(context, server)
     page = context.new_page()
     log = ConsoleLog(page)
     try:

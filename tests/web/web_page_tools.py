@@ -18,7 +18,7 @@ from typing import Any
 
 import httpx
 import pytest
-from playwright.sync_api import Browser, ConsoleMessage, Page, expect
+from playwright.sync_api import Browser, BrowserContext, ConsoleMessage, Page, expect
 
 from bench._serve import free_port
 
@@ -141,12 +141,32 @@ def get_json(base: str, path: str) -> Any:
     return r.json()
 
 
+def without_3d_view(context: BrowserContext, base: str) -> None:
+    """Give the embedded 3D view's frame an empty page in ``context`` (for the tests of the
+    other panels).
+
+    Chromium draws viser's scene in software WebGL here, which takes about half of a 2-core
+    machine and slows every step of a test that is not about it (the trials, replay and
+    studies panels: 64 s with it, 34 s without). The server, its 3D view and the page are as
+    always (the frame's src still comes from ``/api/health``); ``test_page`` checks that the
+    view renders in the page, ``tests/security/test_view_gate`` that it renders through its
+    gate.
+    """
+    viser_port = get_json(base, "/api/health")["scene"]["port"]
+    context.route(
+        f"http://127.0.0.1:{viser_port}/**",
+        lambda route: route.fulfill(body="<html><body></body></html>", content_type="text/html"),
+    )
+
+
 @contextmanager
 def console_page(browser: Browser, base: str) -> Iterator[tuple[Page, ConsoleLog]]:
-    """The operator page at ``base`` in a new 1440x1000 context, connected to the telemetry
-    socket; yields the page and its console log; the context is closed afterwards."""
+    """The operator page at ``base`` in a new 1440x1000 context (without the 3D view's
+    rendering: :func:`without_3d_view`), connected to the telemetry socket; yields the page
+    and its console log; the context is closed afterwards."""
     context = browser.new_context(viewport={"width": 1440, "height": 1000})
     try:
+        without_3d_view(context, base)
         page = context.new_page()
         log = ConsoleLog(page)
         page.goto(base + "/")
