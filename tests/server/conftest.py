@@ -14,6 +14,7 @@ import httpx
 import pytest
 import uvicorn
 from fastapi import FastAPI
+from websockets.asyncio.client import connect
 
 from bench._serve import free_port
 from server.app import create_app
@@ -73,6 +74,16 @@ def running_server(settings: Settings, **create_kwargs: Any) -> Iterator[LiveSer
         server.should_exit = True
         thread.join(15)
         assert not thread.is_alive(), "uvicorn did not shut down"
+
+
+def ws_connect(uri: str, **kwargs: Any) -> connect:
+    """``websockets.asyncio.client.connect`` with an unbounded receive queue.
+
+    With the default queue (16 frames) a client that stops reading for a moment (sleeps
+    between sends, leaves error frames unread) also stops reading its socket, and its close
+    handshake then waits out the full ``close_timeout`` (10 s) behind the unread frames.
+    """
+    return connect(uri, **{"max_queue": None, **kwargs})
 
 
 def wait_for(predicate: Callable[[], bool], timeout_s: float = 10.0) -> bool:

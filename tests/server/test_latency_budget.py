@@ -18,11 +18,11 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from websockets.asyncio.client import connect
 
 from controller.runtime.latency import STAGES, LoopLatency, StageWindow, constant_stage
 from controller.sim.samples import SAMPLE_COLUMNS
 from server.latency import ClockFilter, LatencyBudget, SentFrames, clock_offset
+from tests.server.conftest import ws_connect
 
 LiveServer = Any
 
@@ -120,10 +120,7 @@ async def _recv_json(ws: Any, kind: str, timeout_s: float = 5.0) -> dict[str, An
 
 async def test_the_offset_estimate_finds_an_injected_offset(fresh: LiveServer) -> None:
     hub = fresh.app.state.ctx.services["telemetry"]
-    # Unbounded receive queue: frames pile up unread while this client sleeps between its
-    # reports, and past 16 the client stops reading, so its close handshake waited out the
-    # full close_timeout (10 s) behind them.
-    async with connect(fresh.ws_url, max_size=2**24, max_queue=None) as ws:
+    async with ws_connect(fresh.ws_url, max_size=2**24) as ws:
         reported: list[tuple[int, float, float]] = []
         clock: list[float] | None = None
         best_rtt = math.inf
@@ -176,7 +173,7 @@ async def test_the_offset_estimate_finds_an_injected_offset(fresh: LiveServer) -
 async def test_bad_latency_messages_get_an_error(
     live: LiveServer, message: str, expect: str
 ) -> None:
-    async with connect(live.ws_url) as ws:
+    async with ws_connect(live.ws_url) as ws:
         await ws.send(message)
         error = await _recv_json(ws, "error")
         assert expect in error["message"]
@@ -185,7 +182,7 @@ async def test_bad_latency_messages_get_an_error(
 async def test_reports_are_rate_limited_and_change_no_state(fresh: LiveServer) -> None:
     console = fresh.console
     before = (console.emg_level(), console.released, console.safety()["tripped"])
-    async with connect(fresh.ws_url) as ws:
+    async with ws_connect(fresh.ws_url) as ws:
         for i in range(60):
             await ws.send(json.dumps({"type": "latency", "frames": [[i, 1.0, 2.0]]}))
         error = await _recv_json(ws, "error")
@@ -197,7 +194,7 @@ async def test_reports_are_rate_limited_and_change_no_state(fresh: LiveServer) -
 
 
 async def test_binary_frames_carry_the_same_samples(live: LiveServer) -> None:
-    async with connect(live.ws_url + "?format=binary", max_size=2**24) as binary:
+    async with ws_connect(live.ws_url + "?format=binary", max_size=2**24) as binary:
         layout = await _recv_json(binary, "layout")
         assert layout["columns"] == list(SAMPLE_COLUMNS)
         header = struct.Struct(layout["header"])
@@ -223,7 +220,7 @@ async def test_a_command_pushes_a_frame_before_the_period(server: Any, settings_
     # A long period (2 Hz): without the push, the new target would wait up to 500 ms.
     with server(settings_for(ws_frame_hz=2.0)) as srv:
         hub = srv.app.state.ctx.services["telemetry"]
-        async with connect(srv.ws_url) as ws:
+        async with ws_connect(srv.ws_url) as ws:
             await _recv_json(ws, "samples")
             pushed0 = hub.frames_pushed
             await ws.send(json.dumps({"type": "emg", "level": 1.0}))

@@ -14,12 +14,12 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from controller.sim.samples import SAMPLE_COLUMNS
 from server.security import token_subprotocol
 from server.ws import _Client, _multiples_between, encode_body
+from tests.server.conftest import ws_connect
 
 LiveServer = Any  # conftest.LiveServer
 
@@ -58,7 +58,7 @@ def _stalled_client(port: int) -> socket.socket:
 async def test_keeping_up_client_gets_every_sample_despite_a_stalled_one(live: LiveServer) -> None:
     stalled = _stalled_client(live.port)
     try:
-        async with connect(live.ws_url, max_size=2**24) as ws:
+        async with ws_connect(live.ws_url, max_size=2**24) as ws:
             first = await _next_frame(ws, "samples")
             ticks0 = live.console.loop_stats()["ticks"]
             frames = [first]
@@ -87,7 +87,7 @@ async def test_keeping_up_client_gets_every_sample_despite_a_stalled_one(live: L
 
 
 async def test_emg_command_changes_alpha_in_the_following_frames(fresh: LiveServer) -> None:
-    async with connect(fresh.ws_url) as ws:
+    async with ws_connect(fresh.ws_url) as ws:
         before = await _next_frame(ws, "samples")
         assert before["alpha_nmm"][-1] == pytest.approx(-100.0)
         await ws.send(json.dumps({"type": "emg", "level": 1.0}))
@@ -125,7 +125,7 @@ async def test_bad_messages_get_an_error_frame_and_the_socket_stays_open(
     fresh: LiveServer, message: str, expect: str
 ) -> None:
     fresh.console.set_emg_level(0.2)
-    async with connect(fresh.ws_url) as ws:
+    async with ws_connect(fresh.ws_url) as ws:
         ticks = fresh.console.loop_stats()["ticks"]
         await ws.send(message)
         error = await _next_frame(ws, "error")
@@ -143,7 +143,7 @@ async def test_bad_messages_get_an_error_frame_and_the_socket_stays_open(
 
 
 async def test_binary_and_huge_messages(live: LiveServer) -> None:
-    async with connect(live.ws_url) as ws:
+    async with ws_connect(live.ws_url) as ws:
         await ws.send(b"\x00\x01")
         assert "binary" in (await _next_frame(ws, "error"))["message"]
         await ws.send("x" * 200_000)  # beyond uvicorn's ws_max_size: closed with 1009
@@ -156,7 +156,7 @@ async def test_binary_and_huge_messages(live: LiveServer) -> None:
 
 
 async def test_decimation_by_query_and_by_subscribe(live: LiveServer) -> None:
-    async with connect(live.ws_url + "?decimate=10") as ws:
+    async with ws_connect(live.ws_url + "?decimate=10") as ws:
         frames = [await _next_frame(ws, "samples") for _ in range(10)]
         for a, b in itertools.pairwise(frames):
             assert b["decimate"] == 10 and b["seq0"] % 10 == 0
@@ -169,14 +169,14 @@ async def test_decimation_by_query_and_by_subscribe(live: LiveServer) -> None:
             if frame["decimate"] == 1:
                 break
         assert frame["decimate"] == 1
-    async with connect(live.ws_url + "?decimate=0") as ws:
+    async with ws_connect(live.ws_url + "?decimate=0") as ws:
         with pytest.raises(ConnectionClosed) as info:
             await asyncio.wait_for(ws.recv(), 5.0)
         assert info.value.rcvd is not None and info.value.rcvd.code == 1008
 
 
 async def test_status_and_event_frames(fresh: LiveServer) -> None:
-    async with connect(fresh.ws_url) as ws:
+    async with ws_connect(fresh.ws_url) as ws:
         status = await _next_frame(ws, "status")
         assert status["loop"]["running"] is True and status["clients"] >= 1
         assert status["safety"]["tripped"] is False
@@ -196,24 +196,24 @@ async def test_status_and_event_frames(fresh: LiveServer) -> None:
 
 async def test_foreign_origin_is_refused(live: LiveServer) -> None:
     with pytest.raises(Exception) as info:
-        async with connect(live.ws_url, origin="http://evil.example") as ws:  # type: ignore[arg-type]
+        async with ws_connect(live.ws_url, origin="http://evil.example") as ws:  # type: ignore[arg-type]
             await asyncio.wait_for(ws.recv(), 5.0)
     assert "403" in str(info.value) or "1008" in str(info.value)
     same = f"http://127.0.0.1:{live.port}"
-    async with connect(live.ws_url, origin=same) as ws:  # type: ignore[arg-type]
+    async with ws_connect(live.ws_url, origin=same) as ws:  # type: ignore[arg-type]
         await _next_frame(ws, "samples")
 
 
 async def test_the_socket_needs_the_token_when_one_is_set(server: Any, settings_for: Any) -> None:
     with server(settings_for(token="tok")) as srv:
         with pytest.raises(InvalidStatus) as refused:  # watching shows the grip: token too
-            async with connect(srv.ws_url):
+            async with ws_connect(srv.ws_url):
                 pass
         assert refused.value.response.status_code == 401
-        async with connect(srv.ws_url, subprotocols=["myohand", token_subprotocol("tok")]) as ws:  # type: ignore[list-item]
+        async with ws_connect(srv.ws_url, subprotocols=["myohand", token_subprotocol("tok")]) as ws:  # type: ignore[list-item]
             assert ws.subprotocol == "myohand"
             await _next_frame(ws, "samples")
-        async with connect(srv.ws_url + "?token=tok") as ws:  # older clients
+        async with ws_connect(srv.ws_url + "?token=tok") as ws:  # older clients
             await ws.send(json.dumps({"type": "emg", "level": 1.0}))
             deadline = time.monotonic() + 3.0
             while srv.console.emg_level() != 1.0 and time.monotonic() < deadline:
@@ -224,7 +224,7 @@ async def test_the_socket_needs_the_token_when_one_is_set(server: Any, settings_
 async def test_command_flood_is_rate_limited(live: LiveServer) -> None:
     # The flood leaves ~200 unread error frames: the close handshake would wait out the
     # client's full close_timeout (10 s) behind them; the assertions are about the frames.
-    async with connect(live.ws_url, close_timeout=0.5) as ws:
+    async with ws_connect(live.ws_url, close_timeout=0.5) as ws:
         for _ in range(400):
             await ws.send('{"type": "grasp"}')
         error = await _next_frame(ws, "error")
