@@ -189,8 +189,8 @@ def test_the_lsl_outlet_is_a_service_off_by_default(
 ) -> None:
     import pylsl
 
-    with server(settings_for()) as srv:
-        assert "lsl_outlet" not in srv.app.state.ctx.services
+    # Off by default: test_health_has_every_section_the_page_and_operators_read (the default
+    # app has no lsl_outlet service, and /api/health no such section).
     with server(settings_for(lsl_outlet=True, lsl_outlet_name=lsl_on_this_machine)) as srv:
         found = pylsl.resolve_byprop("name", lsl_on_this_machine, 1, 10.0)
         assert found, "the console's LSL stream was not found"
@@ -366,6 +366,7 @@ def test_health_has_every_section_the_page_and_operators_read(
     assert security["gate"] is True and security["lease_mode"] == "remote"
     assert security["lease_holder"] is None and security["token_required"] is False
     assert "lsl_outlet" not in health
+    assert "lsl_outlet" not in local.app.state.ctx.services  # type: ignore[attr-defined]
     console = local.app.state.ctx.console  # type: ignore[attr-defined]
     assert health["hand"]["kind"] == "sim" and console.hand_info()["kind"] == "sim"
 
