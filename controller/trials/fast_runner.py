@@ -210,7 +210,17 @@ class FastRunner:
             while proc.exitcode is None and time.monotonic() < reaped_by:
                 proc.join(0.05)
         pool.close()
-        # Done callbacks run on the executor's thread, later; the first final status wins.
+        # Done callbacks run on the executor's own thread, later; the first final status
+        # wins. Wait for that thread (bounded: the worker is gone, so it ends at once), so
+        # that no callback still writes to the store when the caller closes it: closing a
+        # connection another thread is using crashed the interpreter (SQLite, 1 run in 5).
+        waiter = threading.Thread(
+            target=pool.executor.shutdown, kwargs={"wait": True}, name="fast-stop", daemon=True
+        )
+        waiter.start()
+        waiter.join(5.0)
+        if waiter.is_alive():
+            log.warning("the fast-trial executor's thread did not end after its worker")
         for tid in unfinished:
             self._finish_safely(tid, "interrupted", "the server stopped during the trial")
 
